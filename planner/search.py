@@ -1,0 +1,302 @@
+"""``plan()``: one function in front of every search algorithm.
+
+Algorithms (``PlanOptions.algorithm``):
+
+``astar``
+    Unidirectional A*, the paper's baseline (its ref. [3]). Heuristic eq. 7
+    with ``alpha`` (default 0: the 3-D Euclidean distance, consistent, so the
+    result is optimal).
+``bidirectional``
+    Traditional bidirectional A* (the paper's ref. [20]): forward and backward
+    searches in lock step, each aiming at the far endpoint, stopping at the
+    first node closed by both sides. Not optimal.
+``improved``
+    The paper's improved bidirectional A* (the default): the slope cost of
+    eq. 6, the heuristic of eq. 7 with dynamic alpha by default (1 near an
+    obstacle, else 0), virtual target points (each side aims at the node the
+    other side expanded last), synchronous expansion, stop at the first node
+    closed by both sides. Not optimal.
+``exact``
+    A* with the admissible, consistent elevation-aware heuristic
+    ``max(d_xy, |dz| / i_max) + |dz| / f``: the proven optimum, and usually the
+    fewest expansions of any exact search here (``../shared/PERF.md``: optimal
+    bidirectional rules such as NBA* expanded 1.3-4.4x more on pit terrain).
+
+``PlanResult.optimal`` is true only when the algorithm and heuristic prove the
+optimum: ``exact``, or ``astar`` with a fixed ``alpha = 0`` (either heuristic).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Literal, cast
+
+import numpy as np
+from numpy.typing import NDArray
+
+from planner import kernels
+from planner.errors import (
+    BudgetExceeded,
+    GoalBlocked,
+    InvalidOptions,
+    OutOfBounds,
+    StartBlocked,
+    Unreachable,
+)
+from planner.graph import MoveGraph, move_graph
+from planner.terrain import Cell, Terrain
+from planner.vehicle import VehicleProfile
+
+__all__ = ["ALGORITHMS", "HEURISTICS", "PlanOptions", "PlanResult", "Point", "path_metrics", "plan"]
+
+Algorithm = Literal["astar", "bidirectional", "improved", "exact"]
+ALGORITHMS: tuple[str, ...] = ("astar", "bidirectional", "improved", "exact")
+HEURISTICS: tuple[str, ...] = ("eq7", "elevation")
+Point = Cell | str
+"""A cell ``(col, row)`` or the name of a terrain location."""
+
+_NO_LIMIT = np.iinfo(np.int64).max
+
+
+@dataclass(frozen=True)
+class PlanOptions:
+    """Per-call planner options.
+
+    Parameters
+    ----------
+    algorithm
+        One of :data:`ALGORITHMS`.
+    alpha
+        Weight of eq. 7 in [0, 1], ``"dynamic"``, or ``None`` for the
+        algorithm's default (``improved``: dynamic; ``astar`` and
+        ``bidirectional``: 0). Ignored by ``heuristic="elevation"``; ``exact``
+        refuses any alpha but ``None`` or 0.
+    heuristic
+        ``"eq7"`` (the paper's) or ``"elevation"`` (admissible, consistent);
+        ``exact`` always uses ``"elevation"``.
+    connectivity
+        8 (default) or 4 moves.
+    max_expansions, max_time_s
+        Search budget; past it :class:`~planner.errors.BudgetExceeded`. The
+        clock is read every 4096 expansions.
+    """
+
+    algorithm: Algorithm = "improved"
+    alpha: float | Literal["dynamic"] | None = None
+    heuristic: Literal["eq7", "elevation"] = "eq7"
+    connectivity: Literal[4, 8] = 8
+    max_expansions: int | None = None
+    max_time_s: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.algorithm not in ALGORITHMS:
+            raise InvalidOptions(f"unknown algorithm {self.algorithm!r}; choose one of "
+                                 f"{', '.join(ALGORITHMS)}", field="algorithm")
+        if self.heuristic not in HEURISTICS:
+            raise InvalidOptions(f"unknown heuristic {self.heuristic!r}; choose one of "
+                                 f"{', '.join(HEURISTICS)}", field="heuristic")
+        a = self.alpha
+        if a is not None and a != "dynamic":
+            if isinstance(a, bool) or not isinstance(a, int | float) or not 0.0 <= a <= 1.0:
+                raise InvalidOptions(f"alpha must be a number in [0, 1] or 'dynamic', got {a!r}",
+                                     field="alpha")
+        if self.algorithm == "exact" and a not in (None, 0, 0.0):
+            raise InvalidOptions("the exact algorithm uses an admissible heuristic; alpha must be"
+                                 " unset or 0", field="alpha")
+        if self.connectivity not in (4, 8):
+            raise InvalidOptions(f"connectivity must be 4 or 8, got {self.connectivity!r}",
+                                 field="connectivity")
+        if self.max_expansions is not None and (
+                isinstance(self.max_expansions, bool) or not isinstance(self.max_expansions, int)
+                or self.max_expansions < 1):
+            raise InvalidOptions(f"max_expansions must be a positive integer, got "
+                                 f"{self.max_expansions!r}", field="max_expansions")
+        if self.max_time_s is not None and not (
+                isinstance(self.max_time_s, int | float) and self.max_time_s > 0
+                and math.isfinite(self.max_time_s)):
+            raise InvalidOptions(f"max_time_s must be a positive number, got {self.max_time_s!r}",
+                                 field="max_time_s")
+
+    @property
+    def effective_heuristic(self) -> str:
+        return "elevation" if self.algorithm == "exact" else self.heuristic
+
+    @property
+    def effective_alpha(self) -> float | Literal["dynamic"]:
+        """The alpha actually used (0 under the elevation heuristic)."""
+        if self.effective_heuristic == "elevation":
+            return 0.0
+        if self.alpha is None:
+            return "dynamic" if self.algorithm == "improved" else 0.0
+        return self.alpha if self.alpha == "dynamic" else float(self.alpha)
+
+    @property
+    def proves_optimum(self) -> bool:
+        return self.algorithm == "exact" or (self.algorithm == "astar"
+                                             and self.effective_alpha == 0.0)
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """A planned route.
+
+    ``cells`` run from start to goal inclusive; ``waypoints`` are their world
+    ``(x, y, z)`` centres. ``cost`` is eq. 6 summed (metres weighted by the
+    slope factor), ``length_m`` the 3-D length, ``eta_s`` the travel time of
+    the profile, ``max_grade_pct`` the steepest |slope| on the route.
+    ``optimal`` is true only when the search proves the cost minimal.
+    """
+
+    cells: tuple[Cell, ...]
+    waypoints: tuple[tuple[float, float, float], ...]
+    length_m: float
+    cost: float
+    eta_s: float
+    max_grade_pct: float
+    nodes_expanded: int
+    plan_ms: float
+    algorithm: str
+    optimal: bool
+    alpha: float | str
+    heuristic: str
+    terrain_version: str
+    profile: str = field(default="loaded")
+
+    def as_dict(self) -> dict[str, object]:
+        return {"cells": [list(c) for c in self.cells],
+                "waypoints": [list(w) for w in self.waypoints], "length_m": self.length_m,
+                "cost": self.cost, "eta_s": self.eta_s, "max_grade_pct": self.max_grade_pct,
+                "nodes_expanded": self.nodes_expanded, "plan_ms": self.plan_ms,
+                "algorithm": self.algorithm, "optimal": self.optimal, "alpha": self.alpha,
+                "heuristic": self.heuristic, "terrain_version": self.terrain_version,
+                "profile": self.profile}
+
+
+def resolve_point(terrain: Terrain, point: Point, *, field: str) -> Cell:
+    """A cell from a location name or a ``(col, row)`` pair, checked against the grid."""
+    if isinstance(point, str):
+        return terrain.cell_of_location(point, field=field)
+    return terrain.check_cell(point, field=field)
+
+
+def path_metrics(terrain: Terrain, cells: NDArray[np.int64],
+                 profile: VehicleProfile) -> tuple[float, float, float, float]:
+    """``(length_m, cost, eta_s, max_grade_pct)`` of a route given as ``(col, row)`` rows.
+
+    Computed from the cells alone with the vehicle model, independently of
+    the search: eq. 6 for the cost, the sum of step length / v_i for the ETA.
+    """
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    if len(cells) < 2:
+        return 0.0, 0.0, 0.0, 0.0
+    z = terrain.z[cells[:, 1], cells[:, 0]]
+    dx = np.diff(cells[:, 0]) * terrain.cell_x
+    dy = np.diff(cells[:, 1]) * terrain.cell_y
+    dz = np.diff(z)
+    horiz = np.hypot(dx, dy)
+    step = np.sqrt(horiz * horiz + dz * dz)
+    grade = dz / horiz
+    factor = 1.0 + np.abs(grade) / profile.rolling_resistance
+    eta = float(np.sum(step / profile.speed_mps(grade)))
+    return float(step.sum()), float(np.sum(step * factor)), eta, float(np.abs(grade).max() * 100)
+
+
+def plan(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile | None = None,
+         options: PlanOptions | None = None) -> PlanResult:
+    """Plan a route from ``start`` to ``goal``.
+
+    Parameters
+    ----------
+    terrain
+        The terrain snapshot.
+    start, goal
+        Cells ``(col, row)`` or location names.
+    profile
+        The truck and its load state; default :class:`VehicleProfile()` (loaded).
+    options
+        :class:`PlanOptions`; default the paper's ``improved`` algorithm.
+
+    Raises
+    ------
+    UnknownLocation, OutOfBounds, StartBlocked, GoalBlocked
+        Checked first, before any search.
+    Unreachable
+        Start and goal lie in different components of the move graph; refused
+        without searching.
+    BudgetExceeded
+        The search hit ``max_expansions`` or ``max_time_s``.
+
+    Notes
+    -----
+    The precomputed :class:`~planner.graph.MoveGraph` for the profile's grade
+    limit is kept with the terrain, so the first query on a terrain pays for
+    it (about 0.3 s at 2000 x 2000) and later ones do not.
+
+    >>> import numpy as np
+    >>> t = Terrain(np.array([[0.0, 0.1, 0.2, 0.3]]), locations={"a": (0, 0), "b": (3, 0)})
+    >>> r = plan(t, "a", "b", options=PlanOptions(algorithm="exact"))
+    >>> r.cells, round(r.length_m, 3), round(r.max_grade_pct, 1), r.optimal
+    (((0, 0), (1, 0), (2, 0), (3, 0)), 3.015, 10.0, True)
+    """
+    t0 = time.perf_counter()
+    profile = profile or VehicleProfile()
+    options = options or PlanOptions()
+    s_cell = resolve_point(terrain, start, field="start")
+    g_cell = resolve_point(terrain, goal, field="goal")
+    if terrain.blocked[s_cell[1], s_cell[0]]:
+        raise StartBlocked(f"start cell {s_cell} is blocked", field="start")
+    if terrain.blocked[g_cell[1], g_cell[0]]:
+        raise GoalBlocked(f"goal cell {g_cell} is blocked", field="goal")
+    graph = move_graph(terrain, profile.grade_limit, options.connectivity)
+    s = graph.index(*s_cell)
+    g = graph.index(*g_cell)
+    if graph.component[s] != graph.component[g]:
+        raise Unreachable(
+            f"no route from {s_cell} to {g_cell} with {options.connectivity} moves, grades up "
+            f"to {profile.grade_limit * 100:g} % and the current obstacles", field="goal")
+    deadline = t0 + options.max_time_s if options.max_time_s else 0.0
+    status, cost, expanded, path = _run(graph, s, g, profile, options, deadline)
+    if status in (kernels.OUT_OF_EXPANSIONS, kernels.OUT_OF_TIME):
+        reason = "expansions" if status == kernels.OUT_OF_EXPANSIONS else "time"
+        limit = (f"{options.max_expansions} expansions" if reason == "expansions"
+                 else f"{options.max_time_s:g} s")
+        raise BudgetExceeded(f"search stopped at its budget of {limit} after {expanded} "
+                             f"expansions, before reaching the goal", reason=reason,
+                             nodes_expanded=int(expanded))
+    if status != kernels.FOUND:  # pragma: no cover - components make this unreachable
+        raise Unreachable(f"no route from {s_cell} to {g_cell}", field="goal")
+    cells = graph.cells(path)
+    length, _, eta, max_grade = path_metrics(terrain, cells, profile)
+    waypoints = tuple(terrain.world(int(c), int(r)) for c, r in cells)
+    return PlanResult(
+        cells=tuple((int(c), int(r)) for c, r in cells), waypoints=waypoints, length_m=length,
+        cost=float(cost), eta_s=eta, max_grade_pct=max_grade, nodes_expanded=int(expanded),
+        plan_ms=(time.perf_counter() - t0) * 1e3, algorithm=options.algorithm,
+        optimal=options.proves_optimum, alpha=options.effective_alpha,
+        heuristic=options.effective_heuristic, terrain_version=terrain.version,
+        profile=profile.name)
+
+
+def _run(graph: MoveGraph, s: int, g: int, profile: VehicleProfile, options: PlanOptions,
+         deadline: float) -> tuple[int, float, int, NDArray[np.int64]]:
+    if s == g:
+        return kernels.FOUND, 0.0, 0, np.array([s], dtype=np.int64)
+    alpha = options.effective_alpha
+    if options.effective_heuristic == "elevation":
+        hmode = kernels.H_ELEV
+    else:
+        hmode = kernels.H_EQ7_DYNAMIC if alpha == "dynamic" else kernels.H_EQ7
+    common = (graph.z, graph.moves, graph.near_obstacle, graph.offsets, graph.step_xy,
+              graph.width, graph.cell_x, graph.cell_y, s, g, 1.0 / profile.rolling_resistance,
+              1.0 / graph.grade_limit, hmode,
+              0.0 if alpha == "dynamic" else float(cast(float, alpha)), graph.connectivity == 8)
+    budget = options.max_expansions or _NO_LIMIT
+    if options.algorithm in ("astar", "exact"):
+        out = kernels.astar_kernel(*common, budget, deadline)
+    else:
+        out = kernels.bidirectional_kernel(*common, options.algorithm == "improved", budget,
+                                           deadline)
+    status, cost, expanded, path = out
+    return int(status), float(cost), int(expanded), path
