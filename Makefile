@@ -26,7 +26,7 @@ lint: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/pip install -q -e '.[dev,bench]'
-	$(BIN)/python bench/planner.py
+	$(BIN)/python -m bench.planner
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -120,7 +120,8 @@ class MoveGraph:
             tgt = (slice(1 + dr, zp.shape[0] - 1 + dr), slice(1 + dc, zp.shape[1] - 1 + dc))
             ok = free[inner] & free[tgt]
             if dr and dc:  # no corner cutting: both cells passed beside must be free
-                ok &= free[1 + dr:zp.shape[0] - 1 + dr, 1:-1] & free[1:-1, 1 + dc:zp.shape[1] - 1 + dc]
+                ok &= (free[1 + dr:zp.shape[0] - 1 + dr, 1:-1]
+                       & free[1:-1, 1 + dc:zp.shape[1] - 1 + dc])
             ok &= np.abs(zp[tgt] - zp[inner]) / step_xy[k] <= grade_limit
             moves[inner] |= ok.astype(np.uint8) << k
         moves_flat = moves.ravel()

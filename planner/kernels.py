@@ -13,13 +13,16 @@ are only read where the state says they were written, so only ``state`` is
 initialised per query.
 
 Edge cost (eq. 6): ``sqrt(L² + dz²) * (1 + |dz| / L / f)`` with ``L`` the
-horizontal step length. Heuristics (``hmode``):
+horizontal step length. The heuristic is chosen by the types of the ``alpha``
+and ``near`` arguments, so that each one compiles to its own loop (a runtime
+switch cost a third of the speed):
 
-- ``H_EQ7``: ``(1 - a) * E + a * M`` with ``E``, ``M`` the 3-D Euclidean and
-  Manhattan distances (metres) to the target, ``a = alpha`` or, with
-  ``dynamic``, ``a = near_obstacle[n]`` (the paper's dynamic alpha). Admissible
-  and consistent only for ``a = 0``.
-- ``H_ELEV``: ``max(d_xy, |dz| / i_max) + |dz| / f`` with ``d_xy`` the octile
+- ``alpha`` a float, ``near`` None: eq. 7, ``(1 - a) * E + a * M`` with ``E``,
+  ``M`` the 3-D Euclidean and Manhattan distances (metres) to the target and
+  ``a = alpha``; admissible and consistent only for ``a = 0``;
+- ``alpha`` None, ``near`` the obstacle mask: eq. 7 with the paper's dynamic
+  weight ``a = near[n]`` (1 within 4 cells of an obstacle, else 0);
+- both None: ``max(d_xy, |dz| / i_max) + |dz| / f`` with ``d_xy`` the octile
   (8 moves) or Manhattan (4 moves) horizontal distance: admissible and
   consistent, since every move costs at least its horizontal length plus
   ``|dz| / f`` and climbs at most ``i_max`` per metre.
@@ -32,15 +35,12 @@ import time
 import warnings
 
 import numpy as np
-from numba import literally, njit, objmode
+from numba import njit, objmode
 from numba.core.errors import NumbaWarning
 
 __all__ = [
     "EXHAUSTED",
     "FOUND",
-    "H_ELEV",
-    "H_EQ7",
-    "H_EQ7_DYNAMIC",
     "OUT_OF_EXPANSIONS",
     "OUT_OF_TIME",
     "astar_kernel",
@@ -52,15 +52,11 @@ EXHAUSTED = 1
 OUT_OF_EXPANSIONS = 2
 OUT_OF_TIME = 3
 
-H_EQ7 = 0
-H_EQ7_DYNAMIC = 1
-H_ELEV = 2
-
 UNSEEN = -1
 CLOSED = -2
 _DROW = np.array([-1, -1, -1, 0, 0, 1, 1, 1], dtype=np.int64)  # planner.graph.DIRECTIONS
 _DCOL = np.array([-1, 0, 1, -1, 1, -1, 0, 1], dtype=np.int64)
-TIME_CHECK_MASK = 4095  # read the clock every 4096 expansions
+TIME_CHECK_MASK = 4095  # read the clock at the first expansion and every 4096 after
 
 # The clock is read in an object-mode block; numba warns that such a block
 # holds the GIL, which is the point (it runs once per 4096 expansions).
@@ -122,15 +118,18 @@ def _pop(hn, hk, state, size):  # pragma: no cover - jit
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _heuristic(nc, nr, dz, near, v, cx, cy, diag, hmode, alpha, inv_f, inv_imax,
+def _heuristic(nc, nr, dz, v, cx, cy, diag, alpha, near, inv_f, inv_imax,
                conn8):  # pragma: no cover - jit
     """Heuristic of node ``v``, ``nc`` columns, ``nr`` rows and ``dz`` metres from its target.
 
-    ``hmode`` is a compile-time literal, so each mode compiles to its own loop.
+    The mode is chosen by argument types, so each mode compiles to its own
+    loop: ``alpha`` None and ``near`` None: the elevation-aware heuristic;
+    ``alpha`` a float: eq. 7 with that weight; ``near`` an array: eq. 7 with
+    the dynamic weight ``near[v]``.
     """
     dx = nc * cx
     dy = nr * cy
-    if hmode == H_ELEV:
+    if alpha is None and near is None:
         if conn8:
             m = min(nc, nr)
             d = m * diag + (nc - m) * cx + (nr - m) * cy
@@ -140,24 +139,24 @@ def _heuristic(nc, nr, dz, near, v, cx, cy, diag, hmode, alpha, inv_f, inv_imax,
         if hz > d:
             d = hz
         return d + dz * inv_f
-    a = float(near[v]) if hmode == H_EQ7_DYNAMIC else alpha
+    a = float(near[v]) if near is not None else alpha
     return (1.0 - a) * math.sqrt(dx * dx + dy * dy + dz * dz) + a * (dx + dy + dz)
 
 
 @njit(cache=True, nogil=True)
-def _node_heuristic(i, t, width, z, near, cx, cy, hmode, alpha, inv_f, inv_imax,
+def _node_heuristic(i, t, width, z, cx, cy, alpha, near, inv_f, inv_imax,
                     conn8):  # pragma: no cover - jit
     """Heuristic of flat index ``i`` towards flat index ``t`` (used outside the hot loop)."""
     ri = i // width
     rt = t // width
     return _heuristic(abs((i - ri * width) - (t - rt * width)), abs(ri - rt), abs(z[i] - z[t]),
-                      near, i, cx, cy, math.sqrt(cx * cx + cy * cy), hmode, alpha, inv_f,
-                      inv_imax, conn8)
+                      i, cx, cy, math.sqrt(cx * cx + cy * cy), alpha, near, inv_f, inv_imax,
+                      conn8)
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _relax(u, reverse, z, moves, offsets, step_xy, inv_step, inv_f, state, g, parent, hn, hk,
-           size, target, width, cx, cy, diag, hmode, alpha, near, inv_imax,
+           size, target, width, cx, cy, diag, alpha, near, inv_imax,
            conn8):  # pragma: no cover - jit
     """Relax every legal move out of ``u`` (``reverse``: every legal move into ``u``).
 
@@ -188,8 +187,8 @@ def _relax(u, reverse, z, moves, offsets, step_xy, inv_step, inv_f, state, g, pa
             parent[v] = u
             rv = ru + _DROW[k]
             cv = cu + _DCOL[k]
-            key = ng + _heuristic(abs(cv - ct), abs(rv - rt), abs(z[v] - zt), near, v, cx, cy,
-                                  diag, hmode, alpha, inv_f, inv_imax, conn8)
+            key = ng + _heuristic(abs(cv - ct), abs(rv - rt), abs(z[v] - zt), v, cx, cy, diag,
+                                  alpha, near, inv_f, inv_imax, conn8)
             if s >= 0:
                 hk[s] = key
                 _sift_up(hn, hk, state, s)
@@ -219,16 +218,8 @@ def _trace(parent, start, end):  # pragma: no cover - jit
 
 
 @njit(cache=True, nogil=True)
-def astar_kernel(z, moves, near, offsets, step_xy, width, cx, cy, start, goal, inv_f, inv_imax,
-                 hmode, alpha, conn8, max_expansions, deadline):  # pragma: no cover
-    """Unidirectional A*; see :func:`_astar`. ``hmode`` is compiled in as a literal."""
-    return _astar(z, moves, near, offsets, step_xy, width, cx, cy, start, goal, inv_f, inv_imax,
-                  literally(hmode), alpha, conn8, max_expansions, deadline)
-
-
-@njit(cache=True, nogil=True)
-def _astar(z, moves, near, offsets, step_xy, width, cx, cy, start, goal, inv_f, inv_imax,
-           hmode, alpha, conn8, max_expansions, deadline):  # pragma: no cover
+def astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f, inv_imax,
+                 alpha, near, conn8, max_expansions, deadline):  # pragma: no cover
     """Unidirectional A* from ``start`` to ``goal`` (padded flat indices).
 
     Returns ``(status, cost, nodes_expanded, path)``; ``path`` is empty unless
@@ -247,8 +238,8 @@ def _astar(z, moves, near, offsets, step_xy, width, cx, cy, start, goal, inv_f, 
     g[start] = 0.0
     parent[start] = start
     hn[0] = start
-    hk[0] = _node_heuristic(start, goal, width, z, near, cx, cy, hmode, alpha,
-                            inv_f, inv_imax, conn8)
+    hk[0] = _node_heuristic(start, goal, width, z, cx, cy, alpha, near, inv_f, inv_imax,
+                            conn8)
     state[start] = 0
     size = 1
     expanded = 0
@@ -263,11 +254,11 @@ def _astar(z, moves, near, offsets, step_xy, width, cx, cy, start, goal, inv_f, 
         if expanded >= max_expansions:
             status = OUT_OF_EXPANSIONS
             break
-        if deadline > 0 and (expanded & TIME_CHECK_MASK) == 0 and _now() > deadline:
+        if deadline > 0 and (expanded & TIME_CHECK_MASK) == 1 and _now() > deadline:
             status = OUT_OF_TIME
             break
         size = _relax(u, False, z, moves, offsets, step_xy, inv_step, inv_f, state, g,
-                      parent, hn, hk, size, goal, width, cx, cy, diag, hmode, alpha,
+                      parent, hn, hk, size, goal, width, cx, cy, diag, alpha,
                       near, inv_imax, conn8)
     if status != FOUND:
         return status, math.inf, expanded, np.empty(0, dtype=np.int64)
@@ -275,19 +266,9 @@ def _astar(z, moves, near, offsets, step_xy, width, cx, cy, start, goal, inv_f, 
 
 
 @njit(cache=True, nogil=True)
-def bidirectional_kernel(z, moves, near, offsets, step_xy, width, cx, cy, start, goal, inv_f,
-                         inv_imax, hmode, alpha, conn8, virtual_targets, max_expansions,
+def bidirectional_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f,
+                         inv_imax, alpha, near, conn8, virtual_targets, max_expansions,
                          deadline):  # pragma: no cover
-    """Two-sided A*; see :func:`_bidirectional`. ``hmode`` is compiled in as a literal."""
-    return _bidirectional(z, moves, near, offsets, step_xy, width, cx, cy, start, goal, inv_f,
-                          inv_imax, literally(hmode), alpha, conn8, virtual_targets,
-                          max_expansions, deadline)
-
-
-@njit(cache=True, nogil=True)
-def _bidirectional(z, moves, near, offsets, step_xy, width, cx, cy, start, goal, inv_f,
-                   inv_imax, hmode, alpha, conn8, virtual_targets, max_expansions,
-                   deadline):  # pragma: no cover
     """Two A* searches in lock step, forward from ``start`` and backward from ``goal``.
 
     Each iteration expands the best node of the forward open list, then the
@@ -319,14 +300,14 @@ def _bidirectional(z, moves, near, offsets, step_xy, width, cx, cy, start, goal,
     g_f[start] = 0.0
     par_f[start] = start
     hn_f[0] = start
-    hk_f[0] = _node_heuristic(start, goal, width, z, near, cx, cy, hmode, alpha,
-                              inv_f, inv_imax, conn8)
+    hk_f[0] = _node_heuristic(start, goal, width, z, cx, cy, alpha, near, inv_f,
+                              inv_imax, conn8)
     st_f[start] = 0
     g_b[goal] = 0.0
     par_b[goal] = goal
     hn_b[0] = goal
-    hk_b[0] = _node_heuristic(goal, start, width, z, near, cx, cy, hmode, alpha,
-                              inv_f, inv_imax, conn8)
+    hk_b[0] = _node_heuristic(goal, start, width, z, cx, cy, alpha, near, inv_f,
+                              inv_imax, conn8)
     st_b[goal] = 0
     size_f = 1
     size_b = 1
@@ -351,10 +332,13 @@ def _bidirectional(z, moves, near, offsets, step_xy, width, cx, cy, start, goal,
             break
         target = last_b if virtual_targets else goal
         size_f = _relax(u, False, z, moves, offsets, step_xy, inv_step, inv_f, st_f, g_f,
-                        par_f, hn_f, hk_f, size_f, target, width, cx, cy, diag, hmode, alpha,
+                        par_f, hn_f, hk_f, size_f, target, width, cx, cy, diag, alpha,
                         near, inv_imax, conn8)
         last_f = u
         if size_b == 0:
+            break
+        if expanded >= max_expansions:
+            status = OUT_OF_EXPANSIONS
             break
         # backward side, over reversed moves
         w = _pop(hn_b, hk_b, st_b, size_b)
@@ -365,7 +349,7 @@ def _bidirectional(z, moves, near, offsets, step_xy, width, cx, cy, start, goal,
             break
         target = last_f if virtual_targets else start
         size_b = _relax(w, True, z, moves, offsets, step_xy, inv_step, inv_f, st_b, g_b,
-                        par_b, hn_b, hk_b, size_b, target, width, cx, cy, diag, hmode, alpha,
+                        par_b, hn_b, hk_b, size_b, target, width, cx, cy, diag, alpha,
                         near, inv_imax, conn8)
         last_b = w
     if meet < 0:

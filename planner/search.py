@@ -41,7 +41,6 @@ from planner.errors import (
     BudgetExceeded,
     GoalBlocked,
     InvalidOptions,
-    OutOfBounds,
     StartBlocked,
     Unreachable,
 )
@@ -98,10 +97,10 @@ class PlanOptions:
             raise InvalidOptions(f"unknown heuristic {self.heuristic!r}; choose one of "
                                  f"{', '.join(HEURISTICS)}", field="heuristic")
         a = self.alpha
-        if a is not None and a != "dynamic":
-            if isinstance(a, bool) or not isinstance(a, int | float) or not 0.0 <= a <= 1.0:
-                raise InvalidOptions(f"alpha must be a number in [0, 1] or 'dynamic', got {a!r}",
-                                     field="alpha")
+        if a is not None and a != "dynamic" and (
+                isinstance(a, bool) or not isinstance(a, int | float) or not 0.0 <= a <= 1.0):
+            raise InvalidOptions(f"alpha must be a number in [0, 1] or 'dynamic', got {a!r}",
+                                 field="alpha")
         if self.algorithm == "exact" and a not in (None, 0, 0.0):
             raise InvalidOptions("the exact algorithm uses an admissible heuristic; alpha must be"
                                  " unset or 0", field="alpha")
@@ -269,9 +268,12 @@ def plan(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile | 
         raise Unreachable(f"no route from {s_cell} to {g_cell}", field="goal")
     cells = graph.cells(path)
     length, _, eta, max_grade = path_metrics(terrain, cells, profile)
-    waypoints = tuple(terrain.world(int(c), int(r)) for c, r in cells)
+    world = np.column_stack([terrain.origin[0] + cells[:, 0] * terrain.cell_x,
+                             terrain.origin[1] + cells[:, 1] * terrain.cell_y,
+                             terrain.z[cells[:, 1], cells[:, 0]]])
     return PlanResult(
-        cells=tuple((int(c), int(r)) for c, r in cells), waypoints=waypoints, length_m=length,
+        cells=tuple(map(tuple, cells.tolist())), waypoints=tuple(map(tuple, world.tolist())),
+        length_m=length,
         cost=float(cost), eta_s=eta, max_grade_pct=max_grade, nodes_expanded=int(expanded),
         plan_ms=(time.perf_counter() - t0) * 1e3, algorithm=options.algorithm,
         optimal=options.proves_optimum, alpha=options.effective_alpha,
@@ -284,14 +286,16 @@ def _run(graph: MoveGraph, s: int, g: int, profile: VehicleProfile, options: Pla
     if s == g:
         return kernels.FOUND, 0.0, 0, np.array([s], dtype=np.int64)
     alpha = options.effective_alpha
+    # the heuristic is selected by argument types (see planner.kernels)
     if options.effective_heuristic == "elevation":
-        hmode = kernels.H_ELEV
+        weight, near = None, None
+    elif alpha == "dynamic":
+        weight, near = None, graph.near_obstacle
     else:
-        hmode = kernels.H_EQ7_DYNAMIC if alpha == "dynamic" else kernels.H_EQ7
-    common = (graph.z, graph.moves, graph.near_obstacle, graph.offsets, graph.step_xy,
-              graph.width, graph.cell_x, graph.cell_y, s, g, 1.0 / profile.rolling_resistance,
-              1.0 / graph.grade_limit, hmode,
-              0.0 if alpha == "dynamic" else float(cast(float, alpha)), graph.connectivity == 8)
+        weight, near = float(cast(float, alpha)), None
+    common = (graph.z, graph.moves, graph.offsets, graph.step_xy, graph.width, graph.cell_x,
+              graph.cell_y, s, g, 1.0 / profile.rolling_resistance, 1.0 / graph.grade_limit,
+              weight, near, graph.connectivity == 8)
     budget = options.max_expansions or _NO_LIMIT
     if options.algorithm in ("astar", "exact"):
         out = kernels.astar_kernel(*common, budget, deadline)

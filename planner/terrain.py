@@ -115,7 +115,7 @@ class Terrain:
     @property
     def shape(self) -> tuple[int, int]:
         """``(rows, cols)``."""
-        return self.z.shape  # type: ignore[return-value]
+        return (self.rows, self.cols)
 
     @property
     def rows(self) -> int:
@@ -193,8 +193,8 @@ class Terrain:
     # -- new versions -------------------------------------------------------
     def replace(self, **changes: Any) -> Terrain:
         """A new terrain with some fields changed (a new version; derived caches not shared)."""
-        fields = {"z": self.z, "blocked": self.blocked, "cell_x": self.cell_x,
-                  "cell_y": self.cell_y, "origin": self.origin,
-                  "locations": dict(self.locations), "name": self.name}
+        fields: dict[str, Any] = {"z": self.z, "blocked": self.blocked, "cell_x": self.cell_x,
+                                  "cell_y": self.cell_y, "origin": self.origin,
+                                  "locations": dict(self.locations), "name": self.name}
         fields.update(changes)
         return Terrain(**fields)

@@ -23,7 +23,7 @@ from planner.loaders import (
 )
 from planner.terrain import Terrain
 
-MOVINGAI = Path("/work/shared/benchmarks/movingai")
+MOVINGAI = Path(__file__).resolve().parents[1] / "data" / "movingai"
 ARENA_MAP = MOVINGAI / "arena.map"
 ARENA_SCEN = MOVINGAI / "arena.map.scen"
 

@@ -1,0 +1,155 @@
+"""Helpers shared by the benchmarks: the environment, timing, and Markdown tables.
+
+Deliberately free of ``planner`` imports: a benchmark script named after a
+package (``bench/planner.py``) imports this module before it can import the
+package (see the top of that script).
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import gc
+import importlib
+import math
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "environment",
+    "fmt",
+    "fmt_ms",
+    "md_table",
+    "median",
+    "time_calls",
+]
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _version(module: str) -> str:
+    try:
+        return str(importlib.import_module(module).__version__)
+    except ImportError:
+        return "not installed"
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _command(args: Sequence[str]) -> str:
+    try:
+        out = subprocess.run(list(args), capture_output=True, text=True, timeout=10, cwd=REPO)
+    except (OSError, subprocess.SubprocessError):
+        return "unavailable"
+    if out.returncode != 0 or not out.stdout.strip():
+        return "unavailable"
+    return out.stdout.strip().splitlines()[0]
+
+
+def environment() -> dict[str, Any]:
+    """What the numbers were measured on: versions, CPU, core count, load, date, commit."""
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (math.nan,) * 3
+    return {
+        "date_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S"),
+        "python": platform.python_version(),
+        "implementation": platform.python_implementation(),
+        "platform": platform.platform(),
+        "numpy": _version("numpy"),
+        "numba": _version("numba"),
+        "scipy": _version("scipy"),
+        "networkx": _version("networkx"),
+        "skimage": _version("skimage"),
+        "gcc": _command(["gcc", "--version"]),
+        "cpu": _cpu_model(),
+        "nproc": os.cpu_count(),
+        "loadavg_at_start": [round(v, 2) for v in load],
+        "git_commit": _command(["git", "rev-parse", "--short", "HEAD"]),
+        "executable": sys.executable,
+    }
+
+
+def median(values: Iterable[float]) -> float:
+    vals = list(values)
+    return statistics.median(vals) if vals else math.nan
+
+
+def time_calls(fn: Callable[[], Any], reps: int, *, warmup: int = 1) -> tuple[list[float], Any]:
+    """Call ``fn`` ``warmup`` times untimed, then ``reps`` times timed (GC off while timing).
+
+    Returns the wall times in seconds and the last return value.
+    """
+    result = None
+    for _ in range(warmup):
+        result = fn()
+    times: list[float] = []
+    gc.collect()
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            result = fn()
+            times.append(time.perf_counter() - t0)
+    finally:
+        if was_enabled:
+            gc.enable()
+    return times, result
+
+
+def fmt(value: Any, spec: str = ".3g", *, missing: str = "—") -> str:
+    """Format a number for a table; ``None``/NaN become ``missing``."""
+    if value is None:
+        return missing
+    if isinstance(value, str):
+        return value
+    if isinstance(value, float) and not math.isfinite(value):
+        return missing if math.isnan(value) else ("inf" if value > 0 else "-inf")
+    return format(value, spec)
+
+
+def fmt_ms(value: Any, *, missing: str = "—") -> str:
+    """Milliseconds with three significant digits, never in exponent notation."""
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return missing
+    v = float(value)
+    if abs(v) >= 100:
+        return f"{v:,.0f}"
+    return f"{v:.3g}" if abs(v) >= 1e-3 else f"{v:.2e}"
+
+
+def md_table(headers: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
+    """A GitHub-flavoured Markdown table; numbers right-aligned."""
+    rows = [[str(c) for c in r] for r in rows]
+
+    def numeric(cell: str) -> bool:
+        tokens = cell.replace(",", "").replace("—", "").replace("`", "").split()
+        if not tokens:
+            return True
+        if len(tokens) > 2:  # a number and at most a unit
+            return False
+        try:
+            float(tokens[0])
+        except ValueError:
+            return False
+        return True
+
+    right = [i > 0 and any(r[i] not in ("", "—") for r in rows if i < len(r))
+             and all(numeric(r[i]) for r in rows if i < len(r)) for i in range(len(headers))]
+    head = "| " + " | ".join(headers) + " |"
+    align = "|" + "|".join("---:" if r else "---" for r in right) + "|"
+    body = ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join([head, align, *body])

@@ -1,0 +1,479 @@
+"""The ``pitdispatch`` command line: argument parsing, output, and the one error mapping.
+
+Usage::
+
+    pitdispatch plan [--site NAME | --terrain FILE [--cell-size M]]
+                     --from POINT --to POINT [--cells] [search options]
+                     [--profile loaded|empty] [profile overrides] [--json] [--plot OUT.png]
+    pitdispatch plan [terrain, search and profile options] --pairs PAIRS.csv [--plot OUT.png]
+    pitdispatch matrix [--site NAME | --terrain FILE [--cell-size M]]
+                       [--locations A,B,...] [search and profile options] [--json]
+
+``--site demo`` (the built-in synthetic pit) is the default terrain.
+
+A POINT is a location name (``crusher``), or, when it contains a comma, world
+metres ``x,y`` (the nearest cell), or with ``--cells`` a cell ``col,row``.
+A point starting with ``-`` must be attached: ``--from=-20,15``.
+
+``--pairs`` reads a CSV file whose first line is the header ``from,to`` (extra
+columns are ignored; quote points with a comma: ``"384,384",crusher``) and
+prints one JSON line per pair, in file order: the route as with ``--json``
+plus ``from`` and ``to``, or ``{"from", "to", "error": {"code", "message"}}``
+for a pair that failed. Blank lines and lines starting with ``#`` are skipped.
+
+Exit status:
+
+- 0: done. With ``--pairs``, 0 once every pair has its line, including pairs
+  that failed (their failure is in their line, not in the status);
+- 1: a planner error stopped the command (bad terrain file, unknown
+  location, point off the map, blocked start or goal, no route, search
+  budget, bad option or profile value, unreadable pairs file). One line goes
+  to stderr: ``pitdispatch: error [<code>]: <message>``, with the codes of
+  :mod:`planner.errors`;
+- 2: a usage error (argparse), with the usage on stderr.
+
+Any other exception is a bug and propagates with its traceback.
+
+Adding a subcommand: write ``_add_<name>(subparsers)`` that builds its parser
+and calls ``set_defaults(handler=...)``, and list it in :data:`_SUBCOMMANDS`.
+Modules with heavy or networked dependencies (zenoh, matplotlib) are imported
+inside handlers, never at the top of this module: ``plan`` and ``matrix``
+must not import zenoh.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, cast
+
+from planner.errors import InvalidOptions, PlannerError
+from planner.loaders import load_terrain
+from planner.matrix import TravelMatrix, travel_matrix
+from planner.search import ALGORITHMS, HEURISTICS, PlanOptions, PlanResult, Point, plan
+from planner.synthetic import SITES, builtin_terrain
+from planner.terrain import Terrain
+from planner.vehicle import VehicleProfile
+
+__all__ = ["build_parser", "main"]
+
+logger = logging.getLogger(__name__)
+
+PROG = "pitdispatch"
+DEFAULT_SITE = "demo"
+
+_Subparsers = Any  # argparse's _SubParsersAction, which is private
+
+# flag, metavar, VehicleProfile field, converter from the command-line unit, help
+_PROFILE_OVERRIDES: tuple[tuple[str, str, str, Callable[[float], float], str], ...] = (
+    ("--payload-t", "T", "payload_kg", lambda v: v * 1000.0, "rated payload, tonnes"),
+    ("--empty-mass-t", "T", "empty_mass_kg", lambda v: v * 1000.0,
+     "empty operating mass, tonnes"),
+    ("--power-kw", "KW", "power_w", lambda v: v * 1000.0, "net engine power, kW"),
+    ("--efficiency", "E", "efficiency", lambda v: v, "transmission efficiency, in (0, 1]"),
+    ("--rolling-resistance", "F", "rolling_resistance", lambda v: v,
+     "rolling-resistance coefficient f (0.03 = 3 %%)"),
+    ("--top-speed-kmh", "KMH", "top_speed_mps", lambda v: v / 3.6,
+     "top speed on the level, km/h"),
+    ("--grade-limit", "PCT", "grade_limit", lambda v: v / 100.0,
+     "steepest drivable grade, PER CENT (12 = 12 %%)"),
+)
+_PROFILE_DEFAULTS_SHOWN = {"payload_kg": 1e-3, "empty_mass_kg": 1e-3, "power_w": 1e-3,
+                           "efficiency": 1.0, "rolling_resistance": 1.0,
+                           "top_speed_mps": 3.6, "grade_limit": 100.0}
+
+
+# -- output (the only functions that write to stdout or stderr) ------------------------
+
+def _out(text: str = "") -> None:
+    print(text, flush=True)
+
+
+def _emit_json(obj: object) -> None:
+    print(json.dumps(obj, allow_nan=False), flush=True)
+
+
+def _print_error(exc: PlannerError) -> None:
+    message = " ".join(str(exc.message).split())
+    print(f"{PROG}: error [{exc.code}]: {message}", file=sys.stderr, flush=True)
+
+
+class _StderrHandler(logging.Handler):
+    """Log records to whatever ``sys.stderr`` is at the time (safe under test capture)."""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            sys.stderr.write(self.format(record) + "\n")
+        except Exception:  # logging's own contract: report, never raise
+            self.handleError(record)
+
+
+def _setup_logging(verbose: int) -> None:
+    if verbose <= 0:
+        return  # logging.lastResort prints warnings and errors to stderr
+    root = logging.getLogger()
+    if not any(isinstance(h, _StderrHandler) for h in root.handlers):
+        handler = _StderrHandler()
+        handler.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+        root.addHandler(handler)
+    root.setLevel(logging.DEBUG if verbose > 1 else logging.INFO)
+
+
+def _fmt_eta(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    m, s = divmod(round(seconds), 60)
+    return f"{m}:{s:02d}"
+
+
+def _print_plan_summary(result: PlanResult, profile: VehicleProfile, terrain: Terrain,
+                        start: str, goal: str, plot: Path | None) -> None:
+    alpha = result.alpha if isinstance(result.alpha, str) else f"{result.alpha:g}"
+    rows = [
+        ("algorithm", f"{result.algorithm} (heuristic {result.heuristic}, alpha {alpha})"),
+        ("cells", f"{len(result.cells)}"),
+        ("length", f"{result.length_m:.1f} m"),
+        ("ETA", f"{_fmt_eta(result.eta_s)} ({result.eta_s:.1f} s)"),
+        ("cost", f"{result.cost:.1f}"),
+        ("max grade", f"{result.max_grade_pct:.1f} %"),
+        ("expanded", f"{result.nodes_expanded} nodes"),
+        ("plan time", f"{result.plan_ms:.1f} ms"),
+        ("optimal", "yes" if result.optimal else "no"),
+    ]
+    if plot is not None:
+        rows.append(("plot", str(plot)))
+    _out(f"{start} -> {goal} on {terrain.name or 'terrain'} (version {result.terrain_version}),"
+         f" {profile.name} truck")
+    for key, value in rows:
+        _out(f"  {key:<10} {value}")
+
+
+def _print_matrix_table(m: TravelMatrix, terrain: Terrain) -> None:
+    def table(heading: str, cells: Sequence[Sequence[str]]) -> None:
+        corner = "from \\ to"
+        first = max(len(corner), *(len(n) for n in m.names))
+        widths = [max(len(name), *(len(row[j]) for row in cells))
+                  for j, name in enumerate(m.names)]
+        _out(heading)
+        _out("  ".join([corner.ljust(first), *(n.rjust(w) for n, w in zip(m.names, widths,
+                                                                            strict=True))]))
+        for name, row in zip(m.names, cells, strict=True):
+            _out("  ".join([name.ljust(first), *(v.rjust(w) for v, w in zip(row, widths,
+                                                                            strict=True))]))
+
+    optimal = ", optimal" if m.optimal else ""
+    _out(f"{len(m.names)} locations on {terrain.name or 'terrain'} (version "
+         f"{m.terrain_version}), {m.profile} truck, {m.algorithm}{optimal}; - = no route")
+    _out()
+    table("travel time (min:s)", [[_fmt_eta(v) for v in row] for row in m.eta_s])
+    _out()
+    table("distance (km)", [["-" if v is None else f"{v / 1000:.2f}" for v in row]
+                            for row in m.length_m])
+
+
+# -- turning arguments into planner inputs -------------------------------------------
+
+def _alpha(text: str) -> float | str:
+    """A number, ``dynamic``, or the text as given (which PlanOptions then refuses)."""
+    if text == "dynamic":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        return text
+
+
+def _profile(args: argparse.Namespace) -> VehicleProfile:
+    overrides: dict[str, Any] = {fld: conv(getattr(args, fld))
+                                 for _, _, fld, conv, _ in _PROFILE_OVERRIDES
+                                 if getattr(args, fld) is not None}
+    base = VehicleProfile(**overrides)
+    return base.empty() if args.profile == "empty" else base.laden()
+
+
+def _options(args: argparse.Namespace) -> PlanOptions:
+    return PlanOptions(algorithm=args.algorithm, alpha=cast(Any, args.alpha),
+                       heuristic=args.heuristic, connectivity=args.connectivity,
+                       max_expansions=args.max_expansions, max_time_s=args.max_time)
+
+
+def _terrain(args: argparse.Namespace) -> Terrain:
+    if args.terrain is not None:
+        return load_terrain(args.terrain, cell_size=args.cell_size)
+    if args.cell_size is not None:
+        args.parser.error("--cell-size applies to --terrain files only")
+    return builtin_terrain(DEFAULT_SITE if args.site is None else args.site)
+
+
+def _point(text: str, terrain: Terrain, *, cells: bool, field: str) -> Point:
+    """A location name, or (text with a comma) a world point ``x,y`` or a cell ``c,r``."""
+    text = text.strip()
+    if "," not in text:
+        if not text:
+            raise InvalidOptions(f"{field} is empty: give a location name or a point",
+                                 field=field)
+        return text
+    parts = [p.strip() for p in text.split(",")]
+    what = "cell col,row" if cells else "world point x,y in metres"
+    try:
+        if len(parts) != 2:
+            raise ValueError(text)
+        a, b = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise InvalidOptions(f"{field} {text!r} is not a {what} (a point with a comma is "
+                             f"numeric; a location name has no comma)", field=field) from None
+    if cells:
+        if not (a.is_integer() and b.is_integer()):
+            raise InvalidOptions(f"{field} {text!r}: cell indices must be integers",
+                                 field=field)
+        return terrain.check_cell((int(a), int(b)), field=field)
+    return terrain.cell_of_world(a, b, field=field)
+
+
+def _plot_target(text: str | None) -> Path | None:
+    if text is None:
+        return None
+    p = Path(text)
+    if not p.parent.is_dir():
+        raise InvalidOptions(f"cannot write plot {p}: directory {p.parent} does not exist",
+                             field="plot")
+    return p
+
+
+def _write_plot(terrain: Terrain, results: Sequence[PlanResult], target: Path, *,
+                title: str, labels: Sequence[str] | None = None) -> None:
+    from dispatcher.plot import plot_route  # matplotlib only when asked for
+
+    try:
+        plot_route(terrain, results, target, title=title, labels=labels)
+    except OSError as exc:
+        raise InvalidOptions(f"cannot write plot {target}: {exc.strerror or exc}",
+                             field="plot") from exc
+
+
+def _plan_json(result: PlanResult, profile: VehicleProfile) -> dict[str, object]:
+    obj = result.as_dict()
+    obj["profile"] = profile.as_dict()
+    return obj
+
+
+def _read_pairs(path: str) -> list[tuple[int, list[str]]]:
+    """``(line number, row)`` of each data row; the header ``from,to`` is checked."""
+    try:
+        with open(path, newline="", encoding="utf-8") as f:
+            reader = csv.reader(f)
+            rows = [(reader.line_num, row) for row in reader]
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise InvalidOptions(f"cannot read pairs file {path}: {exc}", field="pairs") from exc
+    rows = [(n, r) for n, r in rows
+            if any(c.strip() for c in r) and not r[0].lstrip().startswith("#")]
+    if not rows:
+        raise InvalidOptions(f"pairs file {path} is empty; its first line must be the header "
+                             f"'from,to'", field="pairs")
+    header = [c.strip().lower() for c in rows[0][1]]
+    if "from" not in header or "to" not in header:
+        raise InvalidOptions(f"pairs file {path}: the first line must be the header 'from,to',"
+                             f" got {','.join(rows[0][1])!r}", field="pairs")
+    i, j = header.index("from"), header.index("to")
+    width = max(i, j) + 1
+    return [(n, [r[i], r[j]] if len(r) >= width else r) for n, r in rows[1:]]
+
+
+def _run_pairs(args: argparse.Namespace, terrain: Terrain, profile: VehicleProfile,
+               options: PlanOptions, plot: Path | None) -> int:
+    pairs = _read_pairs(args.pairs)
+    routes: list[PlanResult] = []
+    labels: list[str] = []
+    failed = 0
+    for lineno, row in pairs:
+        if len(row) != 2:
+            failed += 1
+            _emit_json({"line": lineno, "error": {
+                "code": InvalidOptions.code,
+                "message": f"{args.pairs} line {lineno}: expected the columns from,to"}})
+            continue
+        src, dst = row
+        try:
+            start = _point(src, terrain, cells=args.cells, field="start")
+            goal = _point(dst, terrain, cells=args.cells, field="goal")
+            result = plan(terrain, start, goal, profile, options)
+        except PlannerError as exc:
+            failed += 1
+            _emit_json({"from": src, "to": dst,
+                        "error": {"code": exc.code, "message": exc.message}})
+            continue
+        _emit_json({"from": src, "to": dst, **_plan_json(result, profile)})
+        routes.append(result)
+        labels.append(f"{src.strip()} -> {dst.strip()}")
+    logger.info("planned %d pairs from %s on terrain %s: %d failed", len(pairs), args.pairs,
+                terrain.version, failed)
+    if plot is not None:
+        _write_plot(terrain, routes, plot, labels=labels,
+                    title=f"{len(routes)} routes on {terrain.name or 'terrain'}")
+    return 0
+
+
+# -- subcommands -----------------------------------------------------------------------
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    if args.pairs is None and (args.start is None or args.goal is None):
+        args.parser.error("give --from and --to, or --pairs FILE.csv")
+    if args.pairs is not None and (args.start is not None or args.goal is not None):
+        args.parser.error("--pairs replaces --from and --to; give one or the other")
+    profile, options = _profile(args), _options(args)
+    plot = _plot_target(args.plot)
+    terrain = _terrain(args)
+    if args.pairs is not None:
+        return _run_pairs(args, terrain, profile, options, plot)
+    start = _point(args.start, terrain, cells=args.cells, field="start")
+    goal = _point(args.goal, terrain, cells=args.cells, field="goal")
+    result = plan(terrain, start, goal, profile, options)
+    logger.info("route %s -> %s on terrain %s: %d cells, %.1f s", args.start, args.goal,
+                result.terrain_version, len(result.cells), result.eta_s)
+    if plot is not None:
+        _write_plot(terrain, [result], plot,
+                    title=f"{args.start} -> {args.goal} on {terrain.name or 'terrain'} "
+                          f"({result.algorithm}, {profile.name})")
+    if args.json:
+        _emit_json(_plan_json(result, profile))
+    else:
+        _print_plan_summary(result, profile, terrain, args.start, args.goal, plot)
+    return 0
+
+
+def _cmd_matrix(args: argparse.Namespace) -> int:
+    profile, options = _profile(args), _options(args)
+    terrain = _terrain(args)
+    names = None
+    if args.locations is not None:
+        names = [n.strip() for n in args.locations.split(",") if n.strip()]
+    m = travel_matrix(terrain, profile, names, options)
+    if args.json:
+        obj = m.as_dict()
+        obj["profile"] = profile.as_dict()
+        _emit_json(obj)
+    else:
+        _print_matrix_table(m, terrain)
+    return 0
+
+
+def _add_terrain_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("terrain")
+    src = g.add_mutually_exclusive_group()
+    src.add_argument("--site", metavar="NAME",  # default None: see _terrain
+                     help=f"built-in site: {', '.join(sorted(SITES))} (default {DEFAULT_SITE})")
+    src.add_argument("--terrain", metavar="FILE",
+                     help="terrain file (.npz, .npy, .asc, .tif, .csv, .xyz, .map)")
+    g.add_argument("--cell-size", type=float, metavar="M",
+                   help="cell size in metres for --terrain (needed by .npy, .csv, .xyz; "
+                        "overrides the file's)")
+
+
+def _add_search_args(p: argparse.ArgumentParser, default_algorithm: str) -> None:
+    g = p.add_argument_group("search")
+    g.add_argument("--algorithm", choices=ALGORITHMS, default=default_algorithm,
+                   help="search algorithm (default %(default)s)")
+    g.add_argument("--alpha", type=_alpha, metavar="A",
+                   help="eq. 7 weight: a number in [0, 1] or 'dynamic' (default: the "
+                        "algorithm's)")
+    g.add_argument("--heuristic", choices=HEURISTICS, default="eq7",
+                   help="heuristic (default %(default)s; exact always uses elevation)")
+    g.add_argument("--connectivity", type=int, choices=(4, 8), default=8,
+                   help="moves per cell (default %(default)s)")
+    g.add_argument("--max-expansions", type=int, metavar="N", help="search budget, nodes")
+    g.add_argument("--max-time", type=float, metavar="S", help="search budget, seconds")
+
+
+def _add_profile_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("truck")
+    g.add_argument("--profile", choices=("loaded", "empty"), default="loaded",
+                   help="load state (default %(default)s)")
+    defaults = VehicleProfile()
+    for flag, metavar, fld, _, text in _PROFILE_OVERRIDES:
+        shown = getattr(defaults, fld) * _PROFILE_DEFAULTS_SHOWN[fld]
+        g.add_argument(flag, dest=fld, type=float, metavar=metavar,
+                       help=f"{text} (default {shown:g})")
+
+
+def _add_plan(subparsers: _Subparsers) -> None:
+    p = subparsers.add_parser(
+        "plan", help="plan one route (or many with --pairs)",
+        description="Plan a route and print a summary, JSON (--json) or a picture (--plot).",
+        epilog="POINT: a location name; x,y world metres (with a comma); col,row with --cells."
+               " Attach a point starting with '-': --from=-20,15. --pairs prints one JSON "
+               "line per pair and exits 0 once every pair is answered, failed ones included.")
+    _add_terrain_args(p)
+    g = p.add_argument_group("route")
+    g.add_argument("--from", dest="start", metavar="POINT", help="start point")
+    g.add_argument("--to", dest="goal", metavar="POINT", help="goal point")
+    g.add_argument("--cells", action="store_true",
+                   help="numeric points are cells col,row instead of world metres x,y")
+    g.add_argument("--pairs", metavar="FILE.csv",
+                   help="plan every from,to row of a CSV file (header 'from,to' required)")
+    _add_search_args(p, "improved")
+    _add_profile_args(p)
+    o = p.add_argument_group("output")
+    o.add_argument("--json", action="store_true", help="print the route as one JSON object")
+    o.add_argument("--plot", metavar="OUT.png", help="draw the route(s) on the terrain")
+    _add_verbose(p)
+    p.set_defaults(handler=_cmd_plan, parser=p)
+
+
+def _add_matrix(subparsers: _Subparsers) -> None:
+    p = subparsers.add_parser(
+        "matrix", help="travel-time and distance matrix among named locations",
+        description="Plan every ordered pair of named locations and print travel times "
+                    "(min:s) and distances (km), or JSON.")
+    _add_terrain_args(p)
+    p.add_argument("--locations", metavar="A,B,...",
+                   help="comma-separated location names (default: all, sorted)")
+    _add_search_args(p, "exact")
+    _add_profile_args(p)
+    p.add_argument("--json", action="store_true", help="print the matrix as one JSON object")
+    _add_verbose(p)
+    p.set_defaults(handler=_cmd_matrix, parser=p)
+
+
+def _add_verbose(p: argparse.ArgumentParser, default: object = argparse.SUPPRESS) -> None:
+    p.add_argument("-v", "--verbose", action="count", default=default,
+                   help="log progress to stderr (-vv for debug)")
+
+
+_SUBCOMMANDS: tuple[Callable[[_Subparsers], None], ...] = (_add_plan, _add_matrix)
+"""Each adds one subcommand; later: serve, sim, dashboard, demo."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``pitdispatch`` argument parser with every subcommand."""
+    parser = argparse.ArgumentParser(
+        prog=PROG, description="Fleet dispatch for unmanned open-pit mining trucks.")
+    _add_verbose(parser, default=0)
+    subparsers = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in _SUBCOMMANDS:
+        add(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``pitdispatch`` with ``argv`` (default ``sys.argv[1:]``); return the exit status.
+
+    Planner errors print one line to stderr and give 1; usage errors raise
+    ``SystemExit(2)`` from argparse; other exceptions propagate.
+    """
+    args = build_parser().parse_args(argv)
+    _setup_logging(args.verbose)
+    try:
+        return int(args.handler(args))
+    except PlannerError as exc:
+        logger.debug("command %s failed", args.command, exc_info=True)
+        _print_error(exc)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,142 @@
+"""Route pictures: a hillshaded terrain with routes, start and goal markers, and locations.
+
+Drawn with matplotlib's Agg canvas directly (``matplotlib.figure.Figure``,
+no ``pyplot``), so it needs no display, touches no global backend state and
+is safe in a server thread.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from os import PathLike
+from pathlib import Path
+
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import ListedColormap, Normalize
+from matplotlib.figure import Figure
+
+from planner.hillshade import hillshade
+from planner.search import PlanResult
+from planner.terrain import Terrain
+
+__all__ = ["plot_route"]
+
+logger = logging.getLogger(__name__)
+
+_ROUTE_COLOURS = ("#d62728", "#1f77b4", "#ff7f0e", "#9467bd", "#17becf", "#e377c2",
+                  "#8c564b", "#bcbd22")
+_BLOCKED_RGBA = (0.15, 0.1, 0.1, 0.9)
+
+
+def _fmt_eta(seconds: float) -> str:
+    m, s = divmod(round(seconds), 60)
+    return f"{m}:{s:02d}"
+
+
+def plot_route(terrain: Terrain, results: PlanResult | Sequence[PlanResult],
+               path_png: str | PathLike[str], *, title: str | None = None,
+               labels: Sequence[str] | None = None, dpi: int = 120) -> Path:
+    """Draw routes on the terrain and write the picture as a PNG.
+
+    Parameters
+    ----------
+    terrain
+        The terrain the routes were planned on.
+    results
+        One route or several; each is drawn in its own colour, its start as a
+        circle and its goal as a star.
+    path_png
+        The file to write (overwritten).
+    title
+        Figure title; default the terrain's name and version.
+    labels
+        Legend labels, one per route; default the algorithm, length and ETA.
+    dpi
+        Resolution of the PNG.
+
+    Returns
+    -------
+    pathlib.Path
+        ``path_png``.
+
+    Raises
+    ------
+    OSError
+        If the file cannot be written.
+
+    Notes
+    -----
+    The background is the elevation tinted with a terrain colour map (green
+    low, white high) and multiplied by :func:`planner.hillshade.hillshade`;
+    blocked cells are near black; named locations are black triangles with their names. Axes are
+    world metres with north up.
+    """
+    routes = [results] if isinstance(results, PlanResult) else list(results)
+    if labels is not None and len(labels) != len(routes):
+        raise ValueError(f"{len(labels)} labels for {len(routes)} routes")
+    z = np.asarray(terrain.z)
+    norm = Normalize(vmin=float(z.min()), vmax=float(z.max()) if z.max() > z.min()
+                     else float(z.min()) + 1.0)
+    # green lowlands to white heights; the sea blues of "terrain" are cut off
+    cmap = ListedColormap(colormaps["terrain"](np.linspace(0.25, 0.95, 256)), name="pit")
+    shade = hillshade(z, terrain.cell_x, terrain.cell_y)
+    rgb = cmap(norm(z))[..., :3] * (0.35 + 0.65 * shade[..., None])
+    x0, y0 = terrain.origin
+    extent = (x0 - terrain.cell_x / 2, x0 + (terrain.cols - 0.5) * terrain.cell_x,
+              y0 - terrain.cell_y / 2, y0 + (terrain.rows - 0.5) * terrain.cell_y)
+
+    aspect = (extent[3] - extent[2]) / (extent[1] - extent[0])
+    width_in = 8.0
+    fig = Figure(figsize=(width_in, max(3.0, min(14.0, width_in * aspect * 0.9 + 1.0))))
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.imshow(np.clip(rgb, 0.0, 1.0), origin="lower", extent=extent, interpolation="nearest")
+    if terrain.blocked.any():
+        overlay = np.zeros((*z.shape, 4))
+        overlay[terrain.blocked] = _BLOCKED_RGBA
+        ax.imshow(overlay, origin="lower", extent=extent, interpolation="nearest")
+    fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=ax, label="elevation (m)",
+                 shrink=0.8)
+
+    for name, (c, r) in sorted(terrain.locations.items()):
+        x, y, _ = terrain.world(c, r)
+        ax.plot(x, y, marker="^", color="black", markersize=6, markeredgecolor="white",
+                linestyle="none", zorder=4)
+        ax.annotate(name, (x, y), xytext=(5, 5), textcoords="offset points", fontsize=8,
+                    color="black", zorder=5,
+                    bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none",
+                          "alpha": 0.75})
+
+    for k, route in enumerate(routes):
+        colour = _ROUTE_COLOURS[k % len(_ROUTE_COLOURS)]
+        w = np.asarray(route.waypoints, dtype=np.float64).reshape(-1, 3)
+        label = (labels[k] if labels is not None else
+                 f"{route.algorithm}: {route.length_m / 1000:.2f} km, ETA "
+                 f"{_fmt_eta(route.eta_s)}")
+        ax.plot(w[:, 0], w[:, 1], color=colour, linewidth=2.0, label=label, zorder=6)
+        ax.plot(w[0, 0], w[0, 1], marker="o", color=colour, markersize=9,
+                markeredgecolor="white", linestyle="none", zorder=7)
+        ax.plot(w[-1, 0], w[-1, 1], marker="*", color=colour, markersize=14,
+                markeredgecolor="white", linestyle="none", zorder=7)
+    if routes:
+        ax.plot([], [], marker="o", color="grey", linestyle="none", label="start")
+        ax.plot([], [], marker="*", color="grey", markersize=12, linestyle="none", label="goal")
+        ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.09), ncols=min(3, len(routes) + 2),
+                  fontsize=8, frameon=False)
+
+    ax.set_xlim(extent[0], extent[1])
+    ax.set_ylim(extent[2], extent[3])
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title if title is not None else
+                 f"{terrain.name or 'terrain'} (version {terrain.version})", fontsize=10)
+    out = Path(path_png)
+    fig.savefig(out, dpi=dpi, bbox_inches="tight")
+    logger.info("wrote route plot %s: %d route(s) on terrain %s", out, len(routes),
+                terrain.version)
+    return out

@@ -1,0 +1,965 @@
+"""Seeded synthetic open pits: concentric benches, a spiral haul ramp, an undulating rim.
+
+The generator makes a terrain in the spirit of the benchmark pit of
+``shared/PERF.md``: a flat floor, concentric benches whose faces are far
+steeper than the trucks' grade limit, one spiral haul ramp from the floor to
+the rim at a constant grade (8.5 % by default), a gently undulating rim, a few
+obstacle blobs, and named loading, dumping and parking locations. The floor
+can be reached from the rim only by the ramp, so every floor-to-rim route must
+use it; this is what makes the pit a useful planner benchmark.
+
+Construction (all lengths in metres; ``E`` is the shorter side of the grid)::
+
+    pit axis          grid centre
+    rim radius        R = 0.38 E (top edge of the highest face)
+    ramp width        W = 25 m, narrower on small grids, never under 3 cells
+    ramp centreline   Archimedean spiral r(u) = r_a + r' u, u in [0, U],
+                      U = turns * 2 pi (turns in [0.6, 0.92], no self-overlap),
+                      r_a >= 0.12 E, r_b = R - W / 2
+    ramp elevation    floor_z + ramp_grade * arclength(u), flat across the ramp
+    wall              z_wall(r) = the ramp's elevation where the ramp's *outer
+                      edge* is at radius r, stepped into benches of
+                      bench_height_m with faces at face_angle_deg; a face
+                      narrower than two cells is one clean jump instead
+
+Each bench meets the ramp flush where the ramp's outer edge reaches the bench's
+level (a small flat pad there guarantees the junction on coarse grids); the
+inner edge of the ramp is a drop-off everywhere. The ramp has a short flat foot
+on the floor and a flat head (landing) on the rim. The depth is a whole number
+of benches: the number of turns is tuned so that ``ramp_grade * ramp length``
+is a multiple of ``bench_height_m``. The foot radius ``r_a`` is large enough
+that the ramp's inner edge, where the spiral is tightest, stays under 85 % of
+the grade limit.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy import ndimage
+
+from planner.errors import TerrainError
+from planner.terrain import Cell, Terrain
+
+__all__ = [
+    "SITES",
+    "ZONE_FACE",
+    "ZONE_RAMP",
+    "OpenPit",
+    "build_open_pit",
+    "builtin_pit",
+    "builtin_terrain",
+    "open_pit",
+]
+
+ZONE_RAMP = -2
+"""``OpenPit.zone`` code of a haul-ramp cell."""
+ZONE_FACE = -1
+"""``OpenPit.zone`` code of a cell on a bench face (neither flat bench nor ramp).
+
+Only fine grids have face cells: a face narrower than two cells is drawn as a
+jump between two benches.
+"""
+
+_TWO_PI = 2.0 * math.pi
+_RIM_FRACTION = 0.38
+_FLOOR_FRACTION = 0.12
+_TURNS_NOMINAL = 0.85
+_TURNS_RANGE = (0.6, 0.92)
+_INNER_EDGE_SAFETY = 0.85  # the ramp's steepest move is kept under this share of the limit
+_RIM_SLOPE_SHARE = 0.25  # rim undulations stay under this share of the grade limit
+_RIM_AMPLITUDE_M = 3.0
+_CHUNK_CELLS = 1 << 20
+_MIN_FACE_CELLS = 2.0 * math.sqrt(2.0)  # benches higher than two diagonal steps at the limit
+
+
+@dataclass(frozen=True, eq=False)
+class OpenPit:
+    """A synthetic open pit: the terrain plus what the generator knows about it.
+
+    Parameters
+    ----------
+    terrain
+        The terrain, with locations ``shovel-1`` (pit floor), ``shovel-2``,
+        ``shovel-3`` (benches at two different levels), ``crusher``, ``dump-1``
+        and ``park`` (rim).
+    ramp
+        Read-only boolean mask of the haul-ramp cells, shape ``terrain.shape``.
+    floor_z, rim_z
+        Elevation of the flat pit floor and the nominal rim elevation (the rim
+        undulates around it, but meets the ramp's top exactly at ``rim_z``).
+    ramp_grade
+        Grade of the ramp along its centreline (rise over horizontal arclength).
+    bench_levels
+        Elevations of the floor, each bench and the rim, ascending:
+        ``bench_levels[0] == floor_z``, ``bench_levels[-1] == rim_z``.
+    bench_height_m
+        Height of every face (``bench_height_m`` asked for, unless the grid is
+        too small for a whole number of such benches; see Notes of
+        :func:`build_open_pit`).
+    ramp_width_m
+        Width of the ramp across its centreline.
+    centre
+        World ``(x, y)`` of the pit axis.
+    floor_radius_m
+        Radius of the flat floor (to the foot of the first face).
+    rim_radius_m
+        Radius of the top edge of the highest face.
+    ramp_radii_m
+        Radius of the ramp centreline at its foot and at its head.
+    ramp_theta0
+        World angle (radians, from +x towards +y) of the ramp's foot.
+    ramp_turns
+        Number of turns of the spiral (below 1, so it never overlaps itself).
+    ramp_direction
+        ``+1`` if the ramp climbs anticlockwise (towards +y from +x), ``-1`` if
+        clockwise.
+    ramp_length_m
+        Horizontal length of the ramp centreline; ``rim_z - floor_z ==
+        ramp_grade * ramp_length_m``.
+    zone
+        Read-only int16 array: ``0`` floor, ``k`` flat bench at
+        ``bench_levels[k]``, ``len(bench_levels) - 1`` rim, :data:`ZONE_FACE`
+        a face cell, :data:`ZONE_RAMP` a ramp cell. Obstacles keep the zone of
+        the ground under them (see ``terrain.blocked``).
+
+    Notes
+    -----
+    Equality is identity, as for :class:`~planner.terrain.Terrain`.
+
+    Not every cell of a zone is reachable: where the ramp's edge meets a face,
+    the digitisation leaves a few single flat cells pinched between the two,
+    pockets no truck can enter. The named locations are never in one.
+    """
+
+    terrain: Terrain
+    ramp: NDArray[np.bool_]
+    floor_z: float
+    rim_z: float
+    ramp_grade: float
+    bench_levels: tuple[float, ...]
+    bench_height_m: float
+    ramp_width_m: float
+    centre: tuple[float, float]
+    floor_radius_m: float
+    rim_radius_m: float
+    ramp_radii_m: tuple[float, float]
+    ramp_theta0: float
+    ramp_turns: float
+    ramp_direction: int
+    ramp_length_m: float
+    zone: NDArray[np.int16] = field(repr=False)
+
+    @property
+    def depth_m(self) -> float:
+        """``rim_z - floor_z``."""
+        return self.rim_z - self.floor_z
+
+    @property
+    def n_benches(self) -> int:
+        """Number of faces between floor and rim (benches above the floor, rim included)."""
+        return len(self.bench_levels) - 1
+
+    def ramp_centreline(self, step_m: float | None = None) -> NDArray[np.float64]:
+        """World ``(x, y, z)`` samples of the ramp centreline, foot to head.
+
+        Parameters
+        ----------
+        step_m
+            Horizontal spacing of the samples along the centreline; default a
+            quarter of a cell.
+
+        Returns
+        -------
+        numpy.ndarray
+            Shape ``(m, 3)``, float64. ``z`` is the design elevation; the
+            terrain samples it at cell centres.
+        """
+        t = self.terrain
+        step = float(step_m) if step_m is not None else 0.25 * min(t.cell_x, t.cell_y)
+        if not (math.isfinite(step) and step > 0):
+            raise TerrainError(f"step_m must be a positive number of metres, got {step_m!r}")
+        r_a, r_b = self.ramp_radii_m
+        u_end = self.ramp_turns * _TWO_PI
+        rp = (r_b - r_a) / u_end
+        m = max(2, math.ceil(self.ramp_length_m / step) + 1)
+        s_target = np.linspace(0.0, self.ramp_length_m, m)
+        rho = _invert_arclength(s_target, r_a, r_b, rp)
+        u = (rho - r_a) / rp
+        ang = self.ramp_theta0 + self.ramp_direction * u
+        x = self.centre[0] + rho * np.cos(ang)
+        y = self.centre[1] + rho * np.sin(ang)
+        z = self.floor_z + self.ramp_grade * s_target
+        return np.stack([x, y, z], axis=1)
+
+
+# -- spiral arithmetic --------------------------------------------------------------------
+
+
+def _antiderivative(rho: NDArray[np.float64] | float, rp: float) -> NDArray[np.float64]:
+    """``F`` with ``F'(rho) = sqrt(rho**2 + rp**2)``."""
+    rho = np.asarray(rho, dtype=np.float64)
+    return 0.5 * (rho * np.sqrt(rho * rho + rp * rp) + rp * rp * np.arcsinh(rho / rp))
+
+
+def _arclength(rho: NDArray[np.float64] | float, r_a: float, r_b: float,
+               rp: float) -> NDArray[np.float64]:
+    """Centreline arclength from the foot (radius ``r_a``) to radius ``rho`` (clipped)."""
+    rho = np.clip(np.asarray(rho, dtype=np.float64), r_a, r_b)
+    return (_antiderivative(rho, rp) - _antiderivative(r_a, rp)) / rp
+
+
+def _invert_arclength(s: NDArray[np.float64], r_a: float, r_b: float,
+                      rp: float) -> NDArray[np.float64]:
+    """Radius at which the centreline has arclength ``s`` (bisection, vectorised)."""
+    lo = np.full(np.shape(s), r_a, dtype=np.float64)
+    hi = np.full(np.shape(s), r_b, dtype=np.float64)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        below = _arclength(mid, r_a, r_b, rp) < s
+        lo = np.where(below, mid, lo)
+        hi = np.where(below, hi, mid)
+    return 0.5 * (lo + hi)
+
+
+def _ramp_length(r_a: float, r_b: float, turns: float) -> float:
+    rp = (r_b - r_a) / (turns * _TWO_PI)
+    return float(_arclength(r_b, r_a, r_b, rp))
+
+
+# -- design -------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Design:
+    rows: int
+    cols: int
+    cell: float
+    ci: float  # pit axis, fractional row
+    cj: float  # pit axis, fractional col
+    extent: float
+    width: float
+    r_a: float
+    r_b: float
+    turns: float
+    theta0: float
+    direction: int
+    landing: float  # radians of flat ramp head beyond the spiral's end
+    foot: float  # radians of flat ramp foot before the spiral's start
+    grade: float
+    limit: float
+    tan_face: float
+    levels: NDArray[np.float64]  # floor .. rim
+    level_radii: NDArray[np.float64]  # radius where the ramp's outer edge reaches each level
+    pad_depth: float
+    pad_tol: float
+    und_kx: NDArray[np.float64]
+    und_ky: NDArray[np.float64]
+    und_phase: NDArray[np.float64]
+    und_amp: NDArray[np.float64]
+    taper: float
+
+    @property
+    def u_end(self) -> float:
+        return self.turns * _TWO_PI
+
+    @property
+    def rp(self) -> float:
+        return (self.r_b - self.r_a) / self.u_end
+
+    @property
+    def n(self) -> int:
+        return len(self.levels) - 1
+
+    @property
+    def rim_radius(self) -> float:
+        return float(self.level_radii[-1])
+
+    @property
+    def face_width(self) -> float:
+        return float(self.levels[1] - self.levels[0]) / self.tan_face
+
+    @property
+    def snap_faces(self) -> bool:
+        return self.face_width < 2.0 * self.cell
+
+    def centre_z(self, rho: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Ramp elevation where its centreline is at radius ``rho``."""
+        s = _arclength(rho, self.r_a, self.r_b, self.rp)
+        return np.minimum(self.levels[0] + self.grade * s, self.levels[-1])
+
+    def fields(self, r0: int, r1: int) -> tuple[NDArray[np.float64], NDArray[np.int16],
+                                                 NDArray[np.bool_]]:
+        """Elevation, zone and ramp mask of grid rows ``r0:r1``."""
+        yv = (np.arange(r0, r1, dtype=np.float64) - self.ci) * self.cell
+        xv = (np.arange(self.cols, dtype=np.float64) - self.cj) * self.cell
+        return self.evaluate(xv[None, :], yv[:, None])
+
+    def evaluate(self, x: NDArray[np.float64], y: NDArray[np.float64], *,
+                 with_ramp: bool = True) -> tuple[NDArray[np.float64], NDArray[np.int16],
+                                                  NDArray[np.bool_]]:
+        """Elevation, zone and ramp mask at points ``(x, y)`` (metres from the pit axis).
+
+        ``x`` and ``y`` broadcast together; ``with_ramp=False`` gives the ground
+        that would be there without the ramp.
+        """
+        lv, rl, n = self.levels, self.level_radii, self.n
+        half = 0.5 * self.width
+        r = np.hypot(x, y)
+        u = np.mod(self.direction * (np.arctan2(y, x) - self.theta0), _TWO_PI)
+
+        # benches: the ramp's outer-edge elevation at this radius, stepped
+        zw = self.centre_z(r - half)
+        k = np.clip(np.searchsorted(lv, zw, side="right") - 1, 0, n - 1)
+        if self.snap_faces:  # a face narrower than two cells: one clean jump
+            up = r >= rl[k + 1] - 0.5 * self.face_width
+            z = np.where(up, lv[k + 1], lv[k])
+            zone = np.where(up, k + 1, k).astype(np.int16)
+        else:
+            z = np.maximum(lv[k], lv[k + 1] - (rl[k + 1] - r) * self.tan_face)
+            zone = np.where(z == lv[k], k, ZONE_FACE).astype(np.int16)
+
+        # rim: gentle undulation, faded in from the pit edge (cos(a + b) keeps it separable)
+        rim = r >= rl[-1]
+        s = np.clip((r - rl[-1]) / self.taper, 0.0, 1.0)
+        und = np.zeros_like(r)
+        for kx, ky, ph, a in zip(self.und_kx, self.und_ky, self.und_phase, self.und_amp,
+                                 strict=True):
+            ax, ay = kx * x, ky * y + ph
+            und += a * (np.cos(ax) * np.cos(ay) - np.sin(ax) * np.sin(ay))
+        z = np.where(rim, lv[-1] + s * s * (3.0 - 2.0 * s) * und, z)
+        zone[rim] = n
+
+        # the ramp band, with a flat foot on the floor and a flat head (landing) at the rim
+        foot = u >= _TWO_PI - self.foot
+        uc = np.where(foot, 0.0, np.minimum(u, self.u_end))
+        rc = self.r_a + self.rp * uc
+        zr = np.where(u > self.u_end, lv[-1], self.centre_z(rc))
+        zr = np.where(foot, lv[0], zr)
+        off = r - rc
+        band = ((u <= self.u_end + self.landing) | foot) & (np.abs(off) <= half)
+        if not with_ramp:
+            band = np.zeros_like(band)
+
+        # junction pads: flat at a bench level just outside the ramp's outer edge, where
+        # the ramp passes that level
+        if n >= 2:
+            kk = np.clip(np.rint((zr - lv[0]) / (lv[1] - lv[0])).astype(np.int64), 1, n - 1)
+            pad = ((u <= self.u_end) & ~band & ~rim & (off > half)
+                   & (off <= half + self.pad_depth) & (np.abs(zr - lv[kk]) <= self.pad_tol))
+            z = np.where(pad, lv[kk], z)
+            zone = np.where(pad, kk, zone).astype(np.int16)
+
+        z = np.where(band, zr, z)
+        zone[band] = ZONE_RAMP
+        return z, zone, band
+
+
+def _widths(cell: float, extent: float, ramp_width_m: float | None) -> list[float]:
+    """Ramp widths to try, widest first: the one asked for, or the default narrowing."""
+    if ramp_width_m is not None:
+        w = float(ramp_width_m)
+        if not (math.isfinite(w) and w >= 2.0 * cell):
+            raise TerrainError(f"ramp_width_m must be at least two cells ({2 * cell:g} m), "
+                               f"got {ramp_width_m!r}")
+        return [w]
+    narrowest = 3.0 * cell
+    w = max(narrowest, min(25.0, 0.12 * extent))
+    out = [w]
+    while out[-1] > narrowest:
+        out.append(max(narrowest, 0.9 * out[-1]))
+    return out
+
+
+def _min_start_radius(width: float, grade: float, target: float, rp: float) -> float:
+    """Smallest foot radius at which the ramp's inner edge stays under ``target``.
+
+    Along the inner edge (radius ``r - W/2``) the ramp climbs
+    ``grade * sqrt(rp**2 + r**2) / (r - W/2)``; the worst place is the foot.
+    """
+    half = 0.5 * width
+    lo, hi = half, half + 1e6
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        if grade * math.hypot(rp, mid) <= target * (mid - half):
+            hi = mid
+        else:
+            lo = mid
+    return hi
+
+
+def _design(rows: int, cols: int, cell: float, rng: np.random.Generator, *,
+            bench_height: float, grade: float, ramp_width_m: float | None,
+            face_angle_deg: float, limit: float) -> _Design:
+    extent = min(rows, cols) * cell
+    rim_radius = _RIM_FRACTION * extent
+    target = _INNER_EDGE_SAFETY * limit
+    if not grade < target:
+        raise TerrainError(f"ramp_grade {grade:g} leaves no margin under the grade limit "
+                           f"{limit:g}; use at most {target:.3g}")
+    tan_face = math.tan(math.radians(face_angle_deg))
+
+    for width in _widths(cell, extent, ramp_width_m):
+        r_b = rim_radius - 0.5 * width
+        # the foot radius, for the flattest spiral we may use (its inner edge is steepest)
+        r_a = max(_FLOOR_FRACTION * extent, 0.5 * width + cell)
+        for _ in range(20):
+            rp = (r_b - r_a) / (_TURNS_RANGE[0] * _TWO_PI)
+            if rp <= 0:
+                break
+            r_new = max(_FLOOR_FRACTION * extent, _min_start_radius(width, grade, target, rp))
+            if abs(r_new - r_a) < 1e-9:
+                break
+            r_a = r_new
+        if r_b - r_a >= width:
+            break
+    else:
+        raise TerrainError(
+            f"a {rows} x {cols} grid of {cell:g} m cells is too small for a pit with a "
+            f"{width:g} m ramp at {grade:.1%} (rim radius {rim_radius:.0f} m, ramp foot at "
+            f"{r_a:.0f} m); use more cells, a narrower ramp or a gentler grade")
+
+    # a whole number of benches: tune the turns
+    depth0 = grade * _ramp_length(r_a, r_b, _TURNS_NOMINAL)
+    n0 = max(1, round(depth0 / bench_height))
+    turns, h = _TURNS_NOMINAL, depth0 / n0
+    lo_d = grade * _ramp_length(r_a, r_b, _TURNS_RANGE[0])
+    hi_d = grade * _ramp_length(r_a, r_b, _TURNS_RANGE[1])
+    for n_try in sorted({n0, max(1, n0 - 1), n0 + 1}, key=lambda m: abs(m - depth0 / bench_height)):
+        want = n_try * bench_height
+        if lo_d <= want <= hi_d:
+            lo_t, hi_t = _TURNS_RANGE
+            for _ in range(80):
+                mid = 0.5 * (lo_t + hi_t)
+                if grade * _ramp_length(r_a, r_b, mid) < want:
+                    lo_t = mid
+                else:
+                    hi_t = mid
+            turns, h, n0 = 0.5 * (lo_t + hi_t), bench_height, n_try
+            break
+    if h <= _MIN_FACE_CELLS * limit * cell:
+        raise TerrainError(
+            f"{h:.3g} m benches are too low for {cell:g} m cells: one diagonal step may "
+            f"climb {math.sqrt(2.0) * limit * cell:.3g} m, and benches must be more than two "
+            f"such steps high ({_MIN_FACE_CELLS * limit * cell:.3g} m); use higher benches "
+            f"or smaller cells")
+    floor_z = 0.0
+    rim_z = floor_z + n0 * h  # == floor_z + grade * ramp length (to ~1e-12 m)
+    rp = (r_b - r_a) / (turns * _TWO_PI)
+    levels = np.array([floor_z + k * h for k in range(n0)] + [rim_z])
+    s_levels = (levels - floor_z) / grade
+    level_radii = _invert_arclength(s_levels, r_a, r_b, rp) + 0.5 * width
+    level_radii[0], level_radii[-1] = r_a + 0.5 * width, rim_radius
+
+    theta0 = float(rng.uniform(0.0, _TWO_PI))
+    direction = 1 if rng.random() < 0.5 else -1
+    foot = min(2.0 * cell / r_a, 0.1)
+    landing = min(max(width, 3.0 * cell) / r_b, _TWO_PI * (1.0 - turns) - foot - 0.05)
+
+    # rim undulation: a few long waves, scaled so that the rim's slope stays gentle
+    m = 4
+    lam = extent * rng.uniform(0.6, 1.5, m)
+    beta = rng.uniform(0.0, _TWO_PI, m)
+    kx, ky = _TWO_PI / lam * np.cos(beta), _TWO_PI / lam * np.sin(beta)
+    phase = rng.uniform(0.0, _TWO_PI, m)
+    amp = rng.uniform(0.5, 1.0, m)
+    taper = max(0.25 * extent, 4.0 * cell)
+    slope_bound = float(np.sum(amp * _TWO_PI / lam) + 1.5 / taper * np.sum(amp))
+    scale = min(_RIM_AMPLITUDE_M / float(np.sum(amp)), _RIM_SLOPE_SHARE * limit / slope_bound)
+
+    return _Design(rows=rows, cols=cols, cell=cell, ci=0.5 * (rows - 1), cj=0.5 * (cols - 1),
+                   extent=extent, width=width, r_a=r_a, r_b=r_b, turns=turns, theta0=theta0,
+                   direction=direction, landing=landing, foot=foot, grade=grade, limit=limit,
+                   tan_face=tan_face, levels=levels, level_radii=level_radii,
+                   pad_depth=2.0 * cell, pad_tol=0.5 * limit * cell, und_kx=kx, und_ky=ky,
+                   und_phase=phase, und_amp=amp * scale, taper=taper)
+
+
+def _drop_ramp_fragments(d: _Design, z: NDArray[np.float64], zone: NDArray[np.int16],
+                         ramp: NDArray[np.bool_]) -> None:
+    """Give stray ramp cells (not 4-connected to the ramp proper) back to the ground.
+
+    They occur at the ramp's square-cut ends, where a cell can touch the ramp
+    only diagonally. Modifies the arrays in place.
+    """
+    lab, count = ndimage.label(ramp)
+    if count <= 1:
+        return
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    stray = (lab != int(np.argmax(sizes))) & ramp
+    ii, jj = np.nonzero(stray)
+    x = (jj.astype(np.float64) - d.cj) * d.cell
+    y = (ii.astype(np.float64) - d.ci) * d.cell
+    gz, gzone, _ = d.evaluate(x, y, with_ramp=False)
+    z[ii, jj], zone[ii, jj], ramp[ii, jj] = gz, gzone, False
+
+
+# -- placing locations and obstacles ------------------------------------------------------
+
+
+def _snap(ok: NDArray[np.bool_], target: tuple[float, float], clearance: float,
+          taken: set[Cell], what: str) -> Cell:
+    """The cell of ``ok`` nearest to ``target`` (fractional row, col) among the clearest.
+
+    Clearance is the distance in cells to the nearest cell outside ``ok`` or
+    the grid's edge, capped at ``clearance`` before choosing; the search
+    window grows until it finds a cell that clear (or covers the grid).
+    """
+    rows, cols = ok.shape
+    tr = min(max(target[0], 0.0), rows - 1.0)
+    tc = min(max(target[1], 0.0), cols - 1.0)
+    for half in (12, 40, 120, 400, max(rows, cols)):
+        whole = half >= max(rows, cols)
+        r0, r1 = max(0, int(tr) - half), min(rows, int(tr) + half + 1)
+        c0, c1 = max(0, int(tc) - half), min(cols, int(tc) + half + 1)
+        win = ok[r0:r1, c0:c1].copy()
+        for rr, cc in taken:
+            if r0 <= rr < r1 and c0 <= cc < c1:
+                win[rr - r0, cc - c0] = False
+        if not win.any():
+            continue
+        dist = ndimage.distance_transform_edt(np.pad(win, 1))[1:-1, 1:-1]
+        # near a window edge that is not the grid's edge the distance is not known
+        ii, jj = np.mgrid[r0:r1, c0:c1]
+        inner = np.full(win.shape, np.inf)
+        if r0 > 0:
+            inner = np.minimum(inner, ii - r0)
+        if r1 < rows:
+            inner = np.minimum(inner, r1 - 1 - ii)
+        if c0 > 0:
+            inner = np.minimum(inner, jj - c0)
+        if c1 < cols:
+            inner = np.minimum(inner, c1 - 1 - jj)
+        capped = np.where(win & (inner >= clearance), np.minimum(dist, clearance), 0.0)
+        best = float(capped.max())
+        if best < clearance and not whole:
+            continue
+        if best <= 0.0:
+            break
+        ii, jj = np.nonzero(capped >= best - 1e-9)
+        i = int(np.argmin((ii + r0 - tr) ** 2 + (jj + c0 - tc) ** 2))
+        return int(jj[i] + c0), int(ii[i] + r0)
+    raise TerrainError(f"no room for {what} on this grid; use more cells")
+
+
+def _polar_target(d: _Design, radius: float, u: float) -> tuple[float, float]:
+    """Fractional (row, col) of the point at ``radius`` and spiral angle ``u``."""
+    ang = d.theta0 + d.direction * u
+    return d.ci + radius * math.sin(ang) / d.cell, d.cj + radius * math.cos(ang) / d.cell
+
+
+def _room(d: _Design, u: float) -> float:
+    """Distance from the pit axis to the grid's edge along spiral angle ``u``, metres."""
+    ang = d.theta0 + d.direction * u
+    hx, hy = d.cj * d.cell, d.ci * d.cell
+    c, s = abs(math.cos(ang)), abs(math.sin(ang))
+    return min(hx / c if c > 1e-12 else math.inf, hy / s if s > 1e-12 else math.inf)
+
+
+def _place_locations(d: _Design, good: Callable[[int], NDArray[np.bool_]],
+                     rng: np.random.Generator) -> dict[str, Cell]:
+    """Named cells, each on ground of its zone (``good(zone)``) connected to the ramp."""
+    n, half = d.n, 0.5 * d.width
+    taken: set[Cell] = set()
+    locs: dict[str, Cell] = {}
+
+    def put(name: str, code: int, radius: float, u: float, clearance: float) -> None:
+        c, r = _snap(good(code), _polar_target(d, radius, u), clearance, taken, name)
+        locs[name] = (c, r)
+        taken.add((r, c))
+
+    inner = max(d.r_a - half, d.cell)
+    put("shovel-1", 0, rng.uniform(0.0, 0.4) * inner, rng.uniform(0.0, _TWO_PI), 3.0)
+
+    levels = list(range(1, n))
+    if len(levels) >= 2:
+        mid = len(levels) // 2
+        picks = [levels[int(rng.integers(0, mid))],
+                 levels[mid + int(rng.integers(0, len(levels) - mid))]]
+    elif levels:
+        picks = [levels[0], levels[0]]
+    else:
+        picks = [0, 0]
+    for i, k in enumerate(picks):  # a bench cut off from the ramp (coarse grids): the nearest
+        if k and not good(k).any():
+            usable = [m for m in sorted(levels, key=lambda m: abs(m - k)) if good(m).any()]
+            picks[i] = usable[0] if usable else 0
+    for name, k in zip(("shovel-2", "shovel-3"), picks, strict=True):
+        if k == 0:
+            put(name, 0, rng.uniform(0.2, 0.5) * inner, rng.uniform(0.0, _TWO_PI), 2.0)
+            continue
+        rl = d.level_radii
+        radius = 0.5 * (rl[k] + rl[k + 1] - d.face_width)
+        # the ramp covers this bench's radii from u_k (where it meets the bench) on; aim
+        # for the middle of the rest of the ring
+        u_k = (rl[k] - half - d.r_a) / d.rp
+        u_free = min(u_k + (rl[k + 1] - rl[k] + d.width) / d.rp, d.u_end) + d.landing
+        arc = u_k + _TWO_PI - u_free
+        u = (u_free + arc * rng.uniform(0.35, 0.65)) % _TWO_PI
+        if name == "shovel-3" and picks[0] == picks[1]:
+            u = (u + 0.3 * arc) % _TWO_PI
+        put(name, k, radius, u, 2.0)
+
+    rim_r = d.rim_radius
+    u_head = d.u_end + d.landing
+    for name, du, frac in (("crusher", 0.15, 0.3),
+                           ("dump-1", _TWO_PI / 3 + rng.uniform(-0.4, 0.4), 0.55),
+                           ("park", 2 * _TWO_PI / 3 + rng.uniform(-0.4, 0.4), 0.55)):
+        u = (u_head + du) % _TWO_PI
+        radius = rim_r + frac * max(_room(d, u) - rim_r, 0.0)
+        put(name, n, radius, u, 3.0)
+    return locs
+
+
+def _place_obstacles(d: _Design, zone: NDArray[np.int16], locs: Mapping[str, Cell],
+                     count: int, rng: np.random.Generator) -> NDArray[np.bool_]:
+    """Blocked blobs on the floor and the rim, each ringed by free ground of its own zone."""
+    rows, cols = zone.shape
+    blocked = np.zeros((rows, cols), dtype=bool)
+    if count <= 0:
+        return blocked
+    cell, n = d.cell, d.n
+    margin = 2.5 * cell
+    rho_lo, rho_hi = max(cell, 0.01 * d.extent), max(2.5 * cell, 0.025 * d.extent)
+    floor_r = d.level_radii[1] - d.face_width
+    loc_xy = np.array([((c - d.cj) * cell, (r - d.ci) * cell) for c, r in locs.values()])
+    placed: list[tuple[float, float, float]] = []
+    for i in range(60 * count):
+        if len(placed) >= count:
+            break
+        rho = float(rng.uniform(rho_lo, rho_hi))
+        if i % 3 == 0:  # about a third on the floor
+            rad = floor_r * math.sqrt(float(rng.random()))
+            ang = float(rng.uniform(0.0, _TWO_PI))
+            x, y, code = rad * math.cos(ang), rad * math.sin(ang), 0
+        else:
+            x = float(rng.uniform(-d.cj, d.cj)) * cell
+            y = float(rng.uniform(-d.ci, d.ci)) * cell
+            code = n
+        reach = rho + margin
+        if math.hypot(x, y) < (d.rim_radius + reach if code == n else 0.0):
+            continue
+        if loc_xy.size and np.min(np.hypot(loc_xy[:, 0] - x, loc_xy[:, 1] - y)) < reach + cell:
+            continue
+        if any(math.hypot(x - px, y - py) < rho + pr + 2 * margin for px, py, pr in placed):
+            continue
+        ic, jc = d.ci + y / cell, d.cj + x / cell
+        hw = math.ceil(reach / cell) + 1
+        r0, r1, c0, c1 = round(ic) - hw, round(ic) + hw + 1, round(jc) - hw, round(jc) + hw + 1
+        if r0 < 0 or c0 < 0 or r1 > rows or c1 > cols:
+            continue
+        ii, jj = np.mgrid[r0:r1, c0:c1]
+        dd = np.hypot((ii - ic) * cell, (jj - jc) * cell)
+        if np.any(zone[r0:r1, c0:c1][dd <= reach] != code):
+            continue
+        # a blob: one to three overlapping discs inside the disc of radius rho
+        blob = np.zeros(dd.shape, dtype=bool)
+        for _ in range(int(rng.integers(1, 4))):
+            sub = rho * float(rng.uniform(0.5, 1.0))
+            off = (rho - sub) * float(rng.random())
+            a = float(rng.uniform(0.0, _TWO_PI))
+            oy, ox = ic + off * math.sin(a) / cell, jc + off * math.cos(a) / cell
+            blob |= np.hypot((ii - oy) * cell, (jj - ox) * cell) <= sub
+        blob[hw, hw] = True
+        blocked[r0:r1, c0:c1] |= blob
+        placed.append((x, y, rho))
+    return blocked
+
+
+# -- the reachability proof -----------------------------------------------------------------
+
+
+def _pairs(shape: tuple[int, int], dr: int, dc: int) -> tuple[tuple[slice, slice],
+                                                              tuple[slice, slice]]:
+    rows, cols = shape
+    a = (slice(max(0, -dr), rows - max(0, dr)), slice(max(0, -dc), cols - max(0, dc)))
+    b = (slice(max(0, dr), rows - max(0, -dr)), slice(max(0, dc), cols - max(0, -dc)))
+    return a, b
+
+
+def _junctions(d: _Design, z: NDArray[np.float64], ramp: NDArray[np.bool_],
+               blocked: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Free ground cells with a legal orthogonal move onto the ramp."""
+    junction = np.zeros(z.shape, dtype=bool)
+    for dr, dc in ((0, 1), (1, 0)):
+        a, b = _pairs(z.shape, dr, dc)
+        legal = np.abs(z[b] - z[a]) <= d.limit * d.cell
+        junction[a] |= ~blocked[a] & ~ramp[a] & ramp[b] & legal
+        junction[b] |= ~blocked[b] & ~ramp[b] & ramp[a] & legal
+    return junction
+
+
+def _connected_ground(zone: NDArray[np.int16], blocked: NDArray[np.bool_],
+                      junction: NDArray[np.bool_], code: int) -> tuple[NDArray[np.bool_], int]:
+    """Cells of ``zone == code`` 4-connected (on that zone) to a junction; and piece count."""
+    lab, count = ndimage.label((zone == code) & ~blocked)
+    keep = np.zeros(count + 1, dtype=bool)
+    keep[np.unique(lab[junction])] = True
+    keep[0] = False
+    return keep[lab], count
+
+
+def _check_ramp_and_rim(d: _Design, z: NDArray[np.float64], zone: NDArray[np.int16],
+                        ramp: NDArray[np.bool_]) -> None:
+    """The ramp is one 4-connected piece with every move under the limit; the rim is gentle."""
+    parts = ndimage.label(ramp)[1] if ramp.any() else 0
+    if parts != 1:
+        raise TerrainError(f"internal: the ramp is in {parts} pieces")
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        a, b = _pairs(z.shape, dr, dc)
+        steep = np.abs(z[b] - z[a]) > d.limit * d.cell * math.hypot(dr, dc)
+        if np.any(ramp[a] & ramp[b] & steep):
+            raise TerrainError("internal: a move along the ramp exceeds the grade limit; "
+                               "use a narrower ramp or a gentler ramp_grade")
+        if not (dr and dc) and np.any((zone[a] == d.n) & (zone[b] == d.n) & steep):
+            raise TerrainError("internal: the rim is steeper than the grade limit")
+
+
+def _check_locations(d: _Design, z: NDArray[np.float64], zone: NDArray[np.int16],
+                     ramp: NDArray[np.bool_], blocked: NDArray[np.bool_],
+                     locs: Mapping[str, Cell], pieces: Mapping[int, int]) -> None:
+    """Prove every named location reachable, or raise :class:`TerrainError`.
+
+    The proof holds by construction and costs a few labellings: the ramp is
+    one 4-connected set whose every move is legal (:func:`_check_ramp_and_rim`);
+    each location lies in a 4-connected piece of its own flat bench, floor or
+    rim (orthogonal moves there are legal) with a legal orthogonal move onto
+    the ramp. Obstacles must not have split the floor or the rim into more
+    pieces than they had (``pieces``).
+    """
+    junction = _junctions(d, z, ramp, blocked)
+    for code in sorted({int(zone[r, c]) for c, r in locs.values()} | set(pieces)):
+        good, count = _connected_ground(zone, blocked, junction, code)
+        if code in pieces and count > pieces[code]:
+            raise TerrainError("internal: obstacles split the floor or the rim")
+        for name, (c, r) in locs.items():
+            if int(zone[r, c]) == code and not good[r, c]:
+                raise TerrainError(f"internal: {name!r} is not connected to the ramp")
+
+
+# -- public API -----------------------------------------------------------------------------
+
+
+def _shape(size: int | tuple[int, int]) -> tuple[int, int]:
+    if isinstance(size, int | np.integer):
+        rows = cols = int(size)
+    else:
+        try:
+            rows, cols = (int(v) for v in size)
+        except (TypeError, ValueError) as exc:
+            raise TerrainError(f"size is an int or (rows, cols), got {size!r}") from exc
+    if rows < 1 or cols < 1:
+        raise TerrainError(f"size must be positive, got {size!r}")
+    return rows, cols
+
+
+def build_open_pit(size: int | tuple[int, int] = 200, cell_size: float = 4.0, *,
+                   seed: int | np.random.Generator = 0, bench_height_m: float = 10.0,
+                   ramp_grade: float = 0.085, ramp_width_m: float | None = None,
+                   face_angle_deg: float = 70.0, obstacles: int | None = None,
+                   grade_limit: float = 0.15, name: str | None = None) -> OpenPit:
+    """Generate a seeded synthetic open pit.
+
+    Parameters
+    ----------
+    size
+        Grid size: ``n`` for ``n x n`` cells, or ``(rows, cols)``.
+    cell_size
+        Cell size in metres (square cells).
+    seed
+        Seed of ``numpy.random.default_rng`` (or a Generator to draw from). It
+        sets the ramp's start angle and sense, the rim undulation, where the
+        locations sit and the obstacles.
+    bench_height_m
+        Height of each bench face; it must exceed two diagonal steps at the
+        grade limit, ``2 * sqrt(2) * grade_limit * cell_size``, so that the
+        places where a truck may step from the ramp onto two neighbouring
+        benches never overlap.
+    ramp_grade
+        Grade of the ramp along its centreline; the issue asks for 0.08-0.10.
+        Must leave a margin under ``grade_limit`` (at most 0.85 of it), because
+        the ramp's inner edge, near the floor, is steeper than its centreline.
+    ramp_width_m
+        Ramp width; default 25 m, or less on small grids (12 % of the grid's
+        shorter side, then narrower until the ramp fits), never under 3 cells.
+        An explicit width is used as given.
+    face_angle_deg
+        Angle of the bench faces; its tangent must exceed ``grade_limit``.
+    obstacles
+        Number of obstacle blobs, on the floor and the rim; default about one
+        per 2500 cells, 3 to 40. Fewer are placed if they do not fit.
+    grade_limit
+        The trucks' grade limit the pit is designed for (and checked against).
+    name
+        Terrain name; default describes the arguments.
+
+    Returns
+    -------
+    OpenPit
+
+    Raises
+    ------
+    TerrainError
+        For arguments out of range, or a grid too small for a pit.
+
+    Notes
+    -----
+    - The pit floor can be reached from the rim only by the ramp: benches
+      meet the ramp flush at one place each (where the ramp passes their
+      level), bench faces are steeper than ``grade_limit`` and the ramp's inner
+      edge is a drop of at least a few metres. Off the ramp every cell is on a
+      flat bench, the floor or the gentle rim, or (fine grids only) on a face;
+      so a truck can leave the ramp only where it is within one step's climb of
+      a bench level. On fine grids a slanting path can still gain some height
+      along a face where the face runs parallel to the grid, about
+      ``R * grade_limit**2 / (2 * tan(face))`` for rim radius ``R`` (3 m at
+      R = 760 m, the 2000 x 2000 pit at 1 m); the faces stay unclimbable while
+      that is well under ``bench_height_m / 2``, i.e. for rim radii up to
+      about 1.5 km at the defaults.
+    - Reachability of all named locations is proven at build time (see
+      ``_check_locations``), and every move between two ramp cells is checked
+      against ``grade_limit``; a grid where either fails raises
+      :class:`TerrainError`.
+    - The depth is ``ramp_grade * ramp length`` and a whole number of benches
+      when a spiral of 0.6-0.92 turns allows it; otherwise (tiny grids) the
+      benches are made equal and ``bench_height_m`` of the result differs from
+      the argument.
+    - With fewer than three benches, ``shovel-2`` and ``shovel-3`` share the one
+      intermediate bench, or the floor if there is none.
+    - The same arguments give bit-identical arrays on the same platform, so
+      the same :attr:`Terrain.version`; transcendental functions may differ in
+      the last bit across numpy builds.
+    - Memory: the result holds 12 bytes per cell (elevation, obstacles, ramp,
+      zone); the build peaks at about 40 bytes per cell (0.6 GB for
+      4000 x 4000), evaluating the surface in blocks of about a million cells.
+      2000 x 2000 cells build in 1-2 s, 4000 x 4000 in 5-7 s on a 2-core
+      machine.
+
+    >>> pit = build_open_pit(60, 5.0, seed=1)
+    >>> pit.terrain.shape, sorted(pit.terrain.locations)[:2], pit.n_benches
+    ((60, 60), ['crusher', 'dump-1'], 3)
+    """
+    rows, cols = _shape(size)
+    cell = float(cell_size)
+    if not (math.isfinite(cell) and cell > 0):
+        raise TerrainError(f"cell_size must be a positive number of metres, got {cell_size!r}")
+    checks = (("bench_height_m", bench_height_m, 0.0, math.inf),
+              ("ramp_grade", ramp_grade, 0.0, 1.0),
+              ("face_angle_deg", face_angle_deg, 0.0, 90.0),
+              ("grade_limit", grade_limit, 0.0, math.inf))
+    for label, v, lo, hi in checks:
+        if not (isinstance(v, int | float) and lo < v < hi):
+            raise TerrainError(f"{label} must be in ({lo:g}, {hi:g}), got {v!r}")
+    if obstacles is not None and not (isinstance(obstacles, int | np.integer)
+                                      and obstacles >= 0):
+        raise TerrainError(f"obstacles must be a count >= 0, got {obstacles!r}")
+    if math.tan(math.radians(face_angle_deg)) <= grade_limit:
+        raise TerrainError(f"bench faces at {face_angle_deg:g} deg are not steeper than the "
+                           f"grade limit {grade_limit:g}")
+    rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+
+    d = _design(rows, cols, cell, rng, bench_height=float(bench_height_m),
+                grade=float(ramp_grade), ramp_width_m=ramp_width_m,
+                face_angle_deg=float(face_angle_deg), limit=float(grade_limit))
+
+    z = np.empty((rows, cols), dtype=np.float64)
+    zone = np.empty((rows, cols), dtype=np.int16)
+    ramp = np.empty((rows, cols), dtype=bool)
+    step = max(1, _CHUNK_CELLS // cols)
+    for r0 in range(0, rows, step):
+        r1 = min(rows, r0 + step)
+        z[r0:r1], zone[r0:r1], ramp[r0:r1] = d.fields(r0, r1)
+
+    _drop_ramp_fragments(d, z, zone, ramp)
+    _check_ramp_and_rim(d, z, zone, ramp)
+
+    no_block = np.zeros((rows, cols), dtype=bool)
+    junction = _junctions(d, z, ramp, no_block)
+    pieces: dict[int, int] = {}
+
+    @functools.cache
+    def good(code: int) -> NDArray[np.bool_]:
+        mask, pieces[code] = _connected_ground(zone, no_block, junction, code)
+        return mask
+
+    locs = _place_locations(d, good, rng)
+    for code in (0, d.n):  # piece counts before obstacles
+        good(code)
+    good.cache_clear()
+    count = max(3, min(40, round(rows * cols / 2500))) if obstacles is None else obstacles
+    blocked = _place_obstacles(d, zone, locs, count, rng)
+    _check_locations(d, z, zone, ramp, blocked, locs, {0: pieces[0], d.n: pieces[d.n]})
+
+    label = name if name is not None else (
+        f"open-pit {rows}x{cols} @ {cell:g} m, seed {seed if isinstance(seed, int) else 'rng'}")
+    for a in (z, blocked, ramp, zone):
+        a.setflags(write=False)  # Terrain then keeps z and blocked without a copy
+    terrain = Terrain(z, blocked, cell_x=cell, cell_y=cell, origin=(0.0, 0.0),
+                      locations=locs, name=label)
+    h = float(d.levels[1] - d.levels[0])
+    return OpenPit(
+        terrain=terrain, ramp=ramp, floor_z=float(d.levels[0]), rim_z=float(d.levels[-1]),
+        ramp_grade=d.grade, bench_levels=tuple(float(v) for v in d.levels), bench_height_m=h,
+        ramp_width_m=d.width, centre=(d.cj * cell, d.ci * cell),
+        floor_radius_m=float(d.level_radii[1] - d.face_width), rim_radius_m=d.rim_radius,
+        ramp_radii_m=(d.r_a, d.r_b), ramp_theta0=d.theta0, ramp_turns=d.turns,
+        ramp_direction=d.direction, ramp_length_m=_ramp_length(d.r_a, d.r_b, d.turns),
+        zone=zone)
+
+
+def open_pit(size: int | tuple[int, int] = 200, cell_size: float = 4.0, *,
+             seed: int | np.random.Generator = 0, bench_height_m: float = 10.0,
+             ramp_grade: float = 0.085, ramp_width_m: float | None = None,
+             face_angle_deg: float = 70.0, obstacles: int | None = None,
+             grade_limit: float = 0.15, name: str | None = None) -> Terrain:
+    """:func:`build_open_pit` (same arguments), returning only the terrain."""
+    return build_open_pit(size, cell_size, seed=seed, bench_height_m=bench_height_m,
+                          ramp_grade=ramp_grade, ramp_width_m=ramp_width_m,
+                          face_angle_deg=face_angle_deg, obstacles=obstacles,
+                          grade_limit=grade_limit, name=name).terrain
+
+
+SITES: Mapping[str, Mapping[str, Any]] = MappingProxyType({
+    "demo": MappingProxyType({"size": 200, "cell_size": 4.0, "seed": 7}),
+})
+"""Built-in sites: name -> keyword arguments of :func:`build_open_pit`.
+
+``demo`` is 200 x 200 cells of 4 m (an 800 m square, a pit about 90 m deep),
+small enough to plan across in milliseconds.
+"""
+
+
+@functools.cache
+def _builtin(name: str) -> OpenPit:
+    return build_open_pit(**SITES[name], name=name)
+
+
+def builtin_pit(name: str) -> OpenPit:
+    """The built-in site ``name`` as an :class:`OpenPit` (built once, then cached).
+
+    Raises
+    ------
+    TerrainError
+        If ``name`` is not in :data:`SITES`.
+    """
+    if name not in SITES:
+        known = ", ".join(sorted(SITES))
+        raise TerrainError(f"unknown site {name!r}; built-in sites: {known}")
+    return _builtin(name)
+
+
+def builtin_terrain(name: str) -> Terrain:
+    """The terrain of built-in site ``name`` (the same object on every call).
+
+    >>> builtin_terrain("demo") is builtin_terrain("demo")
+    True
+    """
+    return builtin_pit(name).terrain
