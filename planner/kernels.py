@@ -267,12 +267,13 @@ def astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f, 
 
 @njit(cache=True, nogil=True)
 def bidirectional_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f,
-                         inv_imax, alpha, near, conn8, virtual_targets, max_expansions,
-                         deadline):  # pragma: no cover
-    """Two A* searches in lock step, forward from ``start`` and backward from ``goal``.
+                         inv_imax, alpha, near, conn8, virtual_targets, smaller_open,
+                         max_expansions, deadline):  # pragma: no cover
+    """Two A* searches, forward from ``start`` and backward from ``goal``.
 
-    Each iteration expands the best node of the forward open list, then the
-    best of the backward one (synchronous expansion). The search stops at the
+    The sides take turns, one expansion each (the paper's synchronous
+    expansion), or with ``smaller_open`` the side with the smaller open list
+    expands next (a balancing rule, not the paper's). The search stops at the
     first node closed by both sides; the route is the forward half to it plus
     the backward half from it. With ``virtual_targets`` each side's heuristic
     aims at the node the other side expanded last (the paper's virtual target
@@ -316,42 +317,41 @@ def bidirectional_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal,
     expanded = 0
     meet = -1
     status = EXHAUSTED
+    forward = True
     while size_f > 0 and size_b > 0:
         if expanded >= max_expansions:
             status = OUT_OF_EXPANSIONS
             break
-        if deadline > 0 and (expanded & TIME_CHECK_MASK) < 2 and _now() > deadline:
+        if deadline > 0 and (expanded & TIME_CHECK_MASK) == 0 and _now() > deadline:
             status = OUT_OF_TIME
             break
-        # forward side
-        u = _pop(hn_f, hk_f, st_f, size_f)
-        size_f -= 1
-        expanded += 1
-        if st_b[u] == CLOSED:
-            meet = u
-            break
-        target = last_b if virtual_targets else goal
-        size_f = _relax(u, False, z, moves, offsets, step_xy, inv_step, inv_f, st_f, g_f,
-                        par_f, hn_f, hk_f, size_f, target, width, cx, cy, diag, alpha,
-                        near, inv_imax, conn8)
-        last_f = u
-        if size_b == 0:
-            break
-        if expanded >= max_expansions:
-            status = OUT_OF_EXPANSIONS
-            break
-        # backward side, over reversed moves
-        w = _pop(hn_b, hk_b, st_b, size_b)
-        size_b -= 1
-        expanded += 1
-        if st_f[w] == CLOSED:
-            meet = w
-            break
-        target = last_f if virtual_targets else start
-        size_b = _relax(w, True, z, moves, offsets, step_xy, inv_step, inv_f, st_b, g_b,
-                        par_b, hn_b, hk_b, size_b, target, width, cx, cy, diag, alpha,
-                        near, inv_imax, conn8)
-        last_b = w
+        if smaller_open:
+            forward = size_f <= size_b
+        if forward:
+            u = _pop(hn_f, hk_f, st_f, size_f)
+            size_f -= 1
+            expanded += 1
+            if st_b[u] == CLOSED:
+                meet = u
+                break
+            target = last_b if virtual_targets else goal
+            size_f = _relax(u, False, z, moves, offsets, step_xy, inv_step, inv_f, st_f, g_f,
+                            par_f, hn_f, hk_f, size_f, target, width, cx, cy, diag, alpha,
+                            near, inv_imax, conn8)
+            last_f = u
+        else:  # backward side, over reversed moves
+            w = _pop(hn_b, hk_b, st_b, size_b)
+            size_b -= 1
+            expanded += 1
+            if st_f[w] == CLOSED:
+                meet = w
+                break
+            target = last_f if virtual_targets else start
+            size_b = _relax(w, True, z, moves, offsets, step_xy, inv_step, inv_f, st_b, g_b,
+                            par_b, hn_b, hk_b, size_b, target, width, cx, cy, diag, alpha,
+                            near, inv_imax, conn8)
+            last_b = w
+        forward = not forward
     if meet < 0:
         return status, math.inf, expanded, np.empty(0, dtype=np.int64)
     head = _trace(par_f, start, meet)

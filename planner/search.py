@@ -53,6 +53,7 @@ __all__ = ["ALGORITHMS", "HEURISTICS", "PlanOptions", "PlanResult", "Point", "pa
 Algorithm = Literal["astar", "bidirectional", "improved", "exact"]
 ALGORITHMS: tuple[str, ...] = ("astar", "bidirectional", "improved", "exact")
 HEURISTICS: tuple[str, ...] = ("eq7", "elevation")
+BALANCES: tuple[str, ...] = ("alternate", "smaller_open")
 Point = Cell | str
 """A cell ``(col, row)`` or the name of a terrain location."""
 
@@ -77,6 +78,10 @@ class PlanOptions:
         ``exact`` always uses ``"elevation"``.
     connectivity
         8 (default) or 4 moves.
+    balance
+        Two-sided searches only: ``"alternate"`` (the paper's synchronous
+        expansion, one node a side in turn) or ``"smaller_open"`` (expand the
+        side whose open list is smaller).
     max_expansions, max_time_s
         Search budget; past it :class:`~planner.errors.BudgetExceeded`. The
         clock is read every 4096 expansions.
@@ -86,6 +91,7 @@ class PlanOptions:
     alpha: float | Literal["dynamic"] | None = None
     heuristic: Literal["eq7", "elevation"] = "eq7"
     connectivity: Literal[4, 8] = 8
+    balance: Literal["alternate", "smaller_open"] = "alternate"
     max_expansions: int | None = None
     max_time_s: float | None = None
 
@@ -107,6 +113,9 @@ class PlanOptions:
         if self.connectivity not in (4, 8):
             raise InvalidOptions(f"connectivity must be 4 or 8, got {self.connectivity!r}",
                                  field="connectivity")
+        if self.balance not in BALANCES:
+            raise InvalidOptions(f"unknown balance {self.balance!r}; choose one of "
+                                 f"{', '.join(BALANCES)}", field="balance")
         if self.max_expansions is not None and (
                 isinstance(self.max_expansions, bool) or not isinstance(self.max_expansions, int)
                 or self.max_expansions < 1):
@@ -300,7 +309,7 @@ def _run(graph: MoveGraph, s: int, g: int, profile: VehicleProfile, options: Pla
     if options.algorithm in ("astar", "exact"):
         out = kernels.astar_kernel(*common, budget, deadline)
     else:
-        out = kernels.bidirectional_kernel(*common, options.algorithm == "improved", budget,
-                                           deadline)
+        out = kernels.bidirectional_kernel(*common, options.algorithm == "improved",
+                                           options.balance == "smaller_open", budget, deadline)
     status, cost, expanded, path = out
     return int(status), float(cost), int(expanded), path

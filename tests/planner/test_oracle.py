@@ -268,6 +268,10 @@ def test_export_matches_independent_rules(seed: int) -> None:
         assert math.isclose(data["grade"], grade, rel_tol=1e-12, abs_tol=1e-15)
 
 
+CONFIGS_WITH_BALANCE = [(*cfg, "alternate") for cfg in CONFIGS] + [
+    (*cfg, "smaller_open") for cfg in CONFIGS if cfg[0] in ("bidirectional", "improved")]
+
+
 @pytest.mark.parametrize("seed", SEEDS)
 def test_every_algorithm_against_dijkstra(seed: int) -> None:
     c = case(seed)
@@ -277,11 +281,12 @@ def test_every_algorithm_against_dijkstra(seed: int) -> None:
             best = nx.dijkstra_path_length(graph, start, goal, weight="weight")
         except nx.NetworkXNoPath:
             best = None
-        for algorithm, alpha, heuristic in CONFIGS:
+        for algorithm, alpha, heuristic, balance in CONFIGS_WITH_BALANCE:
             options = PlanOptions(algorithm=algorithm, alpha=alpha,  # type: ignore[arg-type]
                                   heuristic=heuristic,  # type: ignore[arg-type]
-                                  connectivity=c.connectivity)  # type: ignore[arg-type]
-            label = (seed, start, goal, algorithm, alpha, heuristic)
+                                  connectivity=c.connectivity,  # type: ignore[arg-type]
+                                  balance=balance)  # type: ignore[arg-type]
+            label = (seed, start, goal, algorithm, alpha, heuristic, balance)
             if best is None:
                 with pytest.raises(Unreachable):
                     plan(c.terrain, start, goal, c.profile, options)
