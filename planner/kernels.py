@@ -189,14 +189,12 @@ def _relax(u, reverse, z, moves, offsets, step_xy, inv_step, inv_f, state, g, pa
             cv = cu + _DCOL[k]
             key = ng + _heuristic(abs(cv - ct), abs(rv - rt), abs(z[v] - zt), v, cx, cy, diag,
                                   alpha, near, inv_f, inv_imax, conn8)
-            if s >= 0:
-                hk[s] = key
-                _sift_up(hn, hk, state, s)
-            else:
-                hn[size] = v
-                hk[size] = key
-                _sift_up(hn, hk, state, size)
+            if s < 0:  # push; else decrease the key in place
+                s = size
                 size += 1
+            hn[s] = v
+            hk[s] = key
+            _sift_up(hn, hk, state, s)
     return size
 
 

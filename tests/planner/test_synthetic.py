@@ -13,6 +13,7 @@ from numpy.typing import NDArray
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from planner import PlanOptions, Unreachable, plan
 from planner.errors import TerrainError
 from planner.synthetic import (
     SITES,
@@ -258,6 +259,17 @@ def test_floor_reachable_from_rim_only_by_the_ramp(
     assert 0 < np.count_nonzero(cut) < 0.2 * np.count_nonzero(pit.ramp)
     labels = components(t.z, t.blocked | cut, t.cell_x, t.cell_y)
     assert label_of(labels, t, "shovel-1") != label_of(labels, t, "crusher")
+
+
+def test_planner_routes_over_the_ramp_and_refuses_once_it_is_blocked(pit: OpenPit) -> None:
+    t = pit.terrain
+    route = plan(t, "shovel-1", "crusher", options=PlanOptions(algorithm="exact"))
+    on_ramp = sum(bool(pit.ramp[r, c]) for c, r in route.cells)
+    assert on_ramp > 0.3 * len(route.cells)
+    cut = t.replace(blocked=t.blocked | ramp_cross_section(pit))
+    for algorithm in ("exact", "improved"):
+        with pytest.raises(Unreachable):
+            plan(cut, "shovel-1", "crusher", options=PlanOptions(algorithm=algorithm))
 
 
 def test_faces_are_jumps_on_coarse_grids_and_slopes_on_fine_ones() -> None:
