@@ -160,11 +160,10 @@ def _opt8(rows: list[dict[str, dict[str, Any]]]) -> dict[str, float]:
 
 
 def _claims(res: dict[str, Any]) -> str:
-    body = [[c["map"], c["where"], c["claim"], _pct(c["measured_pct"]),
-             _share(c["better_share"]), _share(c["claim_share"]), c["verdict"]]
-            for c in res["claims"]]
-    return md_table(["map", "routes", "claim", "measured %", "improved better on",
-                     "claim reached on", "mechanical verdict"], body)
+    body = [[c["map"], c["where"], c["claim"], c["paper"], c["measured"], c["better_share"],
+             c["claim_share"], c["verdict"]] for c in res["claims"]]
+    return md_table(["map", "routes", "claim", "paper", "measured", "improved better / "
+                     "no longer / optimal on", "claim reached on", "mechanical verdict"], body)
 
 
 def _cells(res: dict[str, Any]) -> str:
@@ -250,13 +249,14 @@ def write_report(res: dict[str, Any], path: Path) -> None:
     if res.get("claims"):
         L.append("## Headline claims")
         L.append("")
-        L.append("`measured %` is the reduction achieved by `improved` (fixed routes: of the "
-                 "totals; random pairs: mean for nodes, geometric mean of the time ratios "
-                 "for time). `improved better on` is the share of routes where it expanded "
-                 "fewer nodes / ran faster; `claim reached on` the share where the reduction "
-                 "reached the paper's figure. Mechanical verdict: holds (within 5 points or "
-                 "better), weaker (same direction, smaller), within noise (time, under 20 %), "
-                 "does not hold (the other way).")
+        L.append("`measured`: the change `improved` makes (fixed routes: of the totals, as "
+                 "the paper computes its percentages; random pairs: mean of the per-route "
+                 "changes for nodes, geometric mean of the per-route time ratios for time). "
+                 "The next column is the share of routes where `improved` expanded fewer "
+                 "nodes / ran faster / was no longer / was optimal; `claim reached on` the "
+                 "share where the reduction reached the paper's figure. Mechanical verdict "
+                 "for reductions: holds (within 5 points or better), weaker (same direction, "
+                 "smaller), within noise (time, under 20 %), does not hold (the other way).")
         L.append("")
         L.append(_claims(res))
         L.append("")
@@ -327,8 +327,10 @@ def write_report(res: dict[str, Any], path: Path) -> None:
         L.append("")
         L.append("### 4 moves instead of 8")
         L.append("")
-        L.append("Gaps against the 4-move optimum; the last column is the cost against the "
-                 "8-move optimum of the same route. Fixed routes:")
+        L.append("Every row with `connectivity=4`; reductions are against this table's own "
+                 "`astar` and `bidirectional` rows, gaps against the 4-move optimum; the last "
+                 "column is the cost against the 8-move optimum of the same route. Fixed "
+                 "routes:")
         L.append("")
         L.append(_summary(m["fixed_summary"]["conn4"], opt8=_opt8(m["fixed"]["conn4"])))
         L.append("")
@@ -339,7 +341,10 @@ def write_report(res: dict[str, Any], path: Path) -> None:
         L.append("### The elevation-aware heuristic in every algorithm")
         L.append("")
         L.append("`heuristic=\"elevation\"`: `max(d_xy, |dz| / i_max) + |dz| / f` instead of "
-                 "eq. 7 (`exact` is unchanged). Fixed routes:")
+                 "eq. 7 (`exact` is unchanged, and `astar` with it is the same search). "
+                 "Reductions are against this table's own `astar` and `bidirectional` rows; "
+                 "compare with the 8-move tables above for the change the heuristic makes. "
+                 "Fixed routes:")
         L.append("")
         L.append(_summary(m["fixed_summary"]["elevation"]))
         L.append("")
@@ -353,7 +358,8 @@ def write_report(res: dict[str, Any], path: Path) -> None:
             L.append("`PlanOptions.balance` does not exist in this planner: only the "
                      "heuristic and alpha variants are measured.")
             L.append("")
-        L.append("Fixed routes:")
+        L.append("Reductions against the paper's `astar` and `bidirectional` (eq. 7, "
+                 "alternate). Fixed routes:")
         L.append("")
         L.append(_summary(m["fixed_summary"]["variants"]))
         L.append("")

@@ -413,41 +413,79 @@ def _verdict_time(measured: float, claimed: float) -> str:
     return "does not hold"
 
 
+def _share_txt(v: float | None) -> str:
+    return "—" if v is None else f"{v * 100:.0f} %"
+
+
 def claims(res: dict[str, Any]) -> list[dict[str, Any]]:
     """The headline claims, per map and route set, with mechanical verdicts.
 
-    Verdicts: ``holds`` (within 5 points of the claim or better), ``weaker``
+    Reductions: ``holds`` (within 5 points of the claim or better), ``weaker``
     (same direction, smaller), ``within noise`` (time only: under 20 %),
     ``does not hold`` (the other way). ``docs/PAPER.md`` gives the reading.
     """
-    out = []
+    out: list[dict[str, Any]] = []
+
+    def add(m: dict[str, Any], where: str, claim: str, paper: str, measured: str,
+            better: str, reached: str, verdict: str, value: float | None = None) -> None:
+        out.append({"map": m["map"], "where": where, "claim": claim, "paper": paper,
+                    "measured": measured, "better_share": better, "claim_share": reached,
+                    "verdict": verdict, "value": value})
+
     for m in res["maps"]:
-        for where, summ in (("fixed routes", m["fixed_summary"]["base"]),
-                            ("random pairs", m["random_summary"]["base"])):
+        sets = (("fixed routes", m["fixed_summary"]["base"], m["fixed"]["base"]),
+                (f"{len(m['random_pairs'])} random pairs", m["random_summary"]["base"],
+                 m["random"]["base"]))
+        for where, summ, rows in sets:
             imp = summ["improved"]
+            fixed = where == "fixed routes"
             for ref in ("astar", "bidirectional"):
-                for what in ("nodes", "time"):
-                    claimed = PAPER_CLAIMS[f"{what}_vs_{ref}"]
-                    if what == "nodes":
-                        measured = imp[f"nodes_red_vs_{ref}_total"] if where == "fixed routes" \
-                            else imp[f"nodes_red_vs_{ref}_mean"]
-                        share = imp.get(f"nodes_claim_vs_{ref}_share")
-                        fewer = imp.get(f"nodes_fewer_vs_{ref}_share")
-                        verdict = _verdict_nodes(measured, claimed)
-                    else:
-                        if f"time_red_vs_{ref}_total" not in imp:
-                            continue
-                        measured = imp[f"time_red_vs_{ref}_total"] if where == "fixed routes" \
-                            else (1 - imp[f"time_ratio_vs_{ref}_geomean"]) * 100
-                        share = imp.get(f"time_claim_vs_{ref}_share")
-                        fewer = imp.get(f"time_faster_vs_{ref}_share")
-                        verdict = _verdict_time(measured, claimed)
-                    out.append({"map": m["map"], "where": where, "claim":
-                                f"improved vs {ref}: {what} -{claimed:g} %",
-                                "claimed_pct": claimed, "measured_pct": measured,
-                                "claim_share": share, "better_share": fewer,
-                                "verdict": verdict})
+                claimed = PAPER_CLAIMS[f"nodes_vs_{ref}"]
+                v = imp[f"nodes_red_vs_{ref}_total"] if fixed else imp[f"nodes_red_vs_{ref}_mean"]
+                add(m, where, f"nodes: improved vs {ref}", f"-{claimed:g} %",
+                    f"{-v:+.1f} %" + ("" if fixed else
+                                      f" (median {-imp[f'nodes_red_vs_{ref}_median']:+.1f} %)"),
+                    _share_txt(imp.get(f"nodes_fewer_vs_{ref}_share")),
+                    _share_txt(imp.get(f"nodes_claim_vs_{ref}_share")),
+                    _verdict_nodes(v, claimed), v)
+                claimed = PAPER_CLAIMS[f"time_vs_{ref}"]
+                if f"time_red_vs_{ref}_total" in imp:
+                    v = imp[f"time_red_vs_{ref}_total"] if fixed else \
+                        (1 - imp[f"time_ratio_vs_{ref}_geomean"]) * 100
+                    add(m, where, f"search time: improved vs {ref}", f"-{claimed:g} %",
+                        f"{-v:+.1f} %", _share_txt(imp.get(f"time_faster_vs_{ref}_share")),
+                        _share_txt(imp.get(f"time_claim_vs_{ref}_share")),
+                        _verdict_time(v, claimed), v)
+            # path length: the paper's Table II has equal lengths, its text "more concise"
+            for ref in ("astar", "bidirectional"):
+                d = [r["improved"]["length_m"] / r[ref]["length_m"] - 1 for r in rows]
+                no_longer = float(np.mean([x <= 1e-9 for x in d]))
+                add(m, where, f"path length: improved no longer than {ref}",
+                    "equal in Table II; \"more concise\" in the text",
+                    f"{np.mean(d) * 100:+.1f} % mean, {np.max(d) * 100:+.1f} % worst",
+                    _share_txt(no_longer), "—",
+                    "holds" if no_longer == 1.0 else
+                    ("does not hold" if no_longer < 0.5 else "holds only on some routes"))
+            add(m, where, "improved finds the optimal route", "\"globally optimal paths\"",
+                f"gap {imp['gap_mean_pct']:.1f} % mean, {imp['gap_max_pct']:.1f} % worst",
+                _share_txt(imp["optimal_share"]), "—",
+                "holds" if imp["optimal_share"] == 1.0 else "does not hold")
+        # Table I: alpha = 0.7
+        t1 = {_alpha_key(x["alpha"]): x for x in m["table1"]}
+        ok = [k for k in t1 if k != "dynamic"
+              and t1[k]["length_m"] <= t1["0.0"]["length_m"] * (1 + 1e-9)]
+        best = min(ok, key=lambda k: (t1[k]["nodes"], float(k)))
+        picked = m["random_sweep_summary"]["picked"]
+        n = len(m["random_sweep"])
+        add(m, "Table I route", "alpha = 0.7 is the best fixed weight (fewest nodes, no "
+            "longer path)", "0.7", f"{float(best):g} on the Table I route",
+            "—", f"0.7 picked on {picked.get('0.7', 0)} of {n} random pairs",
+            "holds" if best == "0.7" else "does not hold")
     return out
+
+
+def _alpha_key(a: float | str) -> str:
+    return a if isinstance(a, str) else str(float(a))
 
 
 # --------------------------------------------------------------------------- maps

@@ -36,7 +36,7 @@ from scipy import ndimage
 from planner.errors import InvalidOptions
 from planner.terrain import Terrain
 
-__all__ = ["DIRECTIONS", "OBSTACLE_RADIUS", "MoveGraph", "move_graph"]
+__all__ = ["DIRECTIONS", "OBSTACLE_RADIUS", "MoveGraph", "adopt_move_graph", "move_graph"]
 
 DIRECTIONS: tuple[tuple[int, int], ...] = (
     (-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
@@ -173,3 +173,17 @@ def move_graph(terrain: Terrain, grade_limit: float, connectivity: int = 8) -> M
         graph = MoveGraph.build(terrain, grade_limit, connectivity)
         terrain._derived[key] = graph
     return graph
+
+
+def adopt_move_graph(terrain: Terrain, graph: MoveGraph) -> None:
+    """Keep ``graph`` (built elsewhere, e.g. mapped from shared memory) with ``terrain``.
+
+    Later :func:`move_graph` calls for its grade limit and connectivity return
+    it instead of building one. Raises ``ValueError`` if it belongs to another
+    terrain version or shape.
+    """
+    if graph.terrain_version != terrain.version or (graph.rows, graph.cols) != terrain.shape:
+        raise ValueError(f"move graph of terrain {graph.terrain_version} "
+                         f"({graph.rows}x{graph.cols}) does not belong to terrain "
+                         f"{terrain.version} ({terrain.rows}x{terrain.cols})")
+    terrain._derived[("move_graph", graph.grade_limit, graph.connectivity)] = graph

@@ -59,6 +59,10 @@ class Terrain:
         Named cells, ``name -> (col, row)``.
     name
         A label for people (file name, site name); not part of the version.
+    known_version
+        Trusted precomputed :attr:`version`, for a process that attaches the
+        arrays of a terrain another process already hashed (shared memory).
+        Nothing checks it: pass only the owner's ``version``.
 
     Notes
     -----
@@ -78,6 +82,7 @@ class Terrain:
     origin: tuple[float, float] = (0.0, 0.0)
     locations: Mapping[str, Cell] = field(default_factory=dict)
     name: str = ""
+    known_version: str | None = field(default=None, repr=False, compare=False)
     _derived: dict[Any, Any] = field(default_factory=dict, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -128,6 +133,8 @@ class Terrain:
     @cached_property
     def version(self) -> str:
         """Content hash (hex, 16 chars) of elevation, obstacles, cell sizes, origin, locations."""
+        if self.known_version is not None:
+            return self.known_version
         h = hashlib.blake2b(digest_size=8)
         h.update(np.asarray(self.z.shape, dtype=np.int64).tobytes())
         h.update(self.z.tobytes())

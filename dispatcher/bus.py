@@ -1,0 +1,283 @@
+"""The transport seam: a small pub/sub + query + liveliness interface, and an in-memory bus.
+
+The service talks only to :class:`Bus`. :class:`InMemoryBus` runs the service
+logic in tests without a network; ``dispatcher.zenoh_bus.ZenohBus`` is the real
+one. Both deliver to handlers on a thread the bus owns, never inside the
+transport's own callbacks, one message at a time in arrival order; a handler
+must return quickly (decode, check, enqueue) and never block on the bus.
+
+Key expressions follow Zenoh: chunks separated by ``/``, ``*`` matches one
+chunk, ``**`` matches zero or more chunks.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Protocol
+
+__all__ = ["Bus", "BusClosed", "Closeable", "InMemoryBus", "Query", "Reply", "key_matches"]
+
+log = logging.getLogger(__name__)
+
+
+class BusClosed(RuntimeError):
+    """The bus was closed."""
+
+
+class Closeable(Protocol):
+    def close(self) -> None: ...
+
+
+class Query(ABC):
+    """A query to answer exactly once, with :meth:`reply` or :meth:`reply_err`.
+
+    It may be answered later, from any thread (for example when a planning
+    worker finishes); a second answer is ignored and logged.
+    """
+
+    key: str
+    payload: bytes
+
+    @abstractmethod
+    def reply(self, key: str, payload: bytes) -> None: ...
+
+    @abstractmethod
+    def reply_err(self, payload: bytes) -> None: ...
+
+
+@dataclass(frozen=True)
+class Reply:
+    """One answer to :meth:`Bus.get`: ``ok`` with the replier's key, or an error payload."""
+
+    ok: bool
+    key: str | None
+    payload: bytes
+
+
+class Bus(ABC):
+    """What the dispatcher needs from a message bus."""
+
+    @abstractmethod
+    def put(self, key: str, payload: bytes) -> None:
+        """Publish ``payload`` on ``key`` (reliable; never raises for lack of subscribers)."""
+
+    @abstractmethod
+    def subscribe(self, key_expr: str, handler: Callable[[str, bytes], None]) -> Closeable:
+        """Call ``handler(key, payload)`` for every put matching ``key_expr``."""
+
+    @abstractmethod
+    def queryable(self, key_expr: str, handler: Callable[[Query], None]) -> Closeable:
+        """Call ``handler(query)`` for every query matching ``key_expr``."""
+
+    @abstractmethod
+    def get(self, key_expr: str, payload: bytes, timeout_s: float = 2.0) -> list[Reply]:
+        """Query and collect the replies (none when nobody answers in time)."""
+
+    @abstractmethod
+    def token(self, key: str) -> Closeable:
+        """Declare a liveliness token; closing it (or the bus) withdraws it."""
+
+    @abstractmethod
+    def watch_alive(self, key_expr: str, handler: Callable[[str, bool], None]) -> Closeable:
+        """Call ``handler(key, alive)`` for tokens appearing (True) and going (False),
+        starting with the tokens alive now."""
+
+    @abstractmethod
+    def close(self) -> None:
+        """Withdraw everything declared and stop delivering."""
+
+
+def key_matches(key_expr: str, key: str) -> bool:
+    """Whether concrete ``key`` matches ``key_expr`` (``*`` one chunk, ``**`` any number).
+
+    >>> key_matches("mine/demo/trucks/*/state", "mine/demo/trucks/t1/state")
+    True
+    >>> key_matches("mine/**", "mine/demo/a/b"), key_matches("mine/*", "mine/demo/a")
+    (True, False)
+    """
+    return _match(key_expr.split("/"), key.split("/"))
+
+
+def _match(pattern: list[str], chunks: list[str]) -> bool:
+    if not pattern:
+        return not chunks
+    head, rest = pattern[0], pattern[1:]
+    if head == "**":
+        return any(_match(rest, chunks[i:]) for i in range(len(chunks) + 1))
+    if not chunks:
+        return False
+    return (head == "*" or head == chunks[0]) and _match(rest, chunks[1:])
+
+
+# -- in memory -------------------------------------------------------------------------
+class _Handle:
+    def __init__(self, on_close: Callable[[], None]) -> None:
+        self._on_close = on_close
+        self._closed = False
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._on_close()
+
+
+class _MemoryQuery(Query):
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key = key
+        self.payload = payload
+        self.replies: list[Reply] = []
+        self.done = threading.Event()
+
+    def reply(self, key: str, payload: bytes) -> None:
+        self._answer(Reply(True, key, payload))
+
+    def reply_err(self, payload: bytes) -> None:
+        self._answer(Reply(False, None, payload))
+
+    def _answer(self, reply: Reply) -> None:
+        if self.done.is_set():
+            log.warning("query on %s answered twice; second answer ignored", self.key)
+            return
+        self.replies.append(reply)
+        self.done.set()
+
+
+class InMemoryBus(Bus):
+    """A bus inside one process: same delivery rules as Zenoh, no network.
+
+    Several :class:`InMemoryBus` objects made with :meth:`connect` share one
+    "network" (subscriptions, queryables, tokens) but each has its own
+    delivery thread, like separate sessions.
+    """
+
+    def __init__(self, _net: _Net | None = None) -> None:
+        self._net = _net or _Net()
+        self._inbox: queue.Queue[Callable[[], None] | None] = queue.Queue()
+        self._handles: list[_Handle] = []
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="inmemory-bus", daemon=True)
+        self._thread.start()
+
+    def connect(self) -> InMemoryBus:
+        """Another session on the same network."""
+        return InMemoryBus(self._net)
+
+    # delivery
+    def _run(self) -> None:
+        while True:
+            job = self._inbox.get()
+            if job is None:
+                return
+            try:
+                job()
+            except Exception:
+                log.exception("bus handler raised")
+
+    def _deliver(self, job: Callable[[], None]) -> None:
+        if not self._closed:
+            self._inbox.put(job)
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusClosed("bus is closed")
+
+    def _declare(self, table: list[tuple[str, InMemoryBus, object]], entry: tuple[str,
+                 InMemoryBus, object]) -> _Handle:
+        with self._net.lock:
+            table.append(entry)
+
+        def remove() -> None:
+            with self._net.lock:
+                if entry in table:
+                    table.remove(entry)
+
+        handle = _Handle(remove)
+        self._handles.append(handle)
+        return handle
+
+    # Bus API
+    def put(self, key: str, payload: bytes) -> None:
+        self._check_open()
+        with self._net.lock:
+            targets = [(bus, h) for expr, bus, h in self._net.subs if key_matches(expr, key)]
+        for bus, handler in targets:
+            bus._deliver(lambda h=handler: h(key, payload))  # type: ignore[misc]
+
+    def subscribe(self, key_expr: str, handler: Callable[[str, bytes], None]) -> Closeable:
+        self._check_open()
+        return self._declare(self._net.subs, (key_expr, self, handler))
+
+    def queryable(self, key_expr: str, handler: Callable[[Query], None]) -> Closeable:
+        self._check_open()
+        return self._declare(self._net.queryables, (key_expr, self, handler))
+
+    def get(self, key_expr: str, payload: bytes, timeout_s: float = 2.0) -> list[Reply]:
+        self._check_open()
+        with self._net.lock:
+            targets = [(bus, h) for expr, bus, h in self._net.queryables
+                       if key_matches(key_expr, expr) or key_matches(expr, key_expr)]
+        queries = []
+        for bus, handler in targets:
+            q = _MemoryQuery(key_expr, payload)
+            queries.append(q)
+            bus._deliver(lambda h=handler, q=q: h(q))  # type: ignore[misc]
+        replies: list[Reply] = []
+        for q in queries:
+            if q.done.wait(timeout_s):
+                replies.extend(q.replies)
+            else:
+                replies.append(Reply(False, None, b"Timeout"))
+        return replies
+
+    def token(self, key: str) -> Closeable:
+        self._check_open()
+        with self._net.lock:
+            self._net.tokens.append(key)
+            watchers = [(bus, h) for expr, bus, h in self._net.watchers if key_matches(expr, key)]
+        for bus, handler in watchers:
+            bus._deliver(lambda h=handler: h(key, True))  # type: ignore[misc]
+
+        def withdraw() -> None:
+            with self._net.lock:
+                if key in self._net.tokens:
+                    self._net.tokens.remove(key)
+                gone = [(bus, h) for expr, bus, h in self._net.watchers if key_matches(expr, key)]
+            for bus, handler in gone:
+                bus._deliver(lambda h=handler: h(key, False))  # type: ignore[misc]
+
+        handle = _Handle(withdraw)
+        self._handles.append(handle)
+        return handle
+
+    def watch_alive(self, key_expr: str, handler: Callable[[str, bool], None]) -> Closeable:
+        self._check_open()
+        with self._net.lock:
+            alive = [k for k in self._net.tokens if key_matches(key_expr, k)]
+        for k in alive:
+            self._deliver(lambda k=k: handler(k, True))  # type: ignore[misc]
+        return self._declare(self._net.watchers, (key_expr, self, handler))
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        for handle in reversed(self._handles):
+            handle.close()
+        self._closed = True
+        self._inbox.put(None)
+        self._thread.join(timeout=5)
+
+
+class _Net:
+    """What several in-memory sessions share."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.subs: list[tuple[str, InMemoryBus, object]] = []
+        self.queryables: list[tuple[str, InMemoryBus, object]] = []
+        self.watchers: list[tuple[str, InMemoryBus, object]] = []
+        self.tokens: list[str] = []

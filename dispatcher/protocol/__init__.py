@@ -1,0 +1,61 @@
+"""The dispatcher's wire protocol: messages, key expressions, error codes.
+
+Importable without Zenoh or the service: fleet_sim and clients use only this.
+"""
+
+from dispatcher.protocol.errors import Error, ErrorCode
+from dispatcher.protocol.keys import ID_PATTERN, Keys, check_id
+from dispatcher.protocol.messages import (
+    ALGORITHMS,
+    CellPoint,
+    HaulTask,
+    Header,
+    LocationPoint,
+    Message,
+    Metrics,
+    Percentiles,
+    Point,
+    Region,
+    Route,
+    RouteRequest,
+    TaskState,
+    TaskStatus,
+    TerrainOp,
+    TerrainUpdate,
+    TripReport,
+    TruckState,
+    TruckStatus,
+    WorldPoint,
+    decode,
+    encode,
+)
+
+__all__ = [
+    "ALGORITHMS",
+    "ID_PATTERN",
+    "CellPoint",
+    "Error",
+    "ErrorCode",
+    "HaulTask",
+    "Header",
+    "Keys",
+    "LocationPoint",
+    "Message",
+    "Metrics",
+    "Percentiles",
+    "Point",
+    "Region",
+    "Route",
+    "RouteRequest",
+    "TaskState",
+    "TaskStatus",
+    "TerrainOp",
+    "TerrainUpdate",
+    "TripReport",
+    "TruckState",
+    "TruckStatus",
+    "WorldPoint",
+    "check_id",
+    "decode",
+    "encode",
+]

@@ -1,0 +1,324 @@
+"""Wire messages: pydantic v2 models, frozen, ``extra="forbid"``, JSON on the wire.
+
+Every message carries ``schema_version: 1``; every message a pitdispatch
+component publishes carries a :class:`Header` (sender id, per-sender
+increasing ``seq``, UTC timestamp). On what clients send (RouteRequest,
+HaulTask, TerrainUpdate) the header is optional. Units are in field names.
+No numpy types: only plain ints, floats, strings and tuples.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Annotated, Literal, TypeVar
+
+from pydantic import (
+    AwareDatetime,
+    BaseModel,
+    ConfigDict,
+    Field,
+    StringConstraints,
+    field_validator,
+    model_validator,
+)
+
+from dispatcher.protocol.errors import Error
+from dispatcher.protocol.keys import ID_PATTERN
+
+__all__ = [
+    "ALGORITHMS",
+    "CellPoint",
+    "HaulTask",
+    "Header",
+    "LocationPoint",
+    "Message",
+    "Metrics",
+    "Percentiles",
+    "Point",
+    "Region",
+    "Route",
+    "RouteRequest",
+    "TaskState",
+    "TaskStatus",
+    "TerrainOp",
+    "TerrainUpdate",
+    "TripReport",
+    "TruckState",
+    "TruckStatus",
+    "WorldPoint",
+    "decode",
+    "encode",
+]
+
+SCHEMA_VERSION: Literal[1] = 1
+ALGORITHMS = ("astar", "bidirectional", "improved", "exact")
+
+Id = Annotated[str, StringConstraints(pattern=ID_PATTERN)]
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
+Fraction = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+
+
+class Message(BaseModel):
+    """Base of every wire message."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    schema_version: Literal[1] = SCHEMA_VERSION
+
+
+class Header(BaseModel):
+    """Who sent a message, its place in that sender's sequence, and when (UTC)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    sender: Id
+    seq: int = Field(ge=0)
+    stamp: AwareDatetime
+
+    @field_validator("stamp")
+    @classmethod
+    def _utc(cls, v: datetime) -> datetime:
+        return v.astimezone(UTC)
+
+
+# -- points -------------------------------------------------------------------
+class LocationPoint(BaseModel):
+    """A named location of the site: ``{"location": "crusher"}``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    location: Id
+
+
+class WorldPoint(BaseModel):
+    """World metres: ``{"x": 120.0, "y": 40.0}`` (snapped to the nearest cell centre)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    x: Finite
+    y: Finite
+
+
+class CellPoint(BaseModel):
+    """A grid cell: ``{"cell": [col, row]}``."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    cell: tuple[int, int]
+
+
+Point = LocationPoint | WorldPoint | CellPoint
+
+
+# -- requests and routes ----------------------------------------------------------
+class RouteRequest(Message):
+    """Ask for one route (query on ``mine/{site}/plan``); the reply is a Route or an Error."""
+
+    header: Header | None = None
+    request_id: Id
+    start: Point
+    goal: Point
+    profile: Id = "loaded"
+    algorithm: Literal["astar", "bidirectional", "improved", "exact"] | None = None
+    alpha: Fraction | Literal["dynamic"] | None = None
+    heuristic: Literal["eq7", "elevation"] | None = None
+    max_expansions: int | None = Field(default=None, gt=0)
+
+
+Leg = Literal["to_origin", "haul"]
+
+
+class Route(Message):
+    """A planned route. ``revision`` grows when the same ``route_id`` is re-planned."""
+
+    header: Header
+    route_id: Id
+    revision: int = Field(ge=1)
+    request_id: Id | None = None
+    task_id: Id | None = None
+    truck_id: Id | None = None
+    leg: Leg | None = None
+    terrain_version: str
+    algorithm: str
+    profile: str
+    optimal: bool
+    waypoints: tuple[tuple[Finite, Finite, Finite], ...] = Field(min_length=1)
+    length_m: NonNegative
+    cost: NonNegative
+    eta_s: NonNegative
+    max_grade_pct: NonNegative
+    nodes_expanded: int = Field(ge=0)
+    plan_ms: NonNegative
+    cache_hit: bool = False
+
+
+# -- tasks --------------------------------------------------------------------------
+class HaulTask(Message):
+    """A haul: go to ``origin`` (empty), load, haul to ``destination`` (loaded).
+
+    ``task_id`` is the client's idempotency key: a repeat with the same
+    content is not planned again; one with different content is refused
+    (``conflict``). With ``truck_id`` null the dispatcher picks the idle,
+    alive truck with the smallest ETA to the origin.
+    """
+
+    header: Header | None = None
+    task_id: Id
+    origin: Point
+    destination: Point
+    truck_id: Id | None = None
+    payload_t: NonNegative = 0.0
+    priority: int = Field(default=0, ge=0, le=100)
+
+    def content_key(self) -> str:
+        """The task's content without the header: equal for a harmless repeat."""
+        return self.model_dump_json(exclude={"header"})
+
+
+TaskState = Literal["accepted", "planned", "assigned", "in_progress", "done", "failed"]
+
+
+class TaskStatus(Message):
+    """Where a task stands; ``error`` is set exactly when ``status == "failed"``."""
+
+    header: Header
+    task_id: Id
+    status: TaskState
+    truck_id: Id | None = None
+    route_ids: tuple[Id, ...] = ()
+    eta_s: NonNegative | None = None
+    error: Error | None = None
+
+    @model_validator(mode="after")
+    def _error_iff_failed(self) -> TaskStatus:
+        if (self.status == "failed") != (self.error is not None):
+            raise ValueError("a TaskStatus has an error exactly when its status is 'failed'")
+        return self
+
+
+# -- trucks -------------------------------------------------------------------------
+TruckStatus = Literal["idle", "to_origin", "queued", "loading", "hauling", "dumping", "offline"]
+
+
+class TruckState(Message):
+    """A truck's report of itself (``mine/{site}/trucks/{id}/state``)."""
+
+    header: Header
+    truck_id: Id
+    x: Finite
+    y: Finite
+    z: Finite = 0.0
+    speed_mps: NonNegative = 0.0
+    status: TruckStatus = "idle"
+    loaded: bool = False
+    payload_t: NonNegative = 0.0
+    task_id: Id | None = None
+    route_id: Id | None = None
+    revision: int | None = Field(default=None, ge=1)
+    progress: Fraction = 0.0
+
+
+class TripReport(Message):
+    """One completed leg: planned ``eta_s`` beside the simulated ``travel_time_s``."""
+
+    header: Header
+    truck_id: Id
+    route_id: Id
+    revision: int = Field(ge=1)
+    task_id: Id | None = None
+    leg: Leg | None = None
+    loaded: bool
+    planned_eta_s: NonNegative
+    travel_time_s: NonNegative
+    length_m: NonNegative
+
+
+# -- terrain updates -------------------------------------------------------------------
+class Region(BaseModel):
+    """Cells to change: an inclusive rectangle ``[c0, r0, c1, r1]`` or a polygon in cell units.
+
+    A polygon's vertices are ``(col, row)`` coordinates; a cell belongs to it
+    when its centre lies inside.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    rect: tuple[int, int, int, int] | None = None
+    polygon: tuple[tuple[Finite, Finite], ...] | None = None
+
+    @model_validator(mode="after")
+    def _one_shape(self) -> Region:
+        if (self.rect is None) == (self.polygon is None):
+            raise ValueError("a region is exactly one of 'rect' or 'polygon'")
+        if self.rect is not None:
+            c0, r0, c1, r1 = self.rect
+            if c1 < c0 or r1 < r0:
+                raise ValueError("rect is [c0, r0, c1, r1] with c0 <= c1 and r0 <= r1")
+        if self.polygon is not None and len(self.polygon) < 3:
+            raise ValueError("a polygon needs at least 3 vertices")
+        return self
+
+
+class TerrainOp(BaseModel):
+    """One change: ``block``, ``unblock``, ``set_z`` (to ``z_m``) or ``add_z`` (by ``z_m``)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    op: Literal["block", "unblock", "set_z", "add_z"]
+    region: Region
+    z_m: Finite | None = None
+
+    @model_validator(mode="after")
+    def _z_for_elevation_ops(self) -> TerrainOp:
+        if (self.op in ("set_z", "add_z")) != (self.z_m is not None):
+            raise ValueError("z_m is required by set_z and add_z and allowed for nothing else")
+        return self
+
+
+class TerrainUpdate(Message):
+    """Operator changes to the terrain, applied in order as one new terrain version."""
+
+    header: Header | None = None
+    update_id: Id
+    ops: tuple[TerrainOp, ...] = Field(min_length=1, max_length=1000)
+
+
+# -- metrics ----------------------------------------------------------------------------
+class Percentiles(BaseModel):
+    """Latency summary in milliseconds over a recent window."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+    count: int = Field(ge=0)
+    p50: NonNegative = 0.0
+    p95: NonNegative = 0.0
+    p99: NonNegative = 0.0
+
+
+class Metrics(Message):
+    """A dispatcher's counters and latencies, published once a second."""
+
+    header: Header
+    dispatcher_id: Id
+    uptime_s: NonNegative
+    terrain_version: str
+    workers: int = Field(ge=0)
+    requests: dict[str, int] = {}
+    errors: dict[str, int] = {}
+    plan_ms: Percentiles
+    e2e_ms: Percentiles
+    cache_hits: int = Field(ge=0)
+    cache_misses: int = Field(ge=0)
+    queue_depth: int = Field(ge=0)
+    nodes_expanded: int = Field(ge=0)
+    routes_published: int = Field(ge=0)
+    trucks_alive: int = Field(ge=0)
+    tasks_active: int = Field(ge=0)
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def encode(message: BaseModel) -> bytes:
+    """JSON bytes for the wire."""
+    return message.model_dump_json().encode()
+
+
+def decode(model: type[M], payload: bytes | str) -> M:
+    """Parse and validate a wire payload; raises ``pydantic.ValidationError``."""
+    return model.model_validate_json(payload)
