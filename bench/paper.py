@@ -465,7 +465,7 @@ def claims(res: dict[str, Any]) -> list[dict[str, Any]]:
                     f"{np.mean(d) * 100:+.1f} % mean, {np.max(d) * 100:+.1f} % worst",
                     _share_txt(no_longer), "—",
                     "holds" if no_longer == 1.0 else
-                    ("does not hold" if no_longer < 0.5 else "holds only on some routes"))
+                    ("does not hold" if no_longer == 0.0 else "holds on some routes"))
             add(m, where, "improved finds the optimal route", "\"globally optimal paths\"",
                 f"gap {imp['gap_mean_pct']:.1f} % mean, {imp['gap_max_pct']:.1f} % worst",
                 _share_txt(imp["optimal_share"]), "—",

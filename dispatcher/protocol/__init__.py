@@ -7,10 +7,8 @@ from dispatcher.protocol.errors import Error, ErrorCode
 from dispatcher.protocol.keys import ID_PATTERN, Keys, check_id
 from dispatcher.protocol.messages import (
     ALGORITHMS,
-    CellPoint,
     HaulTask,
     Header,
-    LocationPoint,
     Message,
     Metrics,
     Percentiles,
@@ -25,7 +23,6 @@ from dispatcher.protocol.messages import (
     TripReport,
     TruckState,
     TruckStatus,
-    WorldPoint,
     decode,
     encode,
 )
@@ -33,13 +30,11 @@ from dispatcher.protocol.messages import (
 __all__ = [
     "ALGORITHMS",
     "ID_PATTERN",
-    "CellPoint",
     "Error",
     "ErrorCode",
     "HaulTask",
     "Header",
     "Keys",
-    "LocationPoint",
     "Message",
     "Metrics",
     "Percentiles",
@@ -54,7 +49,6 @@ __all__ = [
     "TripReport",
     "TruckState",
     "TruckStatus",
-    "WorldPoint",
     "check_id",
     "decode",
     "encode",

@@ -27,10 +27,8 @@ from dispatcher.protocol.keys import ID_PATTERN
 
 __all__ = [
     "ALGORITHMS",
-    "CellPoint",
     "HaulTask",
     "Header",
-    "LocationPoint",
     "Message",
     "Metrics",
     "Percentiles",
@@ -45,7 +43,6 @@ __all__ = [
     "TripReport",
     "TruckState",
     "TruckStatus",
-    "WorldPoint",
     "decode",
     "encode",
 ]
@@ -83,29 +80,25 @@ class Header(BaseModel):
 
 
 # -- points -------------------------------------------------------------------
-class LocationPoint(BaseModel):
-    """A named location of the site: ``{"location": "crusher"}``."""
+class Point(BaseModel):
+    """Exactly one of: ``{"location": "crusher"}`` (a named location of the site),
+    ``{"x": 120.0, "y": 40.0}`` (world metres, snapped to the nearest cell centre)
+    or ``{"cell": [col, row]}``."""
 
     model_config = ConfigDict(frozen=True, extra="forbid")
-    location: Id
+    location: Id | None = None
+    x: Finite | None = None
+    y: Finite | None = None
+    cell: tuple[int, int] | None = None
 
-
-class WorldPoint(BaseModel):
-    """World metres: ``{"x": 120.0, "y": 40.0}`` (snapped to the nearest cell centre)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-    x: Finite
-    y: Finite
-
-
-class CellPoint(BaseModel):
-    """A grid cell: ``{"cell": [col, row]}``."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-    cell: tuple[int, int]
-
-
-Point = LocationPoint | WorldPoint | CellPoint
+    @model_validator(mode="after")
+    def _one_form(self) -> Point:
+        forms = (self.location is not None, self.x is not None or self.y is not None,
+                 self.cell is not None)
+        if sum(forms) != 1 or (forms[1] and (self.x is None or self.y is None)):
+            raise ValueError('a point is one of {"location": name}, {"x": m, "y": m} or '
+                             '{"cell": [col, row]}')
+        return self
 
 
 # -- requests and routes ----------------------------------------------------------
@@ -315,8 +308,8 @@ M = TypeVar("M", bound=BaseModel)
 
 
 def encode(message: BaseModel) -> bytes:
-    """JSON bytes for the wire."""
-    return message.model_dump_json().encode()
+    """JSON bytes for the wire (fields left at None are omitted)."""
+    return message.model_dump_json(exclude_none=True).encode()
 
 
 def decode(model: type[M], payload: bytes | str) -> M:
