@@ -15,6 +15,8 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
+import weakref
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -132,6 +134,7 @@ class _MemoryQuery(Query):
         self.payload = payload
         self.replies: list[Reply] = []
         self.done = threading.Event()
+        self._lock = threading.Lock()
 
     def reply(self, key: str, payload: bytes) -> None:
         self._answer(Reply(True, key, payload))
@@ -140,11 +143,18 @@ class _MemoryQuery(Query):
         self._answer(Reply(False, None, payload))
 
     def _answer(self, reply: Reply) -> None:
-        if self.done.is_set():
-            log.warning("query on %s answered twice; second answer ignored", self.key)
-            return
-        self.replies.append(reply)
-        self.done.set()
+        with self._lock:
+            if self.done.is_set():
+                log.warning("query on %s answered twice (or after its bus closed); "
+                            "answer ignored", self.key)
+                return
+            self.replies.append(reply)
+            self.done.set()
+
+    def finalize(self) -> None:
+        """No answer will come (the answering bus closed): done, with no reply."""
+        with self._lock:
+            self.done.set()
 
 
 class InMemoryBus(Bus):
@@ -153,12 +163,20 @@ class InMemoryBus(Bus):
     Several :class:`InMemoryBus` objects made with :meth:`connect` share one
     "network" (subscriptions, queryables, tokens) but each has its own
     delivery thread, like separate sessions.
+
+    Like Zenoh's default consolidation, :meth:`get` merges ok replies that
+    share a key (the first one is kept) and never merges errors; it returns
+    the errors first, then the ok replies, then one ``Reply(False, None,
+    b"Timeout")`` when some queryable had not answered within ``timeout_s``.
+    Closing a bus finalizes the queries it has not answered, as a Zenoh
+    session's close does: their queriers stop waiting for them.
     """
 
     def __init__(self, _net: _Net | None = None) -> None:
         self._net = _net or _Net()
         self._inbox: queue.Queue[Callable[[], None] | None] = queue.Queue()
         self._handles: list[_Handle] = []
+        self._queries: weakref.WeakSet[_MemoryQuery] = weakref.WeakSet()
         self._closed = False
         self._thread = threading.Thread(target=self._run, name="inmemory-bus", daemon=True)
         self._thread.start()
@@ -178,9 +196,11 @@ class InMemoryBus(Bus):
             except Exception:
                 log.exception("bus handler raised")
 
-    def _deliver(self, job: Callable[[], None]) -> None:
-        if not self._closed:
-            self._inbox.put(job)
+    def _deliver(self, job: Callable[[], None]) -> bool:
+        if self._closed:
+            return False
+        self._inbox.put(job)
+        return True
 
     def _check_open(self) -> None:
         if self._closed:
@@ -190,7 +210,10 @@ class InMemoryBus(Bus):
                  InMemoryBus, object]) -> _Handle:
         with self._net.lock:
             table.append(entry)
+        return self._handle_for(table, entry)
 
+    def _handle_for(self, table: list[tuple[str, InMemoryBus, object]], entry: tuple[str,
+                    InMemoryBus, object]) -> _Handle:
         def remove() -> None:
             with self._net.lock:
                 if entry in table:
@@ -225,30 +248,42 @@ class InMemoryBus(Bus):
         for bus, handler in targets:
             q = _MemoryQuery(key_expr, payload)
             queries.append(q)
-            bus._deliver(lambda h=handler, q=q: h(q))  # type: ignore[misc]
-        replies: list[Reply] = []
+            bus._queries.add(q)
+            if not bus._deliver(lambda h=handler, q=q: h(q)):  # type: ignore[misc]
+                q.finalize()
+        deadline = time.monotonic() + timeout_s
+        timed_out = False
         for q in queries:
-            if q.done.wait(timeout_s):
-                replies.extend(q.replies)
-            else:
-                replies.append(Reply(False, None, b"Timeout"))
+            if not q.done.wait(max(0.0, deadline - time.monotonic())):
+                timed_out = True
+        errors: list[Reply] = []
+        oks: dict[str | None, Reply] = {}
+        for q in queries:
+            for r in list(q.replies):
+                if r.ok:
+                    oks.setdefault(r.key, r)
+                else:
+                    errors.append(r)
+        replies = errors + list(oks.values())
+        if timed_out:
+            replies.append(Reply(False, None, b"Timeout"))
         return replies
 
     def token(self, key: str) -> Closeable:
         self._check_open()
-        with self._net.lock:
+        with self._net.lock:  # deliveries under the lock keep history and events in order
             self._net.tokens.append(key)
-            watchers = [(bus, h) for expr, bus, h in self._net.watchers if key_matches(expr, key)]
-        for bus, handler in watchers:
-            bus._deliver(lambda h=handler: h(key, True))  # type: ignore[misc]
+            for expr, bus, h in self._net.watchers:
+                if key_matches(expr, key):
+                    bus._deliver(lambda h=h: h(key, True))  # type: ignore[misc]
 
         def withdraw() -> None:
             with self._net.lock:
                 if key in self._net.tokens:
                     self._net.tokens.remove(key)
-                gone = [(bus, h) for expr, bus, h in self._net.watchers if key_matches(expr, key)]
-            for bus, handler in gone:
-                bus._deliver(lambda h=handler: h(key, False))  # type: ignore[misc]
+                for expr, bus, h in self._net.watchers:
+                    if key_matches(expr, key):
+                        bus._deliver(lambda h=h: h(key, False))  # type: ignore[misc]
 
         handle = _Handle(withdraw)
         self._handles.append(handle)
@@ -256,11 +291,13 @@ class InMemoryBus(Bus):
 
     def watch_alive(self, key_expr: str, handler: Callable[[str, bool], None]) -> Closeable:
         self._check_open()
-        with self._net.lock:
-            alive = [k for k in self._net.tokens if key_matches(key_expr, k)]
-        for k in alive:
-            self._deliver(lambda k=k: handler(k, True))  # type: ignore[misc]
-        return self._declare(self._net.watchers, (key_expr, self, handler))
+        with self._net.lock:  # history and registration at once: no token is missed
+            for k in self._net.tokens:
+                if key_matches(key_expr, k):
+                    self._deliver(lambda k=k: handler(k, True))  # type: ignore[misc]
+            entry = (key_expr, self, handler)
+            self._net.watchers.append(entry)
+        return self._handle_for(self._net.watchers, entry)
 
     def close(self) -> None:
         if self._closed:
@@ -268,6 +305,8 @@ class InMemoryBus(Bus):
         for handle in reversed(self._handles):
             handle.close()
         self._closed = True
+        for q in list(self._queries):
+            q.finalize()
         self._inbox.put(None)
         self._thread.join(timeout=5)
 

@@ -1,0 +1,265 @@
+"""A thread-safe LRU cache of planned routes, keyed by what determines the route.
+
+The key is ``(terrain version, start cell, goal cell, profile, options)``
+(:meth:`RouteCache.key`). A repeat of a request is answered without a search.
+After a terrain update, :meth:`RouteCache.drop_crossing` drops the routes that
+cross a changed cell and :meth:`RouteCache.drop_version` the entries of a
+version no longer served.
+
+Notes
+-----
+The options part of the key holds only what changes the route:
+``algorithm``, the *effective* alpha and heuristic (so ``alpha=None`` and
+``alpha="dynamic"`` for ``improved`` share entries), ``connectivity`` and
+``balance``. The budget (``max_expansions``, ``max_time_s``) is left out: a
+search that finished found the same route whatever its budget, and a search
+that ran out is never cached.
+
+The profile part is the profile's name when a name is given. That is exact
+for a site's fixed profiles; pass the :class:`~planner.vehicle.VehicleProfile`
+itself when one name may stand for different parameters (the cached result's
+``eta_s`` depends on the mass and power).
+
+``drop_crossing`` uses a tile index: each entry is listed under the 16 x 16
+cell tiles its route passes through, so a change touches only the entries of
+the changed tiles, and those are then checked cell by cell against the mask.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+from numpy.typing import NDArray
+
+from planner.search import PlanOptions, PlanResult
+from planner.terrain import Cell
+from planner.vehicle import VehicleProfile
+
+__all__ = ["CacheKey", "RouteCache"]
+
+OptionsKey = tuple[str, float | str, str, int, str]
+
+
+class CacheKey(NamedTuple):
+    """What a cached route is looked up by."""
+
+    terrain_version: str
+    start: Cell
+    goal: Cell
+    profile: str | VehicleProfile
+    options: OptionsKey
+
+
+@dataclass(frozen=True, eq=False)
+class _Entry:
+    result: PlanResult
+    cols: NDArray[np.int64]
+    rows: NDArray[np.int64]
+    tiles: frozenset[tuple[int, int]]
+
+
+class RouteCache:
+    """LRU cache of :class:`~planner.search.PlanResult` by :class:`CacheKey`; thread-safe.
+
+    Parameters
+    ----------
+    max_entries
+        Capacity; the least recently used entry goes first. ``0`` disables the
+        cache (``put`` stores nothing, ``get`` always misses).
+    tile
+        Side, in cells, of the tiles of the spatial index used by
+        :meth:`drop_crossing`.
+
+    >>> from planner import Terrain, plan
+    >>> t = Terrain(np.zeros((1, 4)))
+    >>> cache = RouteCache(10)
+    >>> k = RouteCache.key(t.version, (0, 0), (3, 0), "loaded", PlanOptions())
+    >>> cache.put(k, plan(t, (0, 0), (3, 0)))
+    >>> cache.get(k).cells, cache.hits, len(cache)
+    (((0, 0), (1, 0), (2, 0), (3, 0)), 1, 1)
+    """
+
+    def __init__(self, max_entries: int, *, tile: int = 16) -> None:
+        if isinstance(max_entries, bool) or not isinstance(max_entries, int) or max_entries < 0:
+            raise ValueError(f"max_entries must be an integer >= 0, got {max_entries!r}")
+        if isinstance(tile, bool) or not isinstance(tile, int) or tile < 1:
+            raise ValueError(f"tile must be a positive integer, got {tile!r}")
+        self.max_entries = max_entries
+        self.tile = tile
+        self._lock = threading.Lock()
+        self._entries: OrderedDict[CacheKey, _Entry] = OrderedDict()
+        self._by_tile: dict[tuple[int, int], set[CacheKey]] = {}
+        self._by_version: dict[str, set[CacheKey]] = {}
+        self._hits = 0
+        self._misses = 0
+        self._evictions = 0
+
+    # -- keys ---------------------------------------------------------------------------
+    @staticmethod
+    def key(terrain_version: str, start: Cell, goal: Cell, profile: str | VehicleProfile,
+            options: PlanOptions) -> CacheKey:
+        """The cache key of a request (see the module Notes for what counts)."""
+        opts: OptionsKey = (options.algorithm, options.effective_alpha,
+                            options.effective_heuristic, int(options.connectivity),
+                            options.balance)
+        return CacheKey(str(terrain_version), (int(start[0]), int(start[1])),
+                        (int(goal[0]), int(goal[1])), profile, opts)
+
+    # -- lookups ------------------------------------------------------------------------
+    def get(self, key: CacheKey) -> PlanResult | None:
+        """The cached result of ``key`` (now the most recently used), or None; counted."""
+        with self._lock:
+            entry = self._entries.get(key)
+            if entry is None:
+                self._misses += 1
+                return None
+            self._entries.move_to_end(key)
+            self._hits += 1
+            return entry.result
+
+    def put(self, key: CacheKey, result: PlanResult) -> None:
+        """Store ``result`` under ``key`` (replacing any), evicting the least recently used."""
+        if self.max_entries == 0:
+            return
+        cells = np.asarray(result.cells, dtype=np.int64).reshape(-1, 2)
+        cols, rows = cells[:, 0].copy(), cells[:, 1].copy()
+        tiles = frozenset(zip((cols // self.tile).tolist(), (rows // self.tile).tolist(),
+                              strict=True))
+        entry = _Entry(result, cols, rows, tiles)
+        with self._lock:
+            if key in self._entries:
+                self._remove(key)
+            self._entries[key] = entry
+            for t in tiles:
+                self._by_tile.setdefault(t, set()).add(key)
+            self._by_version.setdefault(key.terrain_version, set()).add(key)
+            while len(self._entries) > self.max_entries:
+                self._remove(next(iter(self._entries)))
+                self._evictions += 1
+
+    # -- invalidation ------------------------------------------------------------------
+    def drop_crossing(self, changed: NDArray[np.bool_], *, version: str | None = None) -> int:
+        """Drop the entries whose route passes through a cell where ``changed`` is true.
+
+        Parameters
+        ----------
+        changed
+            Boolean mask ``(rows, cols)`` of the terrain the routes were planned
+            on (e.g. :attr:`dispatcher.terrain_edit.TerrainEdit.changed`). Route
+            cells outside its shape count as unchanged.
+        version
+            Only entries of this terrain version; default all.
+
+        Returns
+        -------
+        int
+            Number of entries dropped.
+        """
+        changed = np.asarray(changed, dtype=bool)
+        if changed.ndim != 2:
+            raise ValueError(f"changed must be a 2-D mask (rows, cols), got shape {changed.shape}")
+        rs, cs = np.nonzero(changed)
+        if len(rs) == 0:
+            return 0
+        tiles = set(zip((cs // self.tile).tolist(), (rs // self.tile).tolist(), strict=True))
+        n_rows, n_cols = changed.shape
+        dropped = 0
+        with self._lock:
+            candidates: set[CacheKey] = set()
+            for t in tiles:
+                candidates |= self._by_tile.get(t, set())
+            for key in candidates:
+                if version is not None and key.terrain_version != version:
+                    continue
+                e = self._entries[key]
+                ok = (e.cols < n_cols) & (e.rows < n_rows) & (e.cols >= 0) & (e.rows >= 0)
+                if changed[e.rows[ok], e.cols[ok]].any():
+                    self._remove(key)
+                    dropped += 1
+        return dropped
+
+    def carry_over(self, old_version: str, new_version: str,
+                   touched: NDArray[np.bool_]) -> tuple[int, int]:
+        """Move the entries of ``old_version`` that touch no ``touched`` cell to ``new_version``.
+
+        For an update that only blocks cells: a route that avoids every
+        changed cell (and its neighbours, for the corners of diagonal moves)
+        is still legal and costs the same, and no other route got cheaper, so
+        an optimal route stays optimal. The other entries of ``old_version``
+        are dropped. Returns ``(kept, dropped)``.
+        """
+        dropped = self.drop_crossing(touched, version=old_version)
+        with self._lock:
+            keys = list(self._by_version.get(old_version, ()))
+            moved = [(k, self._entries[k]) for k in keys]
+            for k in keys:
+                self._remove(k)
+        for k, entry in moved:
+            new_key = k._replace(terrain_version=new_version)
+            with self._lock:
+                self._entries[new_key] = entry
+                for t in entry.tiles:
+                    self._by_tile.setdefault(t, set()).add(new_key)
+                self._by_version.setdefault(new_version, set()).add(new_key)
+        return len(moved), dropped
+
+    def drop_version(self, version: str) -> int:
+        """Drop every entry of terrain ``version``; returns how many."""
+        with self._lock:
+            keys = list(self._by_version.get(version, ()))
+            for key in keys:
+                self._remove(key)
+            return len(keys)
+
+    def clear(self) -> None:
+        """Drop everything (the counters stay)."""
+        with self._lock:
+            self._entries.clear()
+            self._by_tile.clear()
+            self._by_version.clear()
+
+    def _remove(self, key: CacheKey) -> None:
+        entry = self._entries.pop(key)
+        for t in entry.tiles:
+            keys = self._by_tile[t]
+            keys.discard(key)
+            if not keys:
+                del self._by_tile[t]
+        keys = self._by_version[key.terrain_version]
+        keys.discard(key)
+        if not keys:
+            del self._by_version[key.terrain_version]
+
+    # -- counters -----------------------------------------------------------------------
+    @property
+    def hits(self) -> int:
+        with self._lock:
+            return self._hits
+
+    @property
+    def misses(self) -> int:
+        with self._lock:
+            return self._misses
+
+    @property
+    def evictions(self) -> int:
+        """Entries dropped to make room (not by invalidation)."""
+        with self._lock:
+            return self._evictions
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._entries)
+
+    def __contains__(self, key: object) -> bool:
+        with self._lock:
+            return key in self._entries
+
+    def __repr__(self) -> str:
+        with self._lock:
+            return (f"RouteCache({len(self._entries)}/{self.max_entries} entries, "
+                    f"hits={self._hits}, misses={self._misses})")

@@ -1,0 +1,655 @@
+"""The dispatch service: route requests, haul tasks, trucks and terrain updates over a Bus.
+
+Threads (docs/DISPATCHER.md):
+
+- the bus delivery thread calls the ``_on_*`` handlers; a route request is
+  decoded, resolved, answered from the cache or refused there, or handed to
+  the planner pool; everything else is posted to the control inbox;
+- the control thread owns tasks, trucks, routes and terrain versions, and
+  is the one place that publishes routes and task statuses;
+- the pool's result thread runs the job callbacks: a route request's reply,
+  or a post to the control inbox;
+- the metrics thread publishes :class:`~dispatcher.protocol.Metrics` each
+  ``metrics_interval_s``.
+
+Nothing here imports Zenoh: the service is tested over an in-memory bus.
+"""
+
+from __future__ import annotations
+
+import itertools
+import logging
+import queue
+import threading
+import time
+import zlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import ValidationError
+
+from dispatcher.bus import Bus, Closeable, Query
+from dispatcher.metrics import DispatcherMetrics
+from dispatcher.protocol import (
+    Error,
+    ErrorCode,
+    HaulTask,
+    Header,
+    Keys,
+    Route,
+    RouteRequest,
+    TaskState,
+    TaskStatus,
+    TerrainUpdate,
+    TripReport,
+    TruckState,
+    decode,
+    encode,
+)
+from dispatcher.route_cache import RouteCache
+from dispatcher.site import Site, resolve_point
+from dispatcher.terrain_edit import apply_update
+from dispatcher.wire_errors import BadRequest, Conflict, Overloaded, to_error
+from dispatcher.workers import PlanJob, PlannerPool, PlanOutcome
+from planner import Cell, PlanOptions, PlanResult, Terrain, VehicleProfile
+from planner.errors import PlannerError
+
+__all__ = ["Dispatcher"]
+
+log = logging.getLogger(__name__)
+
+
+def utc_now() -> datetime:
+    return datetime.now(UTC)
+
+
+@dataclass
+class _Leg:
+    """One route the dispatcher owns (a task leg), kept to re-plan it on terrain changes."""
+
+    route_id: str
+    task_id: str
+    truck_id: str
+    leg: str
+    goal: Cell
+    profile: VehicleProfile
+    route: Route | None = None
+    cells: NDArray[np.int64] | None = None
+    done: bool = False
+
+
+@dataclass
+class _Task:
+    task: HaulTask
+    content: str
+    status: TaskState = "accepted"
+    truck_id: str | None = None
+    legs: list[_Leg] = field(default_factory=list)
+    error: Error | None = None
+    eta_s: float | None = None
+
+
+@dataclass
+class _Truck:
+    truck_id: str
+    start: str
+    alive: bool = False
+    was_alive: bool = False
+    state: TruckState | None = None
+    task_id: str | None = None
+
+    @property
+    def offline(self) -> bool:
+        """Seen alive once, and its token has gone since."""
+        return self.was_alive and not self.alive
+
+
+class Dispatcher:
+    """The dispatch service over a :class:`~dispatcher.bus.Bus` and a planner pool.
+
+    Parameters
+    ----------
+    site
+        Terrain, vehicle profiles, fleet and planner defaults.
+    bus, pool, cache, metrics
+        Collaborators, owned by the caller (the caller closes the bus and pool).
+    keys, dispatcher_id
+        Key layout and this dispatcher's id (also its liveliness token).
+    queue_bound
+        Planning jobs in flight at most; past it a request gets ``overloaded``.
+    max_expansions_cap, plan_timeout_s
+        Server limits: a request's budget is clamped to them.
+    clock
+        UTC clock for headers (injected for tests).
+    """
+
+    def __init__(self, site: Site, bus: Bus, pool: PlannerPool, *, keys: Keys,
+                 dispatcher_id: str, cache: RouteCache, metrics: DispatcherMetrics,
+                 queue_bound: int = 256, max_expansions_cap: int | None = None,
+                 plan_timeout_s: float = 2.0, metrics_interval_s: float = 1.0,
+                 clock: Callable[[], datetime] = utc_now) -> None:
+        self.site = site
+        self.bus = bus
+        self.pool = pool
+        self.keys = keys
+        self.dispatcher_id = dispatcher_id
+        self.cache = cache
+        self.metrics = metrics
+        self.queue_bound = queue_bound
+        self.max_expansions_cap = max_expansions_cap or site.planner.max_expansions
+        self.plan_timeout_s = plan_timeout_s
+        self.metrics_interval_s = metrics_interval_s
+        self.clock = clock
+        self.terrain: Terrain = site.terrain  # swapped by the control thread only
+        self._versions: dict[str, Terrain] = {site.terrain.version: site.terrain}
+        self._seq = itertools.count()
+        self._seq_lock = threading.Lock()
+        self._job_ids = itertools.count(1)
+        self._inbox: queue.Queue[tuple[str, Any] | None] = queue.Queue()
+        self._tasks: dict[str, _Task] = {}
+        self._pending: list[str] = []  # tasks waiting for a free truck, oldest first
+        self._trucks = {t.truck_id: _Truck(t.truck_id, t.start) for t in site.fleet}
+        self._dispatchers: set[str] = {dispatcher_id}
+        self._handles: list[Closeable] = []
+        self._stopping = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._started = time.monotonic()
+
+    # -- lifecycle ---------------------------------------------------------------
+    def start(self) -> None:
+        """Declare everything on the bus and start the control and metrics threads."""
+        k = self.keys
+        self._threads = [threading.Thread(target=self._control_loop, name="dispatch-control",
+                                          daemon=True),
+                         threading.Thread(target=self._metrics_loop, name="dispatch-metrics",
+                                          daemon=True)]
+        for t in self._threads:
+            t.start()
+        self._handles += [
+            self.bus.watch_alive(k.alive_dispatchers_all(), self._on_dispatcher_alive),
+            self.bus.watch_alive(k.alive_trucks_all(), self._on_truck_alive),
+            self.bus.subscribe(k.tasks_all(), self._on_task),
+            self.bus.subscribe(k.truck_states_all(), self._on_truck_state),
+            self.bus.subscribe(k.truck_trips_all(), self._on_trip),
+            self.bus.subscribe(k.terrain_updates(), self._on_terrain_update),
+            self.bus.queryable(k.plan(), self._on_plan_query),
+            self.bus.token(k.alive_dispatcher(self.dispatcher_id)),
+        ]
+        log.info("dispatcher %s serving site %s (terrain %s) on %s", self.dispatcher_id,
+                 self.site.name, self.terrain.version, k.root)
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Stop intake, answer what is in flight, withdraw the token, stop the threads."""
+        if self._stopping.is_set():
+            return
+        for h in reversed(self._handles):  # the token goes first, then intake stops
+            h.close()
+        self._handles.clear()
+        deadline = time.monotonic() + timeout_s
+        while self.pool.in_flight() > 0 and time.monotonic() < deadline:
+            time.sleep(0.01)  # bounded drain of planning jobs already accepted
+        self._inbox.put(None)
+        self._stopping.set()
+        for t in self._threads:
+            t.join(timeout=max(0.1, deadline - time.monotonic()))
+        log.info("dispatcher %s stopped", self.dispatcher_id)
+
+    # -- helpers -------------------------------------------------------------------
+    def header(self) -> Header:
+        with self._seq_lock:
+            seq = next(self._seq)
+        return Header(sender=self.dispatcher_id, seq=seq, stamp=self.clock())
+
+    def _options(self, algorithm: str | None = None, alpha: Any = None,
+                 heuristic: str | None = None, max_expansions: int | None = None) -> PlanOptions:
+        """The site's planner defaults, overridden by a request, clamped to server limits."""
+        budget = min(max_expansions or self.max_expansions_cap, self.max_expansions_cap)
+        try:
+            return self.site.planner.options(
+                algorithm=algorithm, alpha=alpha, heuristic=heuristic, max_expansions=budget,
+                max_time_s=min(self.site.planner.max_time_s, self.plan_timeout_s))
+        except PlannerError as exc:
+            raise BadRequest(exc.message, field=exc.field) from exc
+
+    def _admit(self, jobs: int = 1) -> None:
+        """Raise :class:`Overloaded` unless ``jobs`` more plans fit under the queue bound."""
+        if self.pool.in_flight() + jobs > self.queue_bound:
+            raise Overloaded(f"{self.pool.in_flight()} plans in flight (bound "
+                             f"{self.queue_bound}); retry shortly")
+
+    def _submit(self, terrain: Terrain, start: Cell, goal: Cell, profile: VehicleProfile,
+                options: PlanOptions, done: Callable[[PlanOutcome], None]) -> None:
+        job = PlanJob(job_id=next(self._job_ids), terrain_version=terrain.version, start=start,
+                      goal=goal, profile=profile, options=options)
+        self.pool.submit(job, done)
+
+    def _route(self, result: PlanResult, *, route_id: str, revision: int, cache_hit: bool,
+               request_id: str | None = None, task_id: str | None = None,
+               truck_id: str | None = None, leg: str | None = None) -> Route:
+        return Route(header=self.header(), route_id=route_id, revision=revision,
+                     request_id=request_id, task_id=task_id, truck_id=truck_id,
+                     leg=leg,  # type: ignore[arg-type]
+                     terrain_version=result.terrain_version, algorithm=result.algorithm,
+                     profile=result.profile, optimal=result.optimal, waypoints=result.waypoints,
+                     length_m=result.length_m, cost=result.cost, eta_s=result.eta_s,
+                     max_grade_pct=result.max_grade_pct, nodes_expanded=result.nodes_expanded,
+                     plan_ms=result.plan_ms, cache_hit=cache_hit)
+
+    def _count_error(self, kind: str, error: Error) -> None:
+        self.metrics.request(kind, error.code.value)
+        self.metrics.error(error.code.value)
+
+    # -- route requests (bus delivery thread) --------------------------------------------
+    def _on_plan_query(self, query: Query) -> None:
+        t0 = time.perf_counter()
+        try:
+            req = decode(RouteRequest, query.payload)
+            terrain = self.terrain
+            start = resolve_point(terrain, req.start, field="start")
+            goal = resolve_point(terrain, req.goal, field="goal")
+            profile = self.site.profile(req.profile)
+            options = self._options(req.algorithm, req.alpha, req.heuristic, req.max_expansions)
+            key = RouteCache.key(terrain.version, start, goal, req.profile, options)
+            cached = self.cache.get(key)
+            self.metrics.cache(cached is not None)
+            if cached is not None:
+                self._answer(query, req, cached, True, t0)
+                return
+
+            def done(outcome: PlanOutcome) -> None:
+                if outcome.result is not None:
+                    self.cache.put(key, outcome.result)
+                    self.metrics.plan_done(outcome.result.plan_ms, outcome.result.nodes_expanded)
+                    self._answer(query, req, outcome.result, False, t0)
+                else:
+                    assert outcome.error is not None
+                    self._refuse(query, outcome.error, t0)
+
+            self._admit()
+            self._submit(terrain, start, goal, profile, options, done)
+        except Exception as exc:  # every failure becomes one Error reply
+            self._refuse(query, to_error(exc, context="route request"), t0)
+
+    def _answer(self, query: Query, req: RouteRequest, result: PlanResult, cache_hit: bool,
+                t0: float) -> None:
+        route = self._route(result, route_id=f"rq-{req.request_id}", revision=1,
+                            cache_hit=cache_hit, request_id=req.request_id)
+        query.reply(self.keys.plan(), encode(route))
+        self.metrics.request("route", "ok")
+        self.metrics.e2e((time.perf_counter() - t0) * 1e3)
+
+    def _refuse(self, query: Query, error: Error, t0: float) -> None:
+        query.reply_err(encode(error))
+        self._count_error("route", error)
+        self.metrics.e2e((time.perf_counter() - t0) * 1e3)
+
+    # -- other intake (bus delivery thread): post to the control thread ---------------------
+    def _on_task(self, key: str, payload: bytes) -> None:
+        self._inbox.put(("task", (key, payload)))
+
+    def _on_truck_state(self, key: str, payload: bytes) -> None:
+        self._inbox.put(("state", (key, payload)))
+
+    def _on_trip(self, key: str, payload: bytes) -> None:
+        self._inbox.put(("trip", (key, payload)))
+
+    def _on_terrain_update(self, key: str, payload: bytes) -> None:
+        self._inbox.put(("terrain", (key, payload)))
+
+    def _on_truck_alive(self, key: str, alive: bool) -> None:
+        self._inbox.put(("truck_alive", (key, alive)))
+
+    def _on_dispatcher_alive(self, key: str, alive: bool) -> None:
+        self._inbox.put(("dispatcher_alive", (key, alive)))
+
+    # -- control thread ----------------------------------------------------------------
+    def _control_loop(self) -> None:
+        handlers: dict[str, Callable[..., None]] = {
+            "task": self._handle_task, "state": self._handle_state, "trip": self._handle_trip,
+            "terrain": self._handle_terrain, "truck_alive": self._handle_truck_alive,
+            "dispatcher_alive": self._handle_dispatcher_alive, "planned": self._handle_planned,
+            "candidates": self._handle_candidates,
+        }
+        while True:
+            item = self._inbox.get()
+            if item is None:
+                return
+            kind, args = item
+            try:
+                handlers[kind](*args)
+            except Exception as exc:
+                err = to_error(exc, context=f"control {kind}")
+                self._count_error(kind, err)
+
+    def _publish_status(self, rec: _Task) -> None:
+        status = TaskStatus(header=self.header(), task_id=rec.task.task_id, status=rec.status,
+                            truck_id=rec.truck_id,
+                            route_ids=tuple(leg.route_id for leg in rec.legs if leg.route),
+                            eta_s=rec.eta_s, error=rec.error)
+        self.bus.put(self.keys.task_status(rec.task.task_id), encode(status))
+
+    def _fail(self, rec: _Task, error: Error) -> None:
+        rec.status, rec.error = "failed", error
+        self._count_error("task", error)
+        self._release_truck(rec)
+        self._publish_status(rec)
+        log.info("task %s failed: %s %s", rec.task.task_id, error.code.value, error.message)
+
+    def _owns(self, task_id: str) -> bool:
+        """Self-select among alive dispatchers: crc32(task_id) picks one."""
+        alive = sorted(self._dispatchers)
+        return alive[zlib.crc32(task_id.encode()) % len(alive)] == self.dispatcher_id
+
+    def _handle_task(self, key: str, payload: bytes) -> None:
+        key_id = key.rsplit("/", 1)[-1]
+        if not self._owns(key_id):
+            return
+        try:
+            task = decode(HaulTask, payload)
+            if task.task_id != key_id:
+                raise BadRequest(f"task_id {task.task_id!r} differs from the key's {key_id!r}",
+                                 field="task_id")
+        except (ValidationError, BadRequest, ValueError) as exc:
+            err = to_error(exc)
+            self._count_error("task", err)
+            self.bus.put(self.keys.task_status(key_id), encode(TaskStatus(
+                header=self.header(), task_id=key_id, status="failed", error=err)))
+            return
+        known = self._tasks.get(task.task_id)
+        if known is not None:
+            if known.content == task.content_key():
+                self.metrics.request("task", "repeat")
+                self._publish_status(known)
+            else:
+                err = to_error(Conflict(
+                    f"task {task.task_id!r} exists with different content; the original "
+                    f"stands (status {known.status})", field="task_id"))
+                self._count_error("task", err)
+                self.bus.put(self.keys.task_status(task.task_id), encode(TaskStatus(
+                    header=self.header(), task_id=task.task_id, status="failed", error=err)))
+                self._publish_status(known)
+            return
+        rec = _Task(task=task, content=task.content_key())
+        self._tasks[task.task_id] = rec
+        self.metrics.request("task", "accepted")
+        self._publish_status(rec)
+        try:
+            resolve_point(self.terrain, task.origin, field="origin")
+            resolve_point(self.terrain, task.destination, field="destination")
+            if task.truck_id is not None:
+                truck = self._trucks.get(task.truck_id)
+                if truck is None:
+                    raise BadRequest(f"unknown truck {task.truck_id!r}; the fleet is "
+                                     f"{', '.join(sorted(self._trucks))}", field="truck_id")
+                if truck.task_id is not None or truck.offline:
+                    why = "busy with task " + truck.task_id if truck.task_id else "offline"
+                    raise Conflict(f"truck {truck.truck_id} is {why}", field="truck_id")
+                self._assign(rec, truck)
+            else:
+                self._pending.append(task.task_id)
+                self._dispatch_pending()
+        except Exception as exc:
+            self._fail(rec, to_error(exc, context=f"task {task.task_id}"))
+
+    def _truck_cell(self, truck: _Truck) -> Cell:
+        if truck.state is not None:
+            return self.terrain.cell_of_world(truck.state.x, truck.state.y, field="truck")
+        return self.terrain.cell_of_location(truck.start, field="truck")
+
+    def _free_trucks(self) -> list[_Truck]:
+        """Trucks without a task and not offline."""
+        return [t for t in self._trucks.values() if t.task_id is None and not t.offline]
+
+    def _dispatch_pending(self) -> None:
+        """Offer the oldest, highest-priority waiting task to the free trucks."""
+        if not self._pending:
+            return
+        free = [t for t in self._free_trucks() if t.alive]
+        if not free:
+            return
+        self._pending.sort(key=lambda tid: -self._tasks[tid].task.priority)
+        task_id = self._pending.pop(0)
+        try:
+            self._admit(len(free))
+        except Overloaded as exc:
+            self._fail(self._tasks[task_id], to_error(exc))
+            return
+        rec = self._tasks[task_id]
+        origin = resolve_point(self.terrain, rec.task.origin, field="origin")
+        options = self._options()
+        answers: dict[str, PlanOutcome] = {}
+        lock = threading.Lock()
+
+        def collect(truck_id: str) -> Callable[[PlanOutcome], None]:
+            def done(outcome: PlanOutcome) -> None:
+                with lock:
+                    answers[truck_id] = outcome
+                    complete = len(answers) == len(free)
+                if complete:
+                    self._inbox.put(("candidates", (task_id, dict(answers))))
+            return done
+
+        rec.status = "accepted"
+        for truck in free:
+            truck.task_id = task_id  # reserved while candidates are planned
+            self._submit(self.terrain, self._truck_cell(truck), origin,
+                         self.site.profile_for(truck.truck_id, loaded=False), options,
+                         collect(truck.truck_id))
+
+    def _handle_candidates(self, task_id: str, answers: dict[str, PlanOutcome]) -> None:
+        rec = self._tasks[task_id]
+        for truck_id in answers:
+            if self._trucks[truck_id].task_id == task_id:
+                self._trucks[truck_id].task_id = None
+        ok = {tid: o for tid, o in answers.items() if o.result is not None
+              and self._trucks[tid].alive}
+        if not ok:
+            errors = [o.error for o in answers.values() if o.error is not None]
+            self._fail(rec, errors[0] if errors else Error(
+                code=ErrorCode.UNREACHABLE, message="no alive truck can reach the origin"))
+            self._dispatch_pending()
+            return
+        best = min(ok, key=lambda tid: ok[tid].result.eta_s)  # type: ignore[union-attr]
+        self._assign(rec, self._trucks[best])
+        self._dispatch_pending()
+
+    def _assign(self, rec: _Task, truck: _Truck) -> None:
+        """Plan both legs for ``truck``: its position to the origin (empty), then the haul."""
+        self._admit(2)
+        task = rec.task
+        truck.task_id = task.task_id
+        rec.truck_id = truck.truck_id
+        origin = resolve_point(self.terrain, task.origin, field="origin")
+        destination = resolve_point(self.terrain, task.destination, field="destination")
+        rec.legs = [
+            _Leg(f"{task.task_id}.to_origin", task.task_id, truck.truck_id, "to_origin", origin,
+                 self.site.profile_for(truck.truck_id, loaded=False)),
+            _Leg(f"{task.task_id}.haul", task.task_id, truck.truck_id, "haul", destination,
+                 self.site.profile_for(truck.truck_id, loaded=True)),
+        ]
+        starts = [self._truck_cell(truck), origin]
+        for leg, start in zip(rec.legs, starts, strict=True):
+            self._plan_leg(leg, start)
+
+    def _plan_leg(self, leg: _Leg, start: Cell) -> None:
+        terrain = self.terrain
+        self._submit(terrain, start, leg.goal, leg.profile, self._options(),
+                     lambda outcome: self._inbox.put(("planned", (leg, terrain, outcome))))
+
+    def _handle_planned(self, leg: _Leg, terrain: Terrain, outcome: PlanOutcome) -> None:
+        rec = self._tasks.get(leg.task_id)
+        if rec is None or rec.status in ("failed", "done") or rec.truck_id != leg.truck_id:
+            return
+        if outcome.error is not None or outcome.result is None:
+            self._fail(rec, outcome.error or Error(code=ErrorCode.INTERNAL, message="no result"))
+            return
+        result = outcome.result
+        self.metrics.plan_done(result.plan_ms, result.nodes_expanded)
+        revision = leg.route.revision + 1 if leg.route is not None else 1
+        leg.route = self._route(result, route_id=leg.route_id, revision=revision,
+                                cache_hit=False, task_id=leg.task_id, truck_id=leg.truck_id,
+                                leg=leg.leg)
+        leg.cells = np.asarray(result.cells, dtype=np.int64)
+        self._versions.setdefault(terrain.version, terrain)
+        if revision == 1 and not all(leg.route is not None for leg in rec.legs):
+            return  # wait for the other leg before publishing either
+        if revision == 1:
+            rec.status = "planned"
+            rec.eta_s = sum(leg.route.eta_s for leg in rec.legs if leg.route)
+            self._publish_status(rec)
+            for each in rec.legs:
+                self._publish_route(each)
+            rec.status = "assigned"
+            self._publish_status(rec)
+        else:
+            self._publish_route(leg)
+        self._release_versions()
+
+    def _publish_route(self, leg: _Leg) -> None:
+        assert leg.route is not None
+        self.bus.put(self.keys.truck_route(leg.truck_id), encode(leg.route))
+        self.metrics.route_published()
+        log.info("route %s rev %d -> %s (task %s, terrain %s)", leg.route_id,
+                 leg.route.revision, leg.truck_id, leg.task_id, leg.route.terrain_version)
+
+    def _release_truck(self, rec: _Task) -> None:
+        if rec.truck_id is not None:
+            truck = self._trucks.get(rec.truck_id)
+            if truck is not None and truck.task_id == rec.task.task_id:
+                truck.task_id = None
+
+    def _handle_state(self, key: str, payload: bytes) -> None:
+        state = decode(TruckState, payload)
+        truck = self._trucks.get(state.truck_id)
+        if truck is None:
+            self.metrics.request("state", "unknown_truck")
+            return
+        was_new = truck.state is None
+        truck.state = state
+        rec = self._tasks.get(state.task_id) if state.task_id else None
+        if rec is not None and rec.status == "assigned" and state.status not in ("idle",):
+            rec.status = "in_progress"
+            self._publish_status(rec)
+        if was_new:
+            self._dispatch_pending()
+
+    def _handle_trip(self, key: str, payload: bytes) -> None:
+        trip = decode(TripReport, payload)
+        rec = self._tasks.get(trip.task_id) if trip.task_id else None
+        if rec is None or rec.truck_id != trip.truck_id:
+            self.metrics.request("trip", "unknown_task")
+            return
+        for leg in rec.legs:
+            if leg.route_id == trip.route_id:
+                leg.done = True
+        if trip.leg == "haul" and rec.status not in ("failed", "done"):
+            rec.status = "done"
+            self._release_truck(rec)
+            self._publish_status(rec)
+            self._release_versions()
+            self._dispatch_pending()
+
+    def _handle_truck_alive(self, key: str, alive: bool) -> None:
+        truck = self._trucks.get(key.rsplit("/", 1)[-1])
+        if truck is None:
+            return
+        truck.alive = alive
+        truck.was_alive |= alive
+        if alive:
+            self._dispatch_pending()
+        else:
+            log.info("truck %s offline", truck.truck_id)
+
+    def _handle_dispatcher_alive(self, key: str, alive: bool) -> None:
+        other = key.rsplit("/", 1)[-1]
+        if alive:
+            self._dispatchers.add(other)
+        elif other != self.dispatcher_id:
+            self._dispatchers.discard(other)
+
+    def _handle_terrain(self, key: str, payload: bytes) -> None:
+        try:
+            update = decode(TerrainUpdate, payload)
+            edit = apply_update(self.terrain, update)
+        except Exception as exc:
+            self._count_error("terrain", to_error(exc, context="terrain update"))
+            return
+        if not edit.changed.any():
+            self.metrics.request("terrain", "unchanged")
+            return
+        old = self.terrain
+        self.pool.set_terrain(edit.terrain)
+        self.terrain = edit.terrain
+        self._versions[edit.terrain.version] = edit.terrain
+        touched = _touching(edit.changed)
+        if all(op.op == "block" for op in update.ops):
+            kept, dropped = self.cache.carry_over(old.version, edit.terrain.version, touched)
+        else:  # an unblock or a new elevation may open better routes anywhere
+            kept, dropped = 0, self.cache.drop_version(old.version)
+        self.metrics.request("terrain", "applied")
+        log.info("terrain update %s: %s -> %s, %d cells changed; cached routes: %d kept, "
+                 "%d dropped", update.update_id, old.version, edit.terrain.version,
+                 int(edit.changed.sum()), kept, dropped)
+        self._replan_crossing(touched)
+        self._release_versions()
+
+    def _replan_crossing(self, touched: NDArray[np.bool_]) -> None:
+        for rec in self._tasks.values():
+            if rec.status not in ("planned", "assigned", "in_progress") or rec.truck_id is None:
+                continue
+            truck = self._trucks[rec.truck_id]
+            for i, leg in enumerate(rec.legs):
+                if leg.done or leg.cells is None:
+                    continue
+                if not touched[leg.cells[:, 1], leg.cells[:, 0]].any():
+                    continue
+                on_it = truck.state is not None and truck.state.route_id == leg.route_id
+                start = self._truck_cell(truck) if on_it or i == 0 else rec.legs[i - 1].goal
+                self._plan_leg(leg, start)
+
+    def _release_versions(self) -> None:
+        """Forget terrain versions that no live route names (the current one stays)."""
+        used = {self.terrain.version}
+        for rec in self._tasks.values():
+            if rec.status in ("planned", "assigned", "in_progress"):
+                used.update(leg.route.terrain_version for leg in rec.legs if leg.route)
+        for version in list(self._versions):
+            if version not in used:
+                del self._versions[version]
+
+    # -- metrics thread --------------------------------------------------------------
+    def _metrics_loop(self) -> None:
+        while not self._stopping.wait(self.metrics_interval_s):
+            try:
+                self.publish_metrics()
+            except Exception as exc:
+                to_error(exc, context="metrics")
+
+    def publish_metrics(self) -> None:
+        self.metrics.set_queue_depth(self.pool.in_flight())
+        self.metrics.set_trucks_alive(sum(t.alive for t in self._trucks.values()))
+        self.metrics.set_tasks_active(sum(r.status in ("accepted", "planned", "assigned",
+                                                       "in_progress")
+                                          for r in list(self._tasks.values())))
+        snap = self.metrics.snapshot(self.header(), self.terrain.version, self.pool.workers)
+        self.bus.put(self.keys.metrics(self.dispatcher_id), encode(snap))
+
+    @property
+    def terrain_versions(self) -> tuple[str, ...]:
+        """Versions still held: the current one and those live routes name."""
+        return tuple(self._versions)
+
+
+def _touching(changed: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """Changed cells and their 8 neighbours: a diagonal move past a changed corner is affected."""
+    out = changed.copy()
+    out[1:, :] |= changed[:-1, :]
+    out[:-1, :] |= changed[1:, :]
+    out2 = out.copy()
+    out2[:, 1:] |= out[:, :-1]
+    out2[:, :-1] |= out[:, 1:]
+    return out2

@@ -1,0 +1,349 @@
+"""Sites: the built-in demo, site files from TOML (good and bad), profiles, trucks, points."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dispatcher.protocol import ErrorCode, Point
+from dispatcher.site import (
+    PlannerDefaults,
+    Site,
+    SiteError,
+    TruckSpec,
+    builtin_site,
+    load_site,
+    resolve_point,
+)
+from dispatcher.wire_errors import BadRequest, to_error
+from planner import PlanOptions, Terrain, VehicleProfile, plan
+from planner.errors import InvalidOptions, OutOfBounds, TerrainError, UnknownLocation
+from planner.loaders import save_npz
+from planner.synthetic import builtin_terrain
+
+DEMO_TOML = Path(__file__).resolve().parents[2] / "deploy" / "sites" / "demo.toml"
+
+
+@pytest.fixture(scope="module")
+def demo() -> Site:
+    return builtin_site("demo")
+
+
+def write(tmp_path: Path, text: str, name: str = "site.toml") -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+def small_terrain_file(tmp_path: Path) -> Path:
+    """A 6 x 8 ramp-free terrain with two locations, saved as the native .npz bundle."""
+    z = np.add.outer(np.arange(6) * 0.1, np.arange(8) * 0.05)
+    t = Terrain(z, cell_x=2.0, cell_y=2.0, locations={"a": (0, 0), "b": (7, 5)})
+    path = tmp_path / "terrain" / "small.npz"
+    path.parent.mkdir()
+    save_npz(t, path)
+    return path
+
+
+# -- the built-in demo site -------------------------------------------------------------
+def test_builtin_demo_site(demo: Site) -> None:
+    assert demo.name == "demo"
+    assert demo.terrain is builtin_terrain("demo")
+    assert [t.truck_id for t in demo.fleet] == [f"truck-{i}" for i in range(1, 13)]
+    assert {t.start for t in demo.fleet} == {"park"}
+    assert {t.payload_t for t in demo.fleet} == {220.0}
+    assert {t.profile for t in demo.fleet} == {"default"}
+    assert demo.profiles["loaded"] == VehicleProfile()
+    assert demo.profiles["empty"] == VehicleProfile().empty()
+    assert demo.planner == PlannerDefaults()
+    assert dict(demo.shift) == {}
+
+
+def test_demo_toml_equals_builtin(demo: Site) -> None:
+    site = load_site(DEMO_TOML)
+    assert site.name == demo.name
+    assert site.terrain.version == demo.terrain.version
+    assert site.fleet == demo.fleet
+    assert dict(site.profiles) == dict(demo.profiles)
+    assert site.planner == demo.planner
+    assert dict(site.shift) == {}
+
+
+def test_load_site_by_name_and_unknown_name() -> None:
+    assert load_site("demo").terrain.version == builtin_terrain("demo").version
+    with pytest.raises(SiteError, match=r"unknown site 'moon'.*demo"):
+        load_site("moon")
+    with pytest.raises(SiteError, match="unknown built-in site 'moon'"):
+        builtin_site("moon")
+
+
+def test_profile_lookup_and_unknown_profile(demo: Site) -> None:
+    assert demo.profile("empty").loaded is False
+    assert demo.profile("loaded").name == "loaded"
+    with pytest.raises(BadRequest) as info:
+        demo.profile("hover")
+    assert info.value.field == "profile"
+    assert "empty" in info.value.message and "loaded" in info.value.message
+    err = to_error(info.value)
+    assert err.code == ErrorCode.BAD_REQUEST and err.field == "profile"
+
+
+def test_truck_lookup(demo: Site) -> None:
+    assert demo.truck("truck-7") == TruckSpec("truck-7", "park", 220.0)
+    assert demo.profile_for("truck-7", loaded=True) is demo.profiles["loaded"]
+    assert demo.profile_for("truck-7", loaded=False) is demo.profiles["empty"]
+    with pytest.raises(BadRequest) as info:
+        demo.truck("truck-99")
+    assert info.value.field == "truck_id"
+    assert "truck-1" in info.value.message
+
+
+def test_resolve_points(demo: Site) -> None:
+    t = demo.terrain
+    assert demo.resolve(Point(location="crusher"), "goal") == t.locations["crusher"]
+    assert demo.resolve(Point(cell=(3, 4)), "start") == (3, 4)
+    x, y, _ = t.world(10, 20)
+    assert demo.resolve(Point(x=x + 0.4 * t.cell_x, y=y - 0.4 * t.cell_y), "start") == (10, 20)
+    with pytest.raises(UnknownLocation) as unknown:
+        demo.resolve(Point(location="nowhere"), "goal")
+    assert unknown.value.field == "goal"
+    with pytest.raises(OutOfBounds) as off:
+        demo.resolve(Point(cell=(t.cols, 0)), "start")
+    assert off.value.field == "start"
+    with pytest.raises(OutOfBounds):
+        demo.resolve(Point(x=-1e4, y=0.0), "start")
+    # against another terrain (e.g. after an update)
+    other = Terrain(np.zeros((2, 2)), locations={"crusher": (1, 1)})
+    assert demo.resolve(Point(location="crusher"), "goal", terrain=other) == (1, 1)
+    assert resolve_point(other, Point(cell=(0, 1)), field="start") == (0, 1)
+
+
+def test_planner_defaults_options() -> None:
+    d = PlannerDefaults(algorithm="astar", alpha=0.5, heuristic="eq7", max_expansions=1000,
+                        max_time_s=1.5)
+    o = d.options()
+    assert (o.algorithm, o.alpha, o.max_expansions, o.max_time_s) == ("astar", 0.5, 1000, 1.5)
+    # another algorithm without alpha: that algorithm's own default, not the site's alpha
+    assert d.options(algorithm="exact").alpha is None
+    assert d.options(alpha="dynamic").effective_alpha == "dynamic"
+    assert d.options(max_expansions=7).max_expansions == 7
+    with pytest.raises(InvalidOptions):
+        PlannerDefaults(algorithm="exact", alpha=0.5)
+    with pytest.raises(InvalidOptions):
+        PlannerDefaults(max_time_s=0)
+
+
+def test_site_checks_its_parts() -> None:
+    t = Terrain(np.zeros((3, 3)), locations={"p": (0, 0)})
+    loaded = VehicleProfile()
+    pair = {"loaded": loaded, "empty": loaded.empty()}
+    with pytest.raises(SiteError, match="lacks the 'empty'"):
+        Site("s", t, {"loaded": loaded})
+    with pytest.raises(SiteError, match="listed twice"):
+        Site("s", t, pair, fleet=(TruckSpec("a", "p", 1.0), TruckSpec("a", "p", 1.0)))
+    with pytest.raises(SiteError, match="unknown location 'q'"):
+        Site("s", t, pair, fleet=(TruckSpec("a", "q", 1.0),))
+    with pytest.raises(SiteError, match="needs profile 'big'"):
+        Site("s", t, pair, fleet=(TruckSpec("a", "p", 1.0, profile="big"),))
+    with pytest.raises(SiteError, match="not a valid id"):
+        Site("bad/site", t, pair)
+    # profiles are stored under their keys' names, read-only
+    site = Site("s", t, {"loaded": dataclasses.replace(loaded, name="x"), "empty": loaded.empty()})
+    assert site.profiles["loaded"].name == "loaded"
+    with pytest.raises(TypeError):
+        site.profiles["new"] = loaded  # type: ignore[index]
+
+
+# -- site files -------------------------------------------------------------------------------
+def test_site_file_with_terrain_file_fleet_entries_and_profiles(tmp_path: Path) -> None:
+    terrain_path = small_terrain_file(tmp_path)
+    path = write(tmp_path, f"""
+name = "quarry-7"
+
+[terrain]
+file = "{terrain_path.relative_to(tmp_path).as_posix()}"
+cell_size = 3.0
+
+[locations]
+c = [4, 2]
+b = [6, 5]          # overrides the terrain's own b
+
+[truck]
+payload_kg = 100000.0
+grade_limit = 0.12
+
+[profiles.small]
+payload_kg = 50000.0
+power_w = 900000.0
+
+[[fleet]]
+truck_id = "t1"
+start = "a"
+
+[[fleet]]
+truck_id = "t2"
+start = "c"
+payload_t = 40.5
+profile = "small"
+
+[planner]
+algorithm = "exact"
+max_expansions = 5000
+max_time_s = 0.5
+
+[shift]
+hours = 8
+shovels = ["a", "c"]
+""")
+    site = load_site(path)
+    assert site.name == "quarry-7"
+    t = site.terrain
+    assert t.shape == (6, 8) and t.cell_x == t.cell_y == 3.0
+    assert dict(t.locations) == {"a": (0, 0), "b": (6, 5), "c": (4, 2)}
+    loaded, empty = site.profiles["loaded"], site.profiles["empty"]
+    assert loaded == VehicleProfile(payload_kg=100000.0, grade_limit=0.12)
+    assert empty == loaded.empty()
+    small = site.profiles["small"]
+    assert (small.payload_kg, small.power_w, small.grade_limit, small.loaded) == (
+        50000.0, 900000.0, 0.12, True)  # unset fields come from [truck]
+    assert site.profiles["small-empty"] == dataclasses.replace(small, loaded=False,
+                                                               name="small-empty")
+    assert site.fleet == (TruckSpec("t1", "a", 100.0), TruckSpec("t2", "c", 40.5, "small"))
+    assert site.profile_for("t2", loaded=False).name == "small-empty"
+    assert site.planner == PlannerDefaults(algorithm="exact", max_expansions=5000,
+                                           max_time_s=0.5)
+    assert dict(site.shift) == {"hours": 8, "shovels": ["a", "c"]}
+    # the site plans
+    r = plan(t, "a", "c", site.profile("loaded"), site.planner.options())
+    assert r.cells[0] == (0, 0) and r.cells[-1] == (4, 2) and r.optimal
+
+
+def test_site_file_numbered_fleet_and_name_from_stem(tmp_path: Path) -> None:
+    path = write(tmp_path, """
+[terrain]
+builtin = "demo"
+
+[fleet]
+count = 3
+prefix = "haul-"
+first = 10
+start = "crusher"
+""", name="north-pit.toml")
+    site = load_site(str(path))
+    assert site.name == "north-pit"
+    assert [t.truck_id for t in site.fleet] == ["haul-10", "haul-11", "haul-12"]
+    assert {(t.start, t.payload_t) for t in site.fleet} == {("crusher", 220.0)}
+    assert site.terrain.version == builtin_terrain("demo").version
+
+
+def test_site_file_synthetic_terrain(tmp_path: Path) -> None:
+    path = write(tmp_path, """
+[terrain.synthetic]
+size = 80
+cell_size = 4.0
+seed = 3
+""")
+    site = load_site(path)
+    assert site.terrain.shape == (80, 80)
+    assert "crusher" in site.terrain.locations
+    assert site.fleet == ()
+
+
+def test_site_file_explicit_loaded_and_empty_profiles(tmp_path: Path) -> None:
+    path = write(tmp_path, """
+[terrain]
+builtin = "demo"
+
+[profiles.loaded]
+payload_kg = 150000.0
+
+[profiles.empty]
+top_speed_mps = 12.0
+""")
+    site = load_site(path)
+    assert site.profiles["loaded"].payload_kg == 150000.0 and site.profiles["loaded"].loaded
+    assert site.profiles["empty"].top_speed_mps == 12.0 and not site.profiles["empty"].loaded
+
+
+BAD_FILES = [
+    ("terrain = [", "not valid TOML"),
+    ('[terrain]\nbuiltin = "demo"\n[trucks]\n', "top level: unknown key 'trucks'"),
+    ("name = 'x'\n", "[terrain]: give exactly one of"),
+    ('[terrain]\nbuiltin = "demo"\nfile = "a.npy"\n', "found builtin, file"),
+    ('[terrain]\nbuiltin = "moon"\n', "[terrain] builtin: unknown built-in terrain 'moon'"),
+    ('[terrain]\nbuiltin = "demo"\ncell_size = 2.0\n', "[terrain]: unknown key 'cell_size'"),
+    ('[terrain]\nfile = "missing.npy"\ncell_size = 2.0\n', "[terrain] file: "),
+    ('[terrain]\nbuiltin = "demo"\n[locations]\nfar = [500, 3]\n',
+     "[locations] far: cell (500, 3) is outside the grid"),
+    ('[terrain]\nbuiltin = "demo"\n[locations]\nodd = [1, 2, 3]\n',
+     "[locations] odd: must be [col, row]"),
+    ('[terrain]\nbuiltin = "demo"\n[locations]\nhalf = [1.5, 2]\n',
+     "[locations] half: must be a whole number"),
+    ('[terrain]\nbuiltin = "demo"\n[truck]\npower_w = -1.0\n',
+     "[truck] power_w: vehicle profile power_w must be a positive number"),
+    ('[terrain]\nbuiltin = "demo"\n[truck]\nhorsepower = 2000\n',
+     "[truck]: unknown key 'horsepower'"),
+    ('[terrain]\nbuiltin = "demo"\n[truck]\npayload_kg = "lots"\n',
+     "[truck] payload_kg: must be a number"),
+    ('[terrain]\nbuiltin = "demo"\n[profiles.empty]\nloaded = true\n',
+     "[profiles.empty] loaded: profile 'empty' must have loaded = false"),
+    ('[terrain]\nbuiltin = "demo"\n[[fleet]]\nstart = "park"\n', "[[fleet]] #1: needs 'truck_id'"),
+    ('[terrain]\nbuiltin = "demo"\n[[fleet]]\ntruck_id = "t1"\nstart = "mars"\n',
+     "truck 't1' starts at unknown location 'mars'"),
+    ('[terrain]\nbuiltin = "demo"\n[[fleet]]\ntruck_id = "t1"\nstart = "park"\n'
+     '[[fleet]]\ntruck_id = "t1"\nstart = "park"\n', "truck 't1' is listed twice"),
+    ('[terrain]\nbuiltin = "demo"\n[[fleet]]\ntruck_id = "t1"\nstart = "park"\nprofile = "big"\n',
+     "[[fleet]] #1 profile: unknown profile 'big'"),
+    ('[terrain]\nbuiltin = "demo"\n[[fleet]]\ntruck_id = "t/1"\nstart = "park"\n',
+     "truck_id 't/1' is not a valid id"),
+    ('[terrain]\nbuiltin = "demo"\n[fleet]\ncount = 2\n', "[fleet]: needs 'start'"),
+    ('[terrain]\nbuiltin = "demo"\n[fleet]\ncount = -2\nstart = "park"\n', "[fleet]: count"),
+    ('[terrain]\nbuiltin = "demo"\n[planner]\nalgorithm = "dijkstra"\n',
+     "[planner] algorithm: must be one of astar"),
+    ('[terrain]\nbuiltin = "demo"\n[planner]\nalgorithm = "exact"\nalpha = 0.5\n',
+     "[planner] alpha: the exact algorithm"),
+    ('[terrain]\nbuiltin = "demo"\n[planner]\nbudget = 5\n', "[planner]: unknown key 'budget'"),
+    ('name = "a b"\n[terrain]\nbuiltin = "demo"\n', "name: site name 'a b' is not a valid id"),
+    ('[terrain]\nbuiltin = "demo"\nshift = 3\n', "[terrain]: unknown key 'shift'"),
+    ('shift = 3\n[terrain]\nbuiltin = "demo"\n', "[shift]: must be a table"),
+]
+
+
+@pytest.mark.parametrize(("text", "message"), BAD_FILES, ids=[m for _, m in BAD_FILES])
+def test_bad_site_files_name_the_file_and_key(tmp_path: Path, text: str, message: str) -> None:
+    path = write(tmp_path, text)
+    with pytest.raises(SiteError) as info:
+        load_site(path)
+    assert str(info.value).startswith(f"{path}: "), str(info.value)
+    assert message in str(info.value)
+    assert isinstance(info.value, ValueError)
+
+
+def test_missing_terrain_file_chains_the_terrain_error(tmp_path: Path) -> None:
+    path = write(tmp_path, '[terrain]\nfile = "nope.npy"\ncell_size = 2.0\n')
+    with pytest.raises(SiteError) as info:
+        load_site(path)
+    assert isinstance(info.value.__cause__, TerrainError)
+    assert "nope.npy" in str(info.value)
+
+
+def test_missing_and_unreadable_site_files(tmp_path: Path) -> None:
+    with pytest.raises(SiteError, match="no such site file"):
+        load_site(tmp_path / "absent.toml")
+    with pytest.raises(SiteError, match="is a directory"):
+        load_site(tmp_path)
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes(b'name = "caf\xe9"\n')
+    with pytest.raises(SiteError, match="not UTF-8"):
+        load_site(bad)
+
+
+def test_the_demo_site_plans_with_its_defaults(demo: Site) -> None:
+    options = demo.planner.options(max_expansions=demo.planner.max_expansions)
+    assert isinstance(options, PlanOptions)
+    r = plan(demo.terrain, demo.fleet[0].start, "shovel-1", demo.profile("empty"), options)
+    assert r.cells[0] == demo.terrain.locations["park"]
+    assert r.profile == "empty"
