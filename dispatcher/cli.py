@@ -444,8 +444,77 @@ def _add_verbose(p: argparse.ArgumentParser, default: object = argparse.SUPPRESS
                    help="log progress to stderr (-vv for debug)")
 
 
-_SUBCOMMANDS: tuple[Callable[[_Subparsers], None], ...] = (_add_plan, _add_matrix)
-"""Each adds one subcommand; later: serve, sim, dashboard, demo."""
+def _cmd_serve(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    from pydantic import ValidationError
+
+    from dispatcher.app import Service
+    from dispatcher.settings import SettingsFileError, build_settings
+    from dispatcher.site import SiteError
+
+    flags = {"site": args.site, "prefix": args.prefix, "dispatcher_id": args.dispatcher_id,
+             "zenoh_mode": args.mode, "listen": args.listen, "connect": args.connect,
+             "workers": args.workers, "queue_bound": args.queue_bound,
+             "metrics_port": args.metrics_port, "plan_timeout_s": args.plan_timeout}
+    try:
+        settings = build_settings(flags, settings_file=args.settings)
+    except (ValidationError, SettingsFileError) as exc:
+        print(f"{PROG}: error [bad_request]: settings: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        service = Service(settings)
+    except (SiteError, ConnectionError, ValueError) as exc:
+        print(f"{PROG}: error [bad_request]: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    with service:
+        where = ", ".join(settings.listen or settings.connect)
+        _out(f"dispatcher {settings.dispatcher_id} serving site {service.site.name} "
+             f"(terrain {service.site.terrain.version}) on {where} as {settings.zenoh_mode}; "
+             f"{service.pool.workers if service.pool else 0} planning workers")
+        if service.metrics_server is not None:
+            _out(f"metrics at {service.metrics_server.url}")
+        sys.stdout.flush()
+        service.run(stop)
+    _out("stopped")
+    return 0
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split())
+
+
+def _add_serve(subparsers: _Subparsers) -> None:
+    p = subparsers.add_parser(
+        "serve", help="run the dispatcher over Zenoh",
+        description="Run the dispatcher: route requests, haul tasks and terrain updates over "
+                    "Zenoh. Starts an embedded Zenoh router on --listen unless --connect is "
+                    "given. Settings: flags > PITDISPATCH_* environment > --settings file. "
+                    "Stops cleanly on SIGINT/SIGTERM.")
+    p.add_argument("--site", help="built-in site name or site .toml file (default demo)")
+    p.add_argument("--settings", help="settings file (.toml or .json)")
+    p.add_argument("--prefix", help="key prefix (default mine)")
+    p.add_argument("--dispatcher-id", help="this dispatcher's id (default dispatcher-1)")
+    p.add_argument("--mode", choices=("router", "peer", "client"),
+                   help="Zenoh mode (default router; client when --connect is given)")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="Zenoh listen endpoint, repeatable (default tcp/127.0.0.1:7447)")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="Zenoh router to connect to, repeatable")
+    p.add_argument("--workers", type=int, help="planning worker processes (0: threads)")
+    p.add_argument("--queue-bound", type=int, help="plans in flight before 'overloaded'")
+    p.add_argument("--plan-timeout", type=float, metavar="S", help="search time limit")
+    p.add_argument("--metrics-port", type=int, help="serve Prometheus /metrics on this port")
+    _add_verbose(p)
+    p.set_defaults(handler=_cmd_serve)
+
+
+_SUBCOMMANDS: tuple[Callable[[_Subparsers], None], ...] = (_add_plan, _add_matrix, _add_serve)
+"""Each adds one subcommand; later: sim, dashboard, demo."""
 
 
 def build_parser() -> argparse.ArgumentParser:

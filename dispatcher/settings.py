@@ -6,7 +6,7 @@ Sources, highest precedence first:
    flags the user gave; :func:`build_settings` drops the ones left at None);
 2. **environment**: ``PITDISPATCH_<FIELD>`` (case-insensitive), e.g.
    ``PITDISPATCH_WORKERS=4``. Endpoint lists take a JSON array or a
-   comma-separated string: ``PITDISPATCH_CONNECT=tcp/10.0.0.5:7447,tcp/10.0.0.6:7447``;
+   comma-separated string: ``PITDISPATCH_CONNECT=tcp/127.0.0.1:7447,tcp/127.0.0.1:7448``;
 3. **settings file**: TOML (``.toml``) or JSON (``.json``) with the same field
    names at the top level, named by ``settings_file`` (a flag) or
    ``PITDISPATCH_SETTINGS_FILE``. Unknown keys are errors;
@@ -222,9 +222,9 @@ def zenoh_config_json(settings: ServiceSettings) -> dict[str, Any]:
     defaults, which listen on all interfaces, never apply) and turns multicast
     scouting off. Use it as ``zenoh.Config.from_json5(json.dumps(d))``.
 
-    >>> d = zenoh_config_json(ServiceSettings(connect=["tcp/10.0.0.5:7447"], workers=0))
+    >>> d = zenoh_config_json(ServiceSettings(connect=["tcp/127.0.0.1:7447"], workers=0))
     >>> d["mode"], d["connect"], d["scouting"]
-    ('client', {'endpoints': ['tcp/10.0.0.5:7447']}, {'multicast': {'enabled': False}})
+    ('client', {'endpoints': ['tcp/127.0.0.1:7447']}, {'multicast': {'enabled': False}})
     """
     return {
         "mode": settings.zenoh_mode,

@@ -57,13 +57,13 @@ def test_environment_variables(monkeypatch: pytest.MonkeyPatch) -> None:
     assert s.zenoh_mode == "router"
 
 
-@pytest.mark.parametrize("value", ["tcp/10.0.0.5:7447,tcp/10.0.0.6:7447",
-                                   '["tcp/10.0.0.5:7447", "tcp/10.0.0.6:7447"]',
-                                   " tcp/10.0.0.5:7447 , tcp/10.0.0.6:7447 "])
+@pytest.mark.parametrize("value", ["tcp/127.0.0.5:7447,tcp/127.0.0.6:7447",
+                                   '["tcp/127.0.0.5:7447", "tcp/127.0.0.6:7447"]',
+                                   " tcp/127.0.0.5:7447 , tcp/127.0.0.6:7447 "])
 def test_connect_from_env_as_list_or_commas(monkeypatch: pytest.MonkeyPatch, value: str) -> None:
     monkeypatch.setenv("PITDISPATCH_CONNECT", value)
     s = ServiceSettings()
-    assert s.connect == ["tcp/10.0.0.5:7447", "tcp/10.0.0.6:7447"]
+    assert s.connect == ["tcp/127.0.0.5:7447", "tcp/127.0.0.6:7447"]
     assert s.zenoh_mode == "client" and s.listen == []
 
 
@@ -75,11 +75,11 @@ def test_bad_environment_value(monkeypatch: pytest.MonkeyPatch) -> None:
 
 def test_toml_and_json_files(tmp_path: Path) -> None:
     toml = tmp_path / "serve.toml"
-    toml.write_text('dispatcher_id = "d-7"\nworkers = 2\nconnect = ["tcp/10.1.1.1:7447"]\n'
+    toml.write_text('dispatcher_id = "d-7"\nworkers = 2\nconnect = ["tcp/127.0.1.1:7447"]\n'
                     "metrics_port = 9200\n")
     s = ServiceSettings(settings_file=toml)
     assert (s.dispatcher_id, s.workers, s.metrics_port) == ("d-7", 2, 9200)
-    assert s.connect == ["tcp/10.1.1.1:7447"] and s.zenoh_mode == "client"
+    assert s.connect == ["tcp/127.0.1.1:7447"] and s.zenoh_mode == "client"
     assert s.settings_file == toml
     js = tmp_path / "serve.json"
     js.write_text(json.dumps({"prefix": "quarry", "cache_entries": 0, "zenoh_mode": "peer",
@@ -136,18 +136,18 @@ def test_bad_value_in_file_is_a_validation_error(tmp_path: Path) -> None:
 
 def test_zenoh_modes() -> None:
     # connect given: client, and no listen unless asked
-    s = ServiceSettings(connect=["tcp/10.0.0.5:7447"])
+    s = ServiceSettings(connect=["tcp/127.0.0.5:7447"])
     assert (s.zenoh_mode, s.listen) == ("client", [])
     # a client cannot listen
     with pytest.raises(ValidationError, match="cannot listen"):
-        ServiceSettings(connect=["tcp/10.0.0.5:7447"], listen=["tcp/127.0.0.1:7448"])
+        ServiceSettings(connect=["tcp/127.0.0.5:7447"], listen=["tcp/127.0.0.1:7448"])
     # a client needs a router to connect to
     with pytest.raises(ValidationError, match="needs connect endpoints"):
         ServiceSettings(zenoh_mode="client")
     # a router linked to another router: listens only where asked
-    s = ServiceSettings(zenoh_mode="router", connect=["tcp/10.0.0.5:7447"])
+    s = ServiceSettings(zenoh_mode="router", connect=["tcp/127.0.0.5:7447"])
     assert (s.zenoh_mode, s.listen) == ("router", [])
-    s = ServiceSettings(zenoh_mode="peer", connect=["tcp/10.0.0.5:7447"],
+    s = ServiceSettings(zenoh_mode="peer", connect=["tcp/127.0.0.5:7447"],
                         listen=["tcp/127.0.0.1:7448"])
     assert (s.zenoh_mode, s.listen) == ("peer", ["tcp/127.0.0.1:7448"])
     with pytest.raises(ValidationError, match="reaches nobody"):
@@ -157,7 +157,7 @@ def test_zenoh_modes() -> None:
 
 
 @pytest.mark.parametrize("endpoint", [
-    "tcp/127.0.0.1:7447", "tcp/localhost:7447", "udp/10.0.0.1:7447", "tls/router.mine.local:7447",
+    "tcp/127.0.0.1:7447", "tcp/localhost:7447", "udp/127.0.0.1:7447", "tls/router.mine.local:7447",
     "quic/[::1]:7447", "tcp/[fe80::1%eth0]:7447", "ws/127.0.0.1:8080",
     "tcp/127.0.0.1:7447#iface=lo", "unixsock-stream//tmp/zenoh.sock"])
 def test_good_endpoints(endpoint: str) -> None:
@@ -199,9 +199,9 @@ def test_zenoh_config_router_default() -> None:
 
 
 def test_zenoh_config_client_and_peer() -> None:
-    cfg = zenoh_config_json(ServiceSettings(connect=["tcp/10.0.0.5:7447", "tcp/10.0.0.6:7447"]))
+    cfg = zenoh_config_json(ServiceSettings(connect=["tcp/127.0.0.5:7447", "tcp/127.0.0.6:7447"]))
     assert cfg["mode"] == "client"
-    assert cfg["connect"] == {"endpoints": ["tcp/10.0.0.5:7447", "tcp/10.0.0.6:7447"]}
+    assert cfg["connect"] == {"endpoints": ["tcp/127.0.0.5:7447", "tcp/127.0.0.6:7447"]}
     assert cfg["listen"] == {"endpoints": []}  # explicit: Zenoh's defaults never apply
     assert cfg["scouting"]["multicast"]["enabled"] is False
     cfg = zenoh_config_json(ServiceSettings(zenoh_mode="peer", listen=["tcp/127.0.0.1:0"]))
