@@ -62,8 +62,8 @@ def map_3d(res: dict[str, Any], m: dict[str, Any], out: Path) -> Path:
             ax.scatter(bx, by, z[by, bx] + 0.5, color="black", marker="s", s=9,
                        depthshade=False, label="obstacle", zorder=2)
         p = _path_xyz(route[alg]["cells"], z)
-        ax.plot(opt[:, 0], opt[:, 1], opt[:, 2] + 1.2, color="white", linestyle="--",
-                linewidth=1.4, label="optimum (exact)", zorder=9)
+        ax.plot(opt[:, 0], opt[:, 1], opt[:, 2] + 1.2, color="black", linestyle="--",
+                linewidth=1.2, label="optimum (exact)", zorder=9)
         ax.plot(p[:, 0], p[:, 1], p[:, 2] + 1.5, color=COLOURS[alg], linewidth=2.4,
                 label=NAMES[alg], zorder=10)
         ax.scatter(*p[0, :2], p[0, 2] + 2, color="yellow", edgecolor="black", s=60,
@@ -91,8 +91,8 @@ def map_3d(res: dict[str, Any], m: dict[str, Any], out: Path) -> Path:
     ax.clabel(cs, fontsize=6, fmt="%d m")
     for alg in ("exact", "astar", "bidirectional", "improved"):
         p = _path_xyz(route[alg]["cells"], z)
-        ax.plot(p[:, 0], p[:, 1], color=COLOURS[alg] if alg != "exact" else "white",
-                linewidth=3.0 if alg == "exact" else 1.6, linestyle=":" if alg == "exact"
+        ax.plot(p[:, 0], p[:, 1], color=COLOURS[alg] if alg != "exact" else "black",
+                linewidth=3.0 if alg == "exact" else 1.6, linestyle="--" if alg == "exact"
                 else "-", label=NAMES[alg])
     ax.plot(*opt[0, :2], "o", color="yellow", markeredgecolor="black")
     ax.plot(*opt[-1, :2], "o", color="lime", markeredgecolor="black")
@@ -170,19 +170,21 @@ def pit(res: dict[str, Any], m: dict[str, Any], out: Path) -> Path:
     for alg in ("exact", "astar", "bidirectional", "improved"):
         c = np.asarray(route[alg]["cells"], dtype=float)
         r = route[alg]
-        ax.plot(c[:, 0] * t.cell_x, c[:, 1] * t.cell_y, color=COLOURS[alg],
-                linewidth=1.3 if alg != "exact" else 3.0,
-                linestyle="-" if alg != "exact" else ":",
-                label=f"{NAMES[alg]}: {r['nodes']:,} nodes, +{r['gap_pct']:.1f} %")
-    for name, (c, r) in t.locations.items():
-        ax.plot(c * t.cell_x, r * t.cell_y, marker="^", color="black", markeredgecolor="white")
-        ax.annotate(name, (c * t.cell_x, r * t.cell_y), xytext=(4, 4),
+        ax.plot(c[:, 0] * t.cell_x, c[:, 1] * t.cell_y,
+                color=COLOURS[alg] if alg != "exact" else "black",
+                linewidth=1.3 if alg != "exact" else 3.2,
+                linestyle="-" if alg != "exact" else "--",
+                label=f"{NAMES[alg]}: {r['nodes']:,} nodes, cost +{r['gap_pct']:.1f} %")
+    for name, (col, row) in t.locations.items():
+        ax.plot(col * t.cell_x, row * t.cell_y, marker="^", color="black",
+                markeredgecolor="white")
+        ax.annotate(name, (col * t.cell_x, row * t.cell_y), xytext=(4, 4),
                     textcoords="offset points", fontsize=8)
     ax.set_title(f"{rt['label']} on the {m['rows']}² pit ({m['cell_m']:g} m cells)",
                  fontsize=10)
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.legend(loc="lower center", bbox_to_anchor=(0.5, -0.3), fontsize=8, ncols=2)
+    ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.1), fontsize=8, ncols=2)
     ax2 = fig.add_subplot(1, 2, 2)
     algs = ("astar", "bidirectional", "improved", "exact")
     x = np.arange(len(m["routes"]))
@@ -221,7 +223,7 @@ def pairs(res: dict[str, Any], out: Path) -> Path:
                 ax.axvline(1 - 0.6628, color="#d62728", linestyle="--", linewidth=0.8,
                            label="paper's claim vs A* (-66 %)")
                 ax.legend(fontsize=7, loc="lower right")
-            ax.set_xlabel(ylabel)
+            ax.set_xlabel(f"{ylabel}; box: quartiles, line: median, triangle: mean")
             ax.tick_params(axis="y", labelsize=7)
             ax.grid(axis="x", alpha=0.3)
             name = ("paper map 50²" if m["map"] == "paper50" else f"pit {m['rows']}²")

@@ -72,10 +72,11 @@ def _sweep(m: dict[str, Any]) -> str:
                     body)
 
 
-def _table2(m: dict[str, Any], paper: dict[str, list[tuple[int, int, float]]] | None) -> str:
+def _table2(m: dict[str, Any], paper: dict[str, list[tuple[int, int, float]]] | None,
+            table: str = "base") -> str:
     body = []
     for alg in ALGS:
-        for i, (rt, row) in enumerate(zip(m["routes"], m["fixed"]["base"], strict=True)):
+        for i, (rt, row) in enumerate(zip(m["routes"], m["fixed"][table], strict=True)):
             r = row[alg]
             p = paper.get(alg, [None] * 4)[i] if paper else None
             body.append([f"`{alg}`", rt["label"], fmt(p and p[0], "d"), fmt(p and p[1], "d"),
@@ -92,36 +93,38 @@ def _table2(m: dict[str, Any], paper: dict[str, list[tuple[int, int, float]]] | 
 
 def _totals(m: dict[str, Any], paper: dict[str, list[tuple[int, int, float]]] | None) -> str:
     summ = m["fixed_summary"]["base"]
+    tot: dict[str, tuple[float, float]] = {
+        alg: (float(sum(x[1] for x in rows)), float(sum(x[2] for x in rows)))
+        for alg, rows in (paper or {}).items()}
+
+    def red(alg: str, ref: str, k: int) -> float | None:
+        if alg not in tot or ref not in tot or alg == ref or (ref == "bidirectional"
+                                                              and alg == "astar"):
+            return None
+        return (1 - tot[alg][k] / tot[ref][k]) * 100
+
     body = []
     for alg in ALGS:
         s = summ[alg]
         nodes_total = sum(row[alg]["nodes"] for row in m["fixed"]["base"])
-        p = paper.get(alg) if paper else None
-        pn = sum(x[1] for x in p) if p else None
-        ps = sum(x[2] for x in p) if p else None
-        pa = paper["astar"] if paper else None
-        pb = paper["bidirectional"] if paper else None
-        red = (lambda x, ref: (1 - x / ref) * 100 if ref else None)
-        body.append([f"`{alg}`",
-                     fmt(pn, ","), fmt(ps, ".2f"),
-                     _pct(red(pn, sum(x[1] for x in pa)) if p and alg != "astar" else None),
-                     _pct(red(ps, sum(x[2] for x in pa)) if p and alg != "astar" else None),
-                     _pct(red(pn, sum(x[1] for x in pb)) if p and alg not in
-                          ("astar", "bidirectional") else None),
-                     _pct(red(ps, sum(x[2] for x in pb)) if p and alg not in
-                          ("astar", "bidirectional") else None),
+        pn, ps = tot.get(alg, (None, None))
+        body.append([f"`{alg}`", fmt(pn, ",.0f"), fmt(ps, ".2f"),
+                     fmt(ps / pn * 1e3 if pn and ps else None, ".1f"),
+                     _pct(red(alg, "astar", 0)), _pct(red(alg, "astar", 1)),
+                     _pct(red(alg, "bidirectional", 0)), _pct(red(alg, "bidirectional", 1)),
                      fmt(nodes_total, ","), fmt_ms(s["ms_sum"]),
+                     fmt(nodes_total / s["ms_sum"] / 1e3 if s["ms_sum"] else None, ".2f"),
                      _pct(s.get("nodes_red_vs_astar_total")),
                      _pct(s.get("time_red_vs_astar_total")),
                      _pct(s.get("nodes_red_vs_bidirectional_total")),
                      _pct(s.get("time_red_vs_bidirectional_total")),
                      _pct(s["gap_mean_pct"], ".2f")])
-    heads = ["algorithm", "paper nodes", "paper s", "paper: nodes vs A* %",
-             "paper: time vs A* %", "paper: nodes vs bidir. %", "paper: time vs bidir. %",
-             "nodes", "search ms", "nodes vs A* %", "time vs A* %", "nodes vs bidir. %",
-             "time vs bidir. %", "mean gap %"]
+    heads = ["algorithm", "paper nodes", "paper s", "paper ms per node",
+             "paper: nodes vs A* %", "paper: time vs A* %", "paper: nodes vs bidir. %",
+             "paper: time vs bidir. %", "nodes", "search ms", "M nodes/s", "nodes vs A* %",
+             "time vs A* %", "nodes vs bidir. %", "time vs bidir. %", "mean gap %"]
     if not paper:
-        heads, body = heads[:1] + heads[7:], [r[:1] + r[7:] for r in body]
+        heads, body = heads[:1] + heads[8:], [r[:1] + r[8:] for r in body]
     return md_table(heads, body)
 
 
@@ -154,8 +157,9 @@ def _opt8(rows: list[dict[str, dict[str, Any]]]) -> dict[str, float]:
     out: dict[str, float] = {}
     for lab in rows[0]:
         vals = [r[lab].get("vs_opt8_pct") for r in rows]
-        if all(v is not None for v in vals):
-            out[lab] = sum(vals) / len(vals)
+        nums = [float(v) for v in vals if v is not None]
+        if len(nums) == len(vals):
+            out[lab] = sum(nums) / len(nums)
     return out
 
 
@@ -334,6 +338,10 @@ def write_report(res: dict[str, Any], path: Path) -> None:
         L.append("")
         L.append(_summary(m["fixed_summary"]["conn4"], opt8=_opt8(m["fixed"]["conn4"])))
         L.append("")
+        L.append("Table II with 4 moves, route by route:")
+        L.append("")
+        L.append(_table2(m, PAPER_TABLE2 if paper else None, "conn4"))
+        L.append("")
         L.append(f"{n} random pairs:")
         L.append("")
         L.append(_summary(m["random_summary"]["conn4"], opt8=_opt8(m["random"]["conn4"])))
@@ -352,14 +360,15 @@ def write_report(res: dict[str, Any], path: Path) -> None:
         L.append("")
         L.append(_summary(m["random_summary"]["elevation"]))
         L.append("")
-        L.append("### Variants of the two-sided searches")
+        L.append("### Variants: balance, heuristic and alpha")
         L.append("")
         if not st.get("has_balance"):
             L.append("`PlanOptions.balance` does not exist in this planner: only the "
                      "heuristic and alpha variants are measured.")
             L.append("")
-        L.append("Reductions against the paper's `astar` and `bidirectional` (eq. 7, "
-                 "alternate). Fixed routes:")
+        L.append("8 moves. Reductions against the paper's `astar` and `bidirectional` (eq. 7 "
+                 "with alpha 0, alternate sides); `astar, alpha = 1` is A* with the "
+                 "Manhattan term alone, for contrast with the 4-move table. Fixed routes:")
         L.append("")
         L.append(_summary(m["fixed_summary"]["variants"]))
         L.append("")

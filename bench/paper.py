@@ -28,6 +28,7 @@ given, so it never overwrites the full results.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import math
@@ -41,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from bench import _common
-from bench._common import median, time_calls
+from bench._common import median
 from bench._paper_map import (
     DEFAULT_CELL_M,
     PAPER_PAIRS,
@@ -91,13 +92,16 @@ BASE: dict[str, Config] = {
 
 def _tables() -> dict[str, dict[str, Config]]:
     """Every table's configurations: label -> ``PlanOptions`` keywords."""
-    conn4 = {k: {**v, "connectivity": 4} for k, v in BASE.items()}
+    conn4: dict[str, Config] = {k: {**v, "connectivity": 4} for k, v in BASE.items()}
+    # with 4 moves the Manhattan term of eq. 7 never overestimates: A* stays optimal
+    conn4["astar, alpha = 1"] = {"algorithm": "astar", "alpha": 1.0, "connectivity": 4}
     elev = {"astar": {"algorithm": "astar", "heuristic": "elevation"},
             "bidirectional": {"algorithm": "bidirectional", "heuristic": "elevation"},
             "improved": {"algorithm": "improved", "heuristic": "elevation"},
             "exact": BASE["exact"]}
     variants: dict[str, Config] = {
         "astar": BASE["astar"],
+        "astar, alpha = 1": {"algorithm": "astar", "alpha": 1.0},
         "bidirectional": BASE["bidirectional"],
         "improved (paper: dynamic alpha, alternate)": BASE["improved"],
         "improved, alpha = 0.7": {"algorithm": "improved", "alpha": 0.7},
@@ -157,6 +161,7 @@ class Runner:
         self.terrain = terrain
         self.profile = profile
         self.cache: dict[Any, dict[str, Any]] = {}
+        self.batches = 0
 
     def run(self, start: tuple[int, int], goal: tuple[int, int], cfg: Config, reps: int, *,
             plan_reps: int = 0, keep_cells: bool = False) -> dict[str, Any]:
@@ -176,9 +181,12 @@ class Runner:
             "length_cells": horiz / self.terrain.cell_x, "steps": len(cells) - 1,
             "max_grade_pct": r.max_grade_pct, "eta_s": r.eta_s, "optimal_claimed": r.optimal,
             "ms_all": [], "plan_ms_all": [], "ms": None, "plan_ms": None, "timer": None}
+        self.batches += 1
+        if self.batches % 256 == 0:
+            gc.collect()
         if reps:
             fn, what = _searcher(self.terrain, start, goal, self.profile, opts)
-            times, res = time_calls(fn, reps, warmup=0)
+            times, res = _time(fn, reps)
             if what == "search" and int(res[2]) != r.nodes_expanded:
                 raise RuntimeError(f"search and plan() disagree on {cfg}: {res[2]} vs "
                                    f"{r.nodes_expanded} expansions")
@@ -186,14 +194,37 @@ class Runner:
             out["ms"] = median(out["ms_all"])
             out["timer"] = what
         if plan_reps:
-            times, _ = time_calls(lambda: plan(self.terrain, start, goal, self.profile, opts),
-                                  plan_reps, warmup=0)
+            times, _ = _time(lambda: plan(self.terrain, start, goal, self.profile, opts),
+                             plan_reps)
             out["plan_ms_all"] = [t * 1e3 for t in times]
             out["plan_ms"] = median(out["plan_ms_all"])
         if keep_cells:
             out["cells"] = cells.tolist()
         self.cache[key] = out
         return out
+
+
+def _time(fn: Callable[[], Any], reps: int) -> tuple[list[float], Any]:
+    """``reps`` timed calls with the garbage collector off.
+
+    Like :func:`bench._common.time_calls` without its ``gc.collect()`` per
+    batch: with thousands of sub-millisecond batches and matplotlib loaded, the
+    collections cost more than the searches (:meth:`Runner.run` collects once
+    every 256 runs instead).
+    """
+    times: list[float] = []
+    result = None
+    was_enabled = gc.isenabled()
+    gc.disable()
+    try:
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            result = fn()
+            times.append(time.perf_counter() - t0)
+    finally:
+        if was_enabled:
+            gc.enable()
+    return times, result
 
 
 def _gap_pct(cost: float, optimum: float) -> float:
@@ -203,6 +234,17 @@ def _gap_pct(cost: float, optimum: float) -> float:
 
 def _strip(run: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in run.items() if k != "cells"}
+
+
+_SLIM_KEYS = ("nodes", "cost", "length_m", "length_cells", "steps", "ms", "gap_pct",
+              "vs_opt8_pct")
+
+
+def _slim(run: dict[str, Any]) -> dict[str, Any]:
+    """What the random-pair tables need of a run, floats to 7 significant digits (keeps
+    the results file small; a gap of 1e-9 % stays distinct from 0)."""
+    return {k: (float(f"{run[k]:.7g}") if isinstance(run[k], float) else run[k])
+            for k in _SLIM_KEYS if k in run}
 
 
 # --------------------------------------------------------------------------- pairs
@@ -321,14 +363,15 @@ def run_map(name: str, terrain: Terrain, routes: list[dict[str, Any]], table1_ro
     log.info("   Table I (alpha sweep)")
     t1 = routes[table1_route]
     out["table1"] = []
-    for a in ALPHAS:
-        cfg = {"algorithm": "improved", "alpha": a}
-        out["table1"].append({"alpha": a, **_strip(gapped(t1["start"], t1["goal"], cfg, reps))})
+    for alpha in ALPHAS:
+        cfg = {"algorithm": "improved", "alpha": alpha}
+        out["table1"].append({"alpha": alpha,
+                              **_strip(gapped(t1["start"], t1["goal"], cfg, reps))})
     # the same sweep on every route (nodes and gaps; time from the runs above)
     out["table1_routes"] = [
-        [{"alpha": a, **_strip(gapped(rt["start"], rt["goal"],
-                                      {"algorithm": "improved", "alpha": a}, 0))}
-         for a in ALPHAS] for rt in routes]
+        [{"alpha": alpha, **_slim(gapped(rt["start"], rt["goal"],
+                                          {"algorithm": "improved", "alpha": alpha}, 0))}
+         for alpha in ALPHAS] for rt in routes]
 
     # Table II and the other tables on the fixed routes
     log.info("   Table II and friends on %d routes", len(routes))
@@ -351,7 +394,7 @@ def run_map(name: str, terrain: Terrain, routes: list[dict[str, Any]], table1_ro
     out["random"] = {}
     t0 = time.perf_counter()
     for tname, cfgs in tables.items():
-        out["random"][tname] = [{lab: _strip(gapped(a, b, cfg, random_reps))
+        out["random"][tname] = [{lab: _slim(gapped(a, b, cfg, random_reps))
                                  for lab, cfg in cfgs.items()} for a, b in pairs]
         log.info("     %s: %.1f s", tname, time.perf_counter() - t0)
     out["random_summary"] = {t: summarise(out["random"][t], list(tables[t])) for t in tables}
@@ -359,7 +402,7 @@ def run_map(name: str, terrain: Terrain, routes: list[dict[str, Any]], table1_ro
     for a, b in pairs:
         row = {}
         for alpha in ALPHAS:
-            row[str(alpha)] = _strip(gapped(a, b, {"algorithm": "improved", "alpha": alpha}, 0))
+            row[str(alpha)] = _slim(gapped(a, b, {"algorithm": "improved", "alpha": alpha}, 0))
         sweep.append(row)
     out["random_sweep"] = sweep
     out["random_sweep_summary"] = _sweep_summary(sweep)
@@ -603,12 +646,11 @@ def _warm_up(profile: VehicleProfile) -> float:
     """Load every compiled kernel variant once (numba cache), so timings are steady."""
     t0 = time.perf_counter()
     pm = build_paper_map(0, DEFAULT_CELL_M)
-    (a, b) = pm.pairs[1]
-    for cfgs in _tables().values():
-        for cfg in cfgs.values():
-            plan(pm.terrain, a, b, profile, PlanOptions(**cfg))
-    for alpha in ALPHAS:
-        plan(pm.terrain, a, b, profile, PlanOptions(algorithm="improved", alpha=alpha))
+    start, goal = pm.pairs[1]
+    cfgs = [cfg for table in _tables().values() for cfg in table.values()]
+    cfgs += [{"algorithm": "improved", "alpha": alpha} for alpha in ALPHAS]
+    for cfg in cfgs:
+        plan(pm.terrain, start, goal, profile, PlanOptions(**cfg))
     return time.perf_counter() - t0
 
 
@@ -618,11 +660,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     from bench import _paper_figs, _paper_report
 
     if args.render:
-        res = json.loads(args.render.read_text())
+        old: dict[str, Any] = json.loads(args.render.read_text())
         args.out.mkdir(parents=True, exist_ok=True)
-        _paper_report.write_report(res, args.out / "paper.md")
         if args.figures:
-            res["figures"] = _paper_figs.draw_all(res, args.img)
+            old["figures"] = _paper_figs.draw_all(old, args.img)
+        _paper_report.write_report(old, args.out / "paper.md")
         log.info("rewrote %s from %s", args.out / "paper.md", args.render)
         return 0
     t_start = time.perf_counter()
@@ -662,7 +704,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     if args.figures:
         res["figures"] = _paper_figs.draw_all(res, args.img)
-    (args.out / "paper.json").write_text(json.dumps(res, indent=1, default=_jsonable))
+    (args.out / "paper.json").write_text(json.dumps(res, separators=(",", ":"),
+                                                    default=_jsonable))
     _paper_report.write_report(res, args.out / "paper.md")
     print((args.out / "paper.md").read_text())
     log.info("wrote %s, %s and %d figures in %s", args.out / "paper.md",

@@ -35,7 +35,7 @@ def quick_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, dic
 
 
 def _all_runs(m: dict[str, Any]) -> list[tuple[str, str, dict[str, Any]]]:
-    runs = []
+    runs: list[tuple[str, str, dict[str, Any]]] = []
     for part in ("fixed", "random"):
         for table, rows in m[part].items():
             for row in rows:
@@ -48,7 +48,7 @@ def test_outputs_exist(quick_run: tuple[Path, Path, dict[str, Any]]) -> None:
     report = (out / "paper.md").read_text()
     for heading in ("## Headline claims", "### Table I", "### Table II", "random pairs",
                     "### 4 moves instead of 8", "### The elevation-aware heuristic",
-                    "### Variants of the two-sided searches"):
+                    "### Variants: balance, heuristic and alpha"):
         assert heading in report
     for name in ("paper_map.png", "paper_bars.png", "paper_pairs.png"):
         data = (img / name).read_bytes()
@@ -63,7 +63,8 @@ def test_map_matches_the_paper(quick_run: tuple[Path, Path, dict[str, Any]]) -> 
     d = m["describe"]
     assert (m["rows"], m["cols"]) == (50, 50)
     assert d["endpoint_z_m"] == pytest.approx([z for _, _, z in PAPER_ENDPOINTS], abs=1e-9)
-    assert 0.0 <= d["z_min_m"] and 25.0 <= d["z_max_m"] <= 40.0
+    assert d["z_min_m"] >= 0.0
+    assert 25.0 <= d["z_max_m"] <= 40.0
     assert d["blocked_cells"] > 0
     ends = [tuple(r["start"]) for r in m["routes"]] + [tuple(r["goal"]) for r in m["routes"]]
     assert sorted(ends) == sorted((x, y) for x, y, _ in PAPER_ENDPOINTS)
@@ -86,6 +87,8 @@ def test_tables_are_consistent(quick_run: tuple[Path, Path, dict[str, Any]]) -> 
             assert r["gap_pct"] == 0.0, (table, lab, r["gap_pct"])
         if table == "conn4":  # 4 moves are a subset of 8: never cheaper than the 8-move optimum
             assert r["vs_opt8_pct"] >= 0.0, (lab, r["vs_opt8_pct"])
+            if lab.startswith("astar"):  # with 4 moves eq. 7's Manhattan term is admissible
+                assert r["gap_pct"] == 0.0, (lab, r["gap_pct"])
         assert r["length_cells"] >= r["steps"] - 1e-9  # every move is at least one cell
         assert r["ms"] is not None and r["ms"] > 0
     for row in m["table1"]:

@@ -1,0 +1,1294 @@
+"""Dispatcher benchmark: the service over real Zenoh on loopback, beside planning alone.
+
+    .venv/bin/python -m bench.dispatcher [--quick] [--reps N] [--out bench/results]
+
+``pitdispatch serve --listen tcp/127.0.0.1:<free port> --workers N`` runs as a
+subprocess (its embedded router listens on loopback only, multicast scouting
+off); this process is the load generator, a raw Zenoh client session that
+connects to that endpoint and sends :class:`~dispatcher.protocol.RouteRequest`
+queries on ``mine/{site}/plan`` (``session.get`` with a FIFO handler per
+query: one at a time, or a sliding window of outstanding gets). With
+``--workers 1`` and ``2``, in one run, on the built-in ``demo`` site:
+
+1. latency added by the service: the same seeded requests (random reachable
+   cells, every start and goal cell used once, so nothing is cached) planned
+   with ``planner.plan()`` in this process, then sent through the service,
+   interleaved request by request;
+2. the sequential floor: an error reply (no planning) and a cache hit;
+3. planning-bound throughput: unique requests, 64 in flight;
+4. cached-reply throughput: 64 routes planned once, then requests for them,
+   128 in flight;
+5. memory (PSS/USS from ``/proc/<pid>/smaps_rollup``) of the server and its
+   worker processes, and the size of the shared-memory terrain block;
+
+and memory again on a 2000 x 2000 synthetic pit (a site TOML with a
+``[terrain.synthetic]`` table in a temporary directory) after every worker
+planned at least one route. It writes ``dispatcher.md`` (quoted by the docs)
+and ``dispatcher.json`` (raw numbers) into ``--out``.
+
+``--quick`` (a smoke run: fewer requests, one repetition, the demo site only)
+writes into ``bench/results/quick`` unless ``--out`` is given.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import gc
+import glob
+import importlib.metadata
+import json
+import logging
+import math
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import textwrap
+import threading
+import time
+from collections import deque
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bench import _common
+from bench._common import fmt, fmt_ms, md_table, median
+
+log = logging.getLogger("bench.dispatcher")
+
+_BENCH_DIR = Path(__file__).resolve().parent
+REPO = _BENCH_DIR.parent
+SITE = "demo"
+PREFIX = "mine"
+SHM_DIR = "/dev/shm"
+SHM_PREFIX = "pitdispatch_"
+
+# Targets from the issue, on the 2-core machine.
+TARGET_ADDED_P50_MS = 1.0
+TARGET_CACHED_RPS = 5000.0
+CACHED_IN_FLIGHT = 128
+PLAN_IN_FLIGHT = 64
+CACHED_ROUTES = 64  # distinct routes the cached phase asks for, planned once before timing
+
+GET_TIMEOUT_S = 10.0
+START_TIMEOUT_S = 300.0  # the 2000² pit builds its terrain and move graph before serving
+STOP_TIMEOUT_S = 60.0
+PHASE_DEADLINE_S = 180.0  # no phase issues new requests past this
+PIT_PAIRS = (("shovel-1", "crusher"), ("shovel-2", "crusher"), ("shovel-3", "crusher"),
+             ("shovel-1", "dump-1"))
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+# --------------------------------------------------------------------------- statistics
+def _pct(values: Sequence[float], q: float) -> float | None:
+    return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else None
+
+
+def _summary(values: Sequence[float]) -> dict[str, Any]:
+    """p50 / p99 / mean / min / max of a list of milliseconds."""
+    if not values:
+        return {"n": 0, "p50": None, "p99": None, "mean": None, "min": None, "max": None}
+    a = np.asarray(values, dtype=float)
+    return {"n": int(a.size), "p50": _pct(a, 50), "p99": _pct(a, 99), "mean": float(a.mean()),
+            "min": float(a.min()), "max": float(a.max())}
+
+
+# --------------------------------------------------------------------------- /proc
+def _children(pid: int) -> list[int]:
+    out: list[int] = []
+    for path in glob.glob(f"/proc/{pid}/task/*/children"):
+        with contextlib.suppress(OSError):
+            out += [int(x) for x in Path(path).read_text().split()]
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(
+            errors="replace").strip()
+    except OSError:
+        return ""
+
+
+def _stat(pid: int) -> tuple[int, float] | None:
+    """``(ppid, cpu seconds)`` of ``pid`` from ``/proc/<pid>/stat``; None if it is gone."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    rest = text[text.rindex(")") + 2:].split()  # the fields after "(comm)"
+    return int(rest[1]), (int(rest[11]) + int(rest[12])) / CLK_TCK
+
+
+def process_tree(root: int) -> list[dict[str, Any]]:
+    """``root`` and its descendants, each with a role: server, forkserver, resource tracker,
+    worker (a child of the forkserver) or other."""
+    procs: list[dict[str, Any]] = []
+    todo = [(root, None)]
+    forkservers: set[int] = set()
+    while todo and len(procs) < 64:  # bounded
+        pid, parent = todo.pop(0)
+        cmd = _cmdline(pid)
+        if pid == root:
+            role = "server"
+        elif "resource_tracker" in cmd:
+            role = "resource tracker"
+        elif "forkserver" in cmd and parent == root:
+            role = "forkserver"
+            forkservers.add(pid)
+        elif parent in forkservers:
+            role = "worker"
+        else:
+            role = "other"
+        procs.append({"pid": pid, "ppid": parent, "role": role})
+        todo += [(c, pid) for c in _children(pid)]
+    return procs
+
+
+def cpu_times(root: int) -> dict[int, float]:
+    """CPU seconds (user + system) of every process of the tree, by pid."""
+    out = {}
+    for p in process_tree(root):
+        st = _stat(p["pid"])
+        if st is not None:
+            out[p["pid"]] = st[1]
+    return out
+
+
+def thread_times(pid: int) -> dict[int, tuple[str, float]]:
+    """``tid -> (thread name, CPU seconds)`` for every thread of ``pid``."""
+    out = {}
+    for path in glob.glob(f"/proc/{pid}/task/*/stat"):
+        try:
+            text = Path(path).read_text()
+        except OSError:
+            continue
+        comm = text[text.index("(") + 1:text.rindex(")")]
+        rest = text[text.rindex(")") + 2:].split()
+        out[int(path.split("/")[4])] = (comm, (int(rest[11]) + int(rest[12])) / CLK_TCK)
+    return out
+
+
+def busiest_thread(before: dict[int, tuple[str, float]],
+                   after: dict[int, tuple[str, float]]) -> dict[str, Any]:
+    best = {"name": None, "cpu_s": 0.0}
+    for tid, (name, t) in after.items():
+        d = t - before.get(tid, (name, 0.0))[1]
+        if d > best["cpu_s"]:
+            best = {"name": name, "tid": tid, "cpu_s": d}
+    return best
+
+
+def _self_cpu() -> float:
+    t = os.times()
+    return t.user + t.system
+
+
+def _rollup(pid: int) -> dict[str, int]:
+    """``/proc/<pid>/smaps_rollup`` in bytes (Rss, Pss, Private_*, Pss_Shmem, ...)."""
+    out: dict[str, int] = {}
+    try:
+        lines = Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines()
+    except OSError:
+        return out
+    for line in lines[1:]:
+        parts = line.split()
+        if len(parts) >= 3 and parts[2] == "kB":
+            out[parts[0].rstrip(":")] = int(parts[1]) * 1024
+    return out
+
+
+def _terrain_maps(pid: int) -> dict[str, int]:
+    """Rss and Pss (bytes) of the mappings of ``/dev/shm/pitdispatch_*`` in ``pid``."""
+    rss = pss = 0
+    inside = False
+    try:
+        lines = Path(f"/proc/{pid}/smaps").read_text().splitlines()
+    except OSError:
+        return {"rss": 0, "pss": 0}
+    for line in lines:
+        head = line.split(maxsplit=5)
+        if head and "-" in head[0] and not head[0].endswith(":"):
+            inside = len(head) >= 6 and f"{SHM_DIR}/{SHM_PREFIX}" in head[5]
+        elif inside and head[0] in ("Rss:", "Pss:"):
+            if head[0] == "Rss:":
+                rss += int(head[1]) * 1024
+            else:
+                pss += int(head[1]) * 1024
+    return {"rss": rss, "pss": pss}
+
+
+def shm_blocks(server_pid: int) -> list[dict[str, Any]]:
+    """The terrain blocks the server created: name, size, bytes allocated in tmpfs."""
+    out = []
+    for path in sorted(glob.glob(f"{SHM_DIR}/{SHM_PREFIX}{server_pid}_*")):
+        with contextlib.suppress(OSError):
+            st = os.stat(path)
+            out.append({"name": os.path.basename(path), "size": st.st_size,
+                        "allocated": st.st_blocks * 512})
+    return out
+
+
+def memory_snapshot(server_pid: int) -> dict[str, Any]:
+    """PSS/USS of every process of the server's tree, the terrain mappings, the shm block."""
+    procs = []
+    for p in process_tree(server_pid):
+        r = _rollup(p["pid"])
+        if not r:
+            continue
+        tm = _terrain_maps(p["pid"])
+        st = _stat(p["pid"])
+        procs.append({**p, "rss": r.get("Rss", 0), "pss": r.get("Pss", 0),
+                      "uss": r.get("Private_Clean", 0) + r.get("Private_Dirty", 0),
+                      "pss_shmem": r.get("Pss_Shmem", 0), "terrain_rss": tm["rss"],
+                      "terrain_pss": tm["pss"], "cpu_s": st[1] if st else None})
+    blocks = shm_blocks(server_pid)
+    sum_pss = sum(p["pss"] for p in procs)
+    sum_terrain = sum(p["terrain_pss"] for p in procs)
+    block = sum(b["allocated"] for b in blocks)
+    workers = [p for p in procs if p["role"] == "worker"]
+    return {"processes": procs, "blocks": blocks, "sum_pss": sum_pss,
+            "sum_terrain_pss": sum_terrain, "block_bytes": sum(b["size"] for b in blocks),
+            "block_allocated": block,
+            # the terrain counted exactly once: its mapped share replaced by the whole block
+            "host_total": sum_pss - sum_terrain + block,
+            "workers": len(workers),
+            "server_pss": sum(p["pss"] for p in procs if p["role"] == "server"),
+            "worker_pss": [p["pss"] for p in workers], "worker_uss": [p["uss"] for p in workers],
+            "worker_terrain_pss": [p["terrain_pss"] for p in workers]}
+
+
+# --------------------------------------------------------------------------- the server
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _serve_cmd() -> list[str]:
+    script = Path(sys.executable).with_name("pitdispatch")
+    return [str(script)] if script.is_file() else [sys.executable, "-m", "dispatcher.cli"]
+
+
+class Server:
+    """``pitdispatch serve`` as a subprocess: started, waited for, stopped with SIGINT."""
+
+    def __init__(self, site: str, workers: int, log_dir: Path) -> None:
+        self.site, self.workers = site, workers
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.cmd = [*_serve_cmd(), "serve", "--site", site, "--listen", self.endpoint,
+                    "--workers", str(workers)]
+        self.log_path = log_dir / f"serve_{Path(site).stem}_w{workers}_{self.port}.log"
+        self.proc: subprocess.Popen[str] | None = None
+        self.banner = ""
+        self.startup_s = math.nan
+        self.exit_code: int | None = None
+        self.stop_s = math.nan
+        self.shm_left: list[str] = []
+
+    def start(self) -> Server:
+        log.info("   starting: %s", " ".join(self.cmd[-7:]))
+        err = self.log_path.open("w")
+        t0 = time.perf_counter()
+        self.proc = subprocess.Popen(self.cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=err,
+                                     stdin=subprocess.DEVNULL, text=True)
+        err.close()
+        lines: list[str] = []
+        seen = threading.Event()
+
+        def read() -> None:
+            assert self.proc is not None and self.proc.stdout is not None
+            for line in self.proc.stdout:  # ends at EOF, when the server exits
+                lines.append(line.rstrip())
+                if "serving" in line:
+                    seen.set()
+
+        threading.Thread(target=read, daemon=True, name="serve-stdout").start()
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not seen.wait(0.2):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                self.stop()
+                tail = self.log_path.read_text()[-2000:]
+                raise RuntimeError(f"server did not start ({' '.join(self.cmd)}): "
+                                   f"exit {self.proc.returncode}, stdout {lines[-5:]}, "
+                                   f"stderr ...{tail}")
+        self.startup_s = time.perf_counter() - t0
+        self.banner = next(line for line in lines if "serving" in line)
+        log.info("   %s (%.1f s)", self.banner, self.startup_s)
+        return self
+
+    @property
+    def pid(self) -> int:
+        assert self.proc is not None
+        return self.proc.pid
+
+    def stop(self) -> None:
+        if self.proc is None or self.exit_code is not None:
+            return
+        t0 = time.perf_counter()
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        try:
+            self.exit_code = self.proc.wait(STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            log.warning("server pid %d did not stop in %.0f s: killing it", self.pid,
+                        STOP_TIMEOUT_S)
+            self.proc.kill()
+            self.exit_code = self.proc.wait(10)
+        self.stop_s = time.perf_counter() - t0
+        self.shm_left = [b["name"] for b in shm_blocks(self.pid)]
+
+    def __enter__(self) -> Server:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    def summary(self) -> dict[str, Any]:
+        return {"cmd": " ".join(self.cmd), "banner": self.banner, "startup_s": self.startup_s,
+                "stop_s": self.stop_s, "exit_code": self.exit_code,
+                "shm_left_after_stop": self.shm_left}
+
+
+# --------------------------------------------------------------------------- the client
+class Client:
+    """A raw Zenoh client session on the server's endpoint (multicast scouting off)."""
+
+    def __init__(self, endpoint: str, site: str) -> None:
+        import zenoh
+
+        from dispatcher.protocol import Keys
+        from dispatcher.zenoh_bus import client_config
+
+        self._zenoh = zenoh
+        self._fifo = zenoh.handlers.FifoChannel
+        self._encoding = zenoh.Encoding.APPLICATION_JSON
+        self.session = zenoh.open(zenoh.Config.from_json5(json.dumps(client_config([endpoint]))))
+        self.key = Keys(PREFIX, site).plan()
+
+    def issue(self, payload: bytes) -> Any:
+        return self.session.get(self.key, self._fifo(4), payload=payload,
+                                encoding=self._encoding, timeout=GET_TIMEOUT_S)
+
+    @staticmethod
+    def drain(handler: Any) -> tuple[str, bytes]:
+        """``("ok" | "err" | "none", payload)`` of the first reply; waits for the final."""
+        kind, data = "none", b""
+        for r in handler:  # ends when the query is final (answered or timed out)
+            if kind != "none":
+                continue
+            if r.ok is not None:
+                kind, data = "ok", r.ok.payload.to_bytes()
+            elif r.err is not None:
+                kind, data = "err", r.err.payload.to_bytes()
+        return kind, data
+
+    def get(self, payload: bytes) -> tuple[str, bytes]:
+        return self.drain(self.issue(payload))
+
+    def close(self) -> None:
+        self.session.close()
+
+    def __enter__(self) -> Client:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def error_code(data: bytes) -> str:
+    from dispatcher.protocol import Error, decode
+
+    try:
+        return str(decode(Error, data).code.value)
+    except Exception:
+        return f"zenoh: {data[:60].decode(errors='replace')}"
+
+
+def wait_ready(client: Client, payload: bytes, attempts: int = 50) -> None:
+    """Until the server's queryable answers this client (bounded)."""
+    for _ in range(attempts):
+        kind, _ = client.get(payload)
+        if kind in ("ok", "err"):
+            return
+        time.sleep(0.1)
+    raise RuntimeError("the server's plan queryable never answered")
+
+
+@contextlib.contextmanager
+def _gc_paused() -> Iterator[None]:
+    gc.collect()
+    was = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+# --------------------------------------------------------------------------- requests
+@dataclass
+class Workload:
+    """Seeded request pairs on the demo site: random reachable cells, each used once."""
+
+    cells: list[tuple[int, int]]
+    pos: int = 0
+    names: dict[str, int] = field(default_factory=dict)
+
+    @classmethod
+    def make(cls, site: Any, seed: int) -> Workload:
+        from planner import move_graph
+
+        terrain = site.terrain
+        graph = move_graph(terrain, site.profile("loaded").grade_limit, 8)
+        main = int(graph.component[graph.index(*terrain.locations["crusher"])])
+        rows, cols = terrain.shape
+        comp = np.asarray(graph.component).reshape(rows + 2, cols + 2)[1:-1, 1:-1]
+        rc = np.argwhere(comp == main)  # (row, col) of every cell connected to the crusher
+        order = np.random.default_rng(seed).permutation(len(rc))
+        return cls([(int(rc[i][1]), int(rc[i][0])) for i in order])
+
+    def pairs(self, n: int, name: str) -> list[tuple[tuple[int, int], tuple[int, int]]]:
+        """``n`` new pairs; no cell is ever handed out twice."""
+        if self.pos + 2 * n > len(self.cells):
+            raise ValueError(f"workload exhausted: {n} pairs asked, "
+                             f"{(len(self.cells) - self.pos) // 2} left")
+        chunk = self.cells[self.pos:self.pos + 2 * n]
+        self.pos += 2 * n
+        self.names[name] = n
+        return list(zip(chunk[0::2], chunk[1::2], strict=True))
+
+
+def request_bytes(rid: str, start: Any, goal: Any) -> bytes:
+    from dispatcher.protocol import Point, RouteRequest, encode
+
+    def point(p: Any) -> Any:
+        return Point(location=p) if isinstance(p, str) else Point(cell=tuple(p))
+
+    return encode(RouteRequest(request_id=rid, start=point(start), goal=point(goal)))
+
+
+# --------------------------------------------------------------------------- phases
+def run_window(client: Client, payloads: list[bytes], rids: list[str], window: int,
+               *, expect_hit: bool | None, sample_every: int = 0) -> dict[str, Any]:
+    """Keep ``window`` gets outstanding (a FIFO handler each, drained oldest first).
+
+    Latency runs from issuing a get to draining its reply, so it includes the
+    wait behind older outstanding gets. Each reply is checked cheaply (its
+    request id, the cache-hit flag) while timing; a sample is decoded after.
+    """
+    n = len(payloads)
+    lat: list[float] = []
+    errors: dict[str, int] = {}
+    hits = misses = wrong_id = replies_bytes = 0
+    samples: list[tuple[str, bytes]] = []
+    outstanding: deque[tuple[int, float, Any]] = deque()
+    deadline = time.monotonic() + PHASE_DEADLINE_S
+    issued = 0
+    with _gc_paused():
+        t_start = time.perf_counter()
+        while issued < n and len(outstanding) < window:
+            outstanding.append((issued, time.perf_counter(), client.issue(payloads[issued])))
+            issued += 1
+        while outstanding:
+            i, t0, h = outstanding.popleft()
+            kind, data = client.drain(h)
+            lat.append((time.perf_counter() - t0) * 1e3)
+            if issued < n and time.monotonic() < deadline:
+                outstanding.append((issued, time.perf_counter(), client.issue(payloads[issued])))
+                issued += 1
+            if kind == "ok":
+                replies_bytes += len(data)
+                if b'"cache_hit":true' in data:
+                    hits += 1
+                else:
+                    misses += 1
+                if f'"request_id":"{rids[i]}"'.encode() not in data:
+                    wrong_id += 1
+                if sample_every and i % sample_every == 0:
+                    samples.append((rids[i], data))
+            else:
+                code = error_code(data) if kind == "err" else "no reply"
+                errors[code] = errors.get(code, 0) + 1
+        elapsed = time.perf_counter() - t_start
+    ok = n_ok = hits + misses
+    bad_samples = 0
+    if samples:
+        from dispatcher.protocol import Route, decode
+
+        for rid, data in samples:
+            r = decode(Route, data)
+            if r.request_id != rid or (expect_hit is not None and r.cache_hit != expect_hit):
+                bad_samples += 1
+    return {"requests": issued, "window": window, "elapsed_s": elapsed,
+            "replies_per_s": issued / elapsed if elapsed > 0 else None,
+            "ok": ok, "errors": errors, "n_errors": sum(errors.values()), "cache_hits": hits,
+            "cache_misses": misses, "wrong_request_id": wrong_id,
+            "mean_reply_bytes": replies_bytes / n_ok if n_ok else None,
+            "decoded_samples": len(samples), "bad_samples": bad_samples,
+            "stopped_early": issued < n, "latency_ms": _summary(lat), "_lat": lat}
+
+
+def phase_latency(client: Client, site: Any, pairs: list[Any], tag: str) -> dict[str, Any]:
+    """Each request planned alone here, then through the service (unique, so not cached)."""
+    from dispatcher.protocol import Route, decode
+    from planner import plan
+
+    terrain, profile, options = site.terrain, site.profile("loaded"), site.planner.options()
+    payloads = [request_bytes(f"{tag}-{i}", a, b) for i, (a, b) in enumerate(pairs)]
+    rows: list[dict[str, Any]] = []
+    with _gc_paused():
+        for i, (a, b) in enumerate(pairs):
+            t0 = time.perf_counter()
+            alone = plan(terrain, a, b, profile, options)
+            alone_ms = (time.perf_counter() - t0) * 1e3
+            t0 = time.perf_counter()
+            kind, data = client.get(payloads[i])
+            e2e_ms = (time.perf_counter() - t0) * 1e3
+            row: dict[str, Any] = {"start": list(a), "goal": list(b), "alone_ms": alone_ms,
+                                   "alone_plan_ms": alone.plan_ms, "e2e_ms": e2e_ms,
+                                   "alone_cost": alone.cost, "kind": kind}
+            rows.append(row)
+            row["_data"] = data
+    for i, row in enumerate(rows):  # decoded after the timing
+        data = row.pop("_data")
+        if row["kind"] != "ok":
+            row["error"] = error_code(data) if row["kind"] == "err" else "no reply"
+            continue
+        r = decode(Route, data)
+        row.update(plan_ms=r.plan_ms, cache_hit=r.cache_hit, cost=r.cost,
+                   request_id_ok=r.request_id == f"{tag}-{i}",
+                   terrain_version=r.terrain_version, waypoints=len(r.waypoints),
+                   reply_bytes=len(data))
+        row["added_reply_ms"] = row["e2e_ms"] - r.plan_ms
+        row["added_alone_ms"] = row["e2e_ms"] - row["alone_ms"]
+    ok = [r for r in rows if r["kind"] == "ok"]
+    versions = sorted({r["terrain_version"] for r in ok})
+    return {
+        "requests": len(rows), "ok": len(ok), "errors": len(rows) - len(ok),
+        "cache_hits": sum(bool(r["cache_hit"]) for r in ok),
+        "wrong_request_id": sum(not r["request_id_ok"] for r in ok),
+        "cost_mismatch": sum(abs(r["cost"] - r["alone_cost"]) > 1e-9 * max(1.0, r["cost"])
+                             for r in ok),
+        "terrain_versions": versions, "local_terrain_version": terrain.version,
+        "e2e_ms": _summary([r["e2e_ms"] for r in ok]),
+        "plan_ms_reply": _summary([r["plan_ms"] for r in ok]),
+        "alone_ms": _summary([r["alone_ms"] for r in ok]),
+        "added_reply_ms": _summary([r["added_reply_ms"] for r in ok]),
+        "added_alone_ms": _summary([r["added_alone_ms"] for r in ok]),
+        "mean_waypoints": float(np.mean([r["waypoints"] for r in ok])) if ok else None,
+        "mean_reply_bytes": float(np.mean([r["reply_bytes"] for r in ok])) if ok else None,
+        "rows": rows}
+
+
+def phase_sequential(client: Client, payloads: list[bytes]) -> dict[str, Any]:
+    """One request at a time: e2e per request and what came back."""
+    lat: list[float] = []
+    kinds: dict[str, int] = {}
+    hits = 0
+    with _gc_paused():
+        for p in payloads:
+            t0 = time.perf_counter()
+            kind, data = client.get(p)
+            lat.append((time.perf_counter() - t0) * 1e3)
+            key = kind if kind != "err" else f"err {error_code(data)}"
+            kinds[key] = kinds.get(key, 0) + 1
+            hits += kind == "ok" and b'"cache_hit":true' in data
+    return {"requests": len(payloads), "replies": kinds, "cache_hits": hits,
+            "e2e_ms": _summary(lat)}
+
+
+def phase_pool_hop(workers: int, site: Any, pairs: list[Any]) -> dict[str, Any]:
+    """The planner pool alone, in this process, no Zenoh: ``ProcessPool.submit`` → ``done``.
+
+    One job at a time; ``hop`` = submit → done − the result's ``plan_ms`` (pickling the
+    job and the result, two pipe hops, the results thread), as the service does it.
+    """
+    from dispatcher.workers import PlanJob, PlanOutcome, ProcessPool
+
+    terrain, profile, options = site.terrain, site.profile("loaded"), site.planner.options()
+    pool = ProcessPool(terrain, workers=workers, grade_limits=(profile.grade_limit,))
+    hop: list[float] = []
+    queued: list[float] = []
+    failed = 0
+    try:
+        for i, (a, b) in enumerate(pairs):
+            box: dict[str, Any] = {}
+            ev = threading.Event()
+
+            def done(o: PlanOutcome, box: dict[str, Any] = box, ev: threading.Event = ev) -> None:
+                box["t"], box["o"] = time.perf_counter(), o
+                ev.set()
+
+            t0 = time.perf_counter()
+            pool.submit(PlanJob(i, terrain.version, a, b, profile, options), done)
+            if not ev.wait(GET_TIMEOUT_S) or box["o"].result is None:
+                failed += 1
+                continue
+            if i < 8:  # each worker's first jobs: warm-up
+                continue
+            o = box["o"]
+            hop.append((box["t"] - t0) * 1e3 - o.result.plan_ms)
+            queued.append(o.queued_ms)
+    finally:
+        pool.close()
+    return {"requests": len(pairs), "failed": failed, "hop_ms": _summary(hop),
+            "queued_ms": _summary(queued)}
+
+
+def _cpu_delta(before: dict[int, float], after: dict[int, float],
+               tree: list[dict[str, Any]]) -> dict[str, Any]:
+    roles = {p["pid"]: p["role"] for p in tree}
+    out: dict[str, Any] = {"server": 0.0, "helpers": 0.0, "workers": []}
+    for pid, t in after.items():
+        d = t - before.get(pid, 0.0)
+        role = roles.get(pid, "other")
+        if role == "server":
+            out["server"] += d
+        elif role == "worker":
+            out["workers"].append(d)
+        else:
+            out["helpers"] += d
+    return out
+
+
+def phase_throughput(client: Client, server: Server, pairs_per_rep: list[list[Any]],
+                     window: int, tag: str, *, expect_hit: bool) -> dict[str, Any]:
+    """``len(pairs_per_rep)`` timed runs, ``window`` requests in flight."""
+    runs = []
+    lat_all: list[float] = []
+    for rep, pairs in enumerate(pairs_per_rep):
+        rids = [f"{tag}-r{rep}-{i}" for i in range(len(pairs))]
+        payloads = [request_bytes(rid, a, b) for rid, (a, b) in zip(rids, pairs, strict=True)]
+        tree = process_tree(server.pid)
+        before, self0, load0 = cpu_times(server.pid), _self_cpu(), os.getloadavg()[0]
+        threads0 = thread_times(server.pid)
+        r = run_window(client, payloads, rids, window, expect_hit=expect_hit,
+                       sample_every=max(1, len(payloads) // 50))
+        cpu = _cpu_delta(before, cpu_times(server.pid), tree)
+        cpu["load_generator"] = _self_cpu() - self0
+        cpu["server_busiest_thread"] = busiest_thread(threads0, thread_times(server.pid))
+        r["cpu_s"] = cpu
+        r["loadavg_1m_before"] = round(load0, 2)
+        lat_all += r.pop("_lat")
+        runs.append(r)
+        log.info("      run %d: %d requests, %.0f/s, p50 %.2f ms, p99 %.2f ms, errors %d, "
+                 "hits %d", rep + 1, r["requests"], r["replies_per_s"] or 0,
+                 r["latency_ms"]["p50"] or math.nan, r["latency_ms"]["p99"] or math.nan,
+                 r["n_errors"], r["cache_hits"])
+    rps = [r["replies_per_s"] for r in runs if r["replies_per_s"]]
+    return {"window": window, "runs": runs, "requests": sum(r["requests"] for r in runs),
+            "replies_per_s": median(rps), "replies_per_s_min": min(rps, default=None),
+            "replies_per_s_max": max(rps, default=None), "latency_ms": _summary(lat_all),
+            "errors": sum(r["n_errors"] for r in runs),
+            "error_codes": _merge([r["errors"] for r in runs]),
+            "cache_hits": sum(r["cache_hits"] for r in runs),
+            "cache_misses": sum(r["cache_misses"] for r in runs),
+            "wrong_request_id": sum(r["wrong_request_id"] for r in runs),
+            "bad_samples": sum(r["bad_samples"] for r in runs),
+            "stopped_early": any(r["stopped_early"] for r in runs),
+            "mean_reply_bytes": median(r["mean_reply_bytes"] for r in runs
+                                       if r["mean_reply_bytes"]),
+            "cpu_s": {"server": sum(r["cpu_s"]["server"] for r in runs),
+                      "helpers": sum(r["cpu_s"]["helpers"] for r in runs),
+                      "workers": [sum(w) for w in zip(*(r["cpu_s"]["workers"] for r in runs),
+                                                     strict=False)],
+                      "load_generator": sum(r["cpu_s"]["load_generator"] for r in runs),
+                      "server_busiest_thread": sum(r["cpu_s"]["server_busiest_thread"]["cpu_s"]
+                                                   for r in runs),
+                      "server_busiest_thread_name": runs[0]["cpu_s"]["server_busiest_thread"]
+                      ["name"] if runs else None},
+            "elapsed_s": sum(r["elapsed_s"] for r in runs)}
+
+
+def _merge(dicts: list[dict[str, int]]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for d in dicts:
+        for k, v in d.items():
+            out[k] = out.get(k, 0) + v
+    return out
+
+
+# --------------------------------------------------------------------------- one server
+def bench_demo(workers: int, args: argparse.Namespace, site: Any, plan_sets: dict[str, Any],
+               log_dir: Path) -> dict[str, Any]:
+    log.info("== demo site, --workers %d", workers)
+    out: dict[str, Any] = {"workers": workers}
+    log.info("   planner pool alone (in this process, no Zenoh)")
+    out["pool_hop"] = phase_pool_hop(workers, site, plan_sets["latency"])
+    log.info("      hop p50 %.3f ms", out["pool_hop"]["hop_ms"]["p50"] or math.nan)
+    with Server(SITE, workers, log_dir) as server, Client(server.endpoint, SITE) as client:
+        wait_ready(client, request_bytes(f"ready-w{workers}", "nowhere", "crusher"))
+        log.info("   warm-up")
+        warm = plan_sets["warm"]
+        wr = run_window(client, [request_bytes(f"warm-w{workers}-{i}", a, b)
+                                 for i, (a, b) in enumerate(warm)],
+                        [f"warm-w{workers}-{i}" for i in range(len(warm))], 8,
+                        expect_hit=False)
+        wr.pop("_lat")
+        out["warmup"] = {k: wr[k] for k in ("requests", "ok", "n_errors", "cache_hits")}
+
+        log.info("   latency: %d requests, plan() alone then the service, interleaved",
+                 len(plan_sets["latency"]))
+        out["latency"] = phase_latency(client, site, plan_sets["latency"], f"lat-w{workers}")
+        lt = out["latency"]
+        log.info("      e2e p50 %.2f ms, added vs reply plan_ms p50 %.2f / p99 %.2f ms, "
+                 "cache hits %d", lt["e2e_ms"]["p50"], lt["added_reply_ms"]["p50"],
+                 lt["added_reply_ms"]["p99"], lt["cache_hits"])
+
+        log.info("   sequential floor: error reply and cache hit")
+        n_floor = args.floor_requests
+        out["floor_error"] = phase_sequential(
+            client, [request_bytes(f"bad-w{workers}-{i}", "nowhere", "crusher")
+                     for i in range(n_floor)])
+        hit_pairs = plan_sets["latency"][:n_floor]
+        out["floor_hit"] = phase_sequential(
+            client, [request_bytes(f"hit-w{workers}-{i}", a, b)
+                     for i, (a, b) in enumerate(hit_pairs)])
+
+        log.info("   planning-bound throughput: %d x %d unique requests, %d in flight",
+                 len(plan_sets["planning"]), len(plan_sets["planning"][0]), PLAN_IN_FLIGHT)
+        out["planning"] = phase_throughput(client, server, plan_sets["planning"],
+                                           PLAN_IN_FLIGHT, f"pb-w{workers}", expect_hit=False)
+
+        log.info("   cached-reply throughput: %d routes, %d x %d requests, %d in flight",
+                 len(plan_sets["cached"]), args.reps, args.cached_requests, CACHED_IN_FLIGHT)
+        cached = plan_sets["cached"]
+        pre = run_window(client, [request_bytes(f"prime-w{workers}-{i}", a, b)
+                                  for i, (a, b) in enumerate(cached)],
+                         [f"prime-w{workers}-{i}" for i in range(len(cached))], 8,
+                         expect_hit=False)
+        pre.pop("_lat")
+        out["cache_prime"] = {k: pre[k] for k in ("requests", "ok", "n_errors", "cache_hits")}
+        reps = [[cached[i % len(cached)] for i in range(args.cached_requests)]
+                for _ in range(args.reps)]
+        out["cached"] = phase_throughput(client, server, reps, CACHED_IN_FLIGHT,
+                                         f"ch-w{workers}", expect_hit=True)
+
+        out["memory"] = memory_snapshot(server.pid)
+        out["loadavg_end"] = [round(v, 2) for v in os.getloadavg()]
+    out["server"] = server.summary()
+    return out
+
+
+def pit_site_file(tmp: Path, size: int, cell: float, seed: int) -> Path:
+    path = tmp / f"pit{size}.toml"
+    path.write_text(textwrap.dedent(f"""\
+        # written by bench/dispatcher.py: the synthetic open pit, {size} x {size} cells
+        name = "pit{size}"
+
+        [terrain.synthetic]
+        size = {size}
+        cell_size = {cell!r}
+        seed = {seed}
+        """))
+    return path
+
+
+def bench_pit_memory(workers: int, site_path: Path, log_dir: Path) -> dict[str, Any]:
+    """Start the service on a big pit, plan on every worker, then take the memory snapshot."""
+    from dispatcher.protocol import Route, decode
+
+    name = site_path.stem
+    log.info("== %s, --workers %d: memory", name, workers)
+    out: dict[str, Any] = {"site": name, "workers": workers}
+    with Server(str(site_path), workers, log_dir) as server, \
+            Client(server.endpoint, name) as client:
+        out["memory_idle"] = memory_snapshot(server.pid)
+        wait_ready(client, request_bytes(f"ready-{name}", "nowhere", "crusher"))
+        tree = process_tree(server.pid)
+        before = cpu_times(server.pid)
+        rids = [f"pit-w{workers}-{i}" for i in range(len(PIT_PAIRS))]
+        payloads = [request_bytes(rid, a, b) for rid, (a, b) in zip(rids, PIT_PAIRS,
+                                                                    strict=True)]
+        # all in flight at once: the pool sends each new job to the least-loaded worker
+        handlers = [client.issue(p) for p in payloads]
+        routes = []
+        for (a, b), h in zip(PIT_PAIRS, handlers, strict=True):
+            kind, data = client.drain(h)
+            if kind == "ok":
+                r = decode(Route, data)
+                routes.append({"from": a, "to": b, "plan_ms": r.plan_ms,
+                               "nodes_expanded": r.nodes_expanded, "cache_hit": r.cache_hit})
+            else:
+                routes.append({"from": a, "to": b,
+                               "error": error_code(data) if kind == "err" else "no reply"})
+        cpu = _cpu_delta(before, cpu_times(server.pid), tree)
+        out["routes"] = routes
+        out["worker_cpu_s"] = cpu["workers"]
+        out["every_worker_planned"] = (len(cpu["workers"]) == workers
+                                       and all(t >= 0.05 for t in cpu["workers"]))
+        out["memory"] = memory_snapshot(server.pid)
+    out["server"] = server.summary()
+    m = out["memory"]
+    log.info("   Σ PSS %.0f MB, Σ terrain PSS %.0f MB, block %.0f MB, worker CPU %s s",
+             m["sum_pss"] / 1e6, m["sum_terrain_pss"] / 1e6, m["block_bytes"] / 1e6,
+             [round(t, 2) for t in out["worker_cpu_s"]])
+    return out
+
+
+# --------------------------------------------------------------------------- targets
+def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
+    out: list[dict[str, Any]] = []
+
+    def add(target: str, measured: float | None, holds: bool | None, unit: str,
+            note: str = "") -> None:
+        out.append({"target": target, "measured": measured, "unit": unit,
+                    "holds": None if measured is None else holds, "note": note})
+
+    demo = {d["workers"]: d for d in res["demo"]}
+    for w, d in demo.items():
+        lt = d["latency"]
+        uncached = lt["cache_hits"] == 0 and lt["errors"] == 0
+        note = (f"{lt['ok']} unique requests, {lt['cache_hits']} cache hits"
+                + ("" if uncached else "; NOT all uncached successes"))
+        for key, what in (("added_reply_ms", "e2e − the reply's plan_ms"),
+                          ("added_alone_ms", "e2e − plan() alone")):
+            v = lt[key]["p50"]
+            add(f"latency added at p50 <= {TARGET_ADDED_P50_MS:g} ms ({what}), {w} "
+                f"worker{'s' if w > 1 else ''}", v, v is not None and v <= TARGET_ADDED_P50_MS,
+                "ms", f"p99 {fmt_ms(lt[key]['p99'])} ms; {note}")
+    for w, d in demo.items():
+        c = d["cached"]
+        v = c["replies_per_s"]
+        add(f"cached replies >= {TARGET_CACHED_RPS:,.0f}/s with {CACHED_IN_FLIGHT} in flight, "
+            f"{w} worker{'s' if w > 1 else ''}", v,
+            v is not None and v >= TARGET_CACHED_RPS, "/s",
+            f"median of {len(c['runs'])} runs ({fmt(c['replies_per_s_min'], ',.0f')}–"
+            f"{fmt(c['replies_per_s_max'], ',.0f')}); {c['errors']} errors, "
+            f"{c['cache_misses']} misses")
+    errs = sum(d["cached"]["errors"] for d in demo.values())
+    add("cached-reply runs without errors", float(errs), errs == 0, "errors",
+        f"{sum(d['cached']['requests'] for d in demo.values()):,} requests")
+    pits = res.get("pit_memory") or []
+    by = {p["workers"]: p for p in pits}
+    if 1 in by and 2 in by:
+        m1, m2 = by[1]["memory"], by[2]["memory"]
+        block = m2["block_allocated"]
+        grow = m2["host_total"] - m1["host_total"]
+        once = (m2["sum_terrain_pss"] <= block * 1.01 and grow < block
+                and by[1]["every_worker_planned"] and by[2]["every_worker_planned"])
+        add(f"terrain in memory once ({pits[0]['site']}): extra worker adds < one terrain "
+            f"block", grow / 1e6, once, "MB",
+            f"block {block / 1e6:.0f} MB; Σ terrain PSS with 2 workers "
+            f"{m2['sum_terrain_pss'] / 1e6:.0f} MB; a check of the shared-memory design, "
+            f"not a number in the issue")
+    return out
+
+
+# --------------------------------------------------------------------------- report
+def _mb(v: Any) -> str:
+    return "—" if v is None else f"{v / 1e6:,.1f}"
+
+
+def _share(part: float, whole: float) -> str:
+    return f"{part / whole * 100:.0f} %" if whole else "—"
+
+
+def _pp(s: dict[str, Any]) -> str:
+    return f"{fmt_ms(s['p50'])} / {fmt_ms(s['p99'])}"
+
+
+def write_report(res: dict[str, Any], path: Path) -> None:
+    env, st = res["env"], res["settings"]
+    L: list[str] = []
+    L.append("# Dispatcher benchmark")
+    L.append("")
+    L.append(f"Written by `bench/dispatcher.py` ({'quick smoke run' if st['quick'] else 'full run'}"
+             f"): `{st['command']}`, {env['date_utc']} UTC, {st['wall_s']:.0f} s in all. "
+             f"Service and load generator are separate processes on the same shared 2-core "
+             f"machine (load average {env['loadavg_at_start']} at the start, "
+             f"{st['loadavg_at_end']} at the end; other jobs ran at the same time), so "
+             f"throughput differences under about 20 % are noise.")
+    L.append("")
+    L.append("## Environment")
+    L.append("")
+    L.append(md_table(["item", "value"], [[k, f"`{v}`" if k == "executable" else v]
+                                          for k, v in env.items()]))
+    L.append("")
+    L.append("## Method")
+    L.append("")
+    pit_line = (f" Big pit: a site file with `[terrain.synthetic] size = {st['pit_size']}, "
+                f"cell_size = {st['pit_cell']:g}, seed = {st['seed']}`; {len(PIT_PAIRS)} "
+                f"location-to-location requests sent at once (the pool gives each new job to "
+                f"the least-loaded worker), a worker counted as having planned when its CPU "
+                f"time grew by ≥ 0.05 s." if st["pit_size"] else
+                " No big pit in this run (`--pit-size 0`).")
+    L.append(textwrap.dedent(f"""\
+        - Service: `pitdispatch serve --site SITE --listen tcp/127.0.0.1:<free port>
+          --workers N` as a subprocess (embedded Zenoh router, loopback only, multicast
+          scouting off; default settings otherwise: queue bound 256, route cache 10,000
+          entries), started afresh for each N and site, ready when it prints its `serving`
+          line, stopped with SIGINT. Load generator: this process, one raw Zenoh client
+          session connected to that endpoint, `session.get("{PREFIX}/SITE/plan",
+          FifoChannel(4), payload=RouteRequest JSON)`; payloads are encoded before timing.
+        - Requests: seeded ({st['seed']}) random cells of the demo site connected to the
+          crusher under the 15 % grade limit; no cell is used twice in a run, so every
+          planned request is unique (the cache key is terrain version, cells, profile and
+          options; the request id is not part of it). Profile `loaded`, the site's planner
+          defaults (`improved`, eq. 7, dynamic alpha).
+        - Latency: {st['latency_requests']} requests, one at a time. For each, `plan()` in this
+          process with `builtin_site("demo").planner.options()` (the options the service
+          uses), then the same request through the service. e2e = `get` issued → reply
+          drained. Added = e2e − the reply's `plan_ms` (the planner's own figure in the
+          worker) and e2e − the wall time of `plan()` alone for the same request. Every
+          reply is decoded after timing: its `cache_hit` flag, request id, cost (against
+          `plan()` alone) and terrain version are checked.
+        - Floor: {st['floor_requests']} sequential requests answered without planning: an
+          error reply (`unknown_location`) and a cache hit (latency requests repeated under
+          new request ids).
+        - Throughput: a sliding window of W outstanding gets, drained oldest first; a new get
+          is issued as each reply is drained. Replies/s = requests / wall time of the run.
+          Latency is get issued → reply drained, so it includes waiting behind older
+          outstanding gets. Each reply is checked while timing (request id, `cache_hit`
+          flag, error replies counted by code); about 50 per run are fully decoded after.
+          CPU seconds are user + system from `/proc/<pid>/stat` over the timed runs
+          (the busiest server thread from `/proc/<pid>/task/*/stat`).
+          Planning-bound: {st['reps']} run(s) of {st['planning_requests']} unique requests,
+          W = {PLAN_IN_FLIGHT}. Cached: {CACHED_ROUTES} routes planned once, then
+          {st['reps']} run(s) of {st['cached_requests']:,} requests cycling over them (new
+          request ids), W = {CACHED_IN_FLIGHT}.
+        - Memory: `/proc/<pid>/smaps_rollup` of the server and every descendant (the
+          multiprocessing forkserver, the resource tracker, the workers); USS = Private_Clean
+          + Private_Dirty. Terrain PSS: the `Pss` of the process's mappings of
+          `/dev/shm/pitdispatch_*` (from `/proc/<pid>/smaps`). Host total = Σ PSS − Σ terrain
+          PSS + the block's allocated bytes, i.e. the terrain counted exactly once whether
+          mapped or not. Demo: after the throughput runs (every worker planned there: its CPU
+          time in the planning-bound runs).{pit_line}"""))
+    L.append("")
+
+    demo = res["demo"]
+    L.append("## Latency added by the service (demo site, sequential, uncached)")
+    L.append("")
+    body = []
+    for d in demo:
+        lt = d["latency"]
+        body.append([d["workers"], lt["requests"], lt["ok"], lt["cache_hits"],
+                     _pp(lt["alone_ms"]), _pp(lt["plan_ms_reply"]), _pp(lt["e2e_ms"]),
+                     _pp(lt["added_reply_ms"]), _pp(lt["added_alone_ms"])])
+    L.append(md_table(["workers", "requests", "routes", "cache hits",
+                       "plan() alone p50 / p99 ms", "reply plan_ms p50 / p99",
+                       "e2e p50 / p99", "added: e2e − plan_ms p50 / p99",
+                       "added: e2e − plan() alone p50 / p99"], body))
+    L.append("")
+    lt0 = demo[0]["latency"]
+    checks = [f"{d['latency']['wrong_request_id']} wrong request ids, "
+              f"{d['latency']['cost_mismatch']} costs differing from `plan()` alone "
+              f"({d['workers']} worker{'s' if d['workers'] > 1 else ''})" for d in demo]
+    L.append(f"Mean route {fmt(lt0['mean_waypoints'], '.0f')} waypoints, reply "
+             f"{fmt(lt0['mean_reply_bytes'] / 1e3 if lt0['mean_reply_bytes'] else None, '.1f')}"
+             f" kB; terrain version in the replies {', '.join(lt0['terrain_versions'])} "
+             f"(this process: {lt0['local_terrain_version']}); " + "; ".join(checks) + ".")
+    L.append("")
+    L.append("### Where the added latency goes (sequential)")
+    L.append("")
+    L.append("Replies the service sends without planning, the planner pool's own hop (a "
+             "`ProcessPool` started in this process on the same requests, one at a time, "
+             "the first 8 left out as warm-up), and the planned path through the service.")
+    L.append("")
+    body = []
+    for d in demo:
+        for key, what in (("floor_error", "error reply (`unknown_location`)"),
+                          ("floor_hit", "cache hit (a route)")):
+            f = d[key]
+            replies = ", ".join(f"{k} {v}" for k, v in sorted(f["replies"].items()))
+            body.append([what, d["workers"], f["requests"], replies, fmt_ms(f["e2e_ms"]["p50"]),
+                         fmt_ms(f["e2e_ms"]["p99"])])
+        ph = d.get("pool_hop")
+        if ph:
+            body.append(["`ProcessPool` alone in this process, no Zenoh: submit → done − "
+                         "plan_ms", d["workers"], ph["hop_ms"]["n"], f"ok {ph['hop_ms']['n']}",
+                         fmt_ms(ph["hop_ms"]["p50"]), fmt_ms(ph["hop_ms"]["p99"])])
+        lt = d["latency"]
+        body.append(["planned (uncached), e2e − plan_ms", d["workers"], lt["ok"],
+                     f"ok {lt['ok']}", fmt_ms(lt["added_reply_ms"]["p50"]),
+                     fmt_ms(lt["added_reply_ms"]["p99"])])
+    L.append(md_table(["path", "workers", "requests", "replies", "p50 ms", "p99 ms"], body))
+    L.append("")
+
+    def tput_rows(key: str) -> list[list[Any]]:
+        rows = []
+        base = next((d[key]["replies_per_s"] for d in demo if d["workers"] == 1), None)
+        for d in demo:
+            t = d[key]
+            cpu = t["cpu_s"]
+            errs = ", ".join(f"{k} {v}" for k, v in t["error_codes"].items()) or "0"
+            row = [d["workers"], t["window"], f"{t['requests']:,}",
+                   fmt(t["replies_per_s"], ",.0f"),
+                   f"{fmt(t['replies_per_s_min'], ',.0f')}–{fmt(t['replies_per_s_max'], ',.0f')}",
+                   fmt_ms(t["latency_ms"]["p50"]), fmt_ms(t["latency_ms"]["p99"]), errs,
+                   f"{t['cache_hits']:,}",
+                   f"{cpu['server']:.1f} / "
+                   + " + ".join(f"{w:.1f}" for w in cpu["workers"])
+                   + f" / {cpu['load_generator']:.1f} / {t['elapsed_s']:.1f}",
+                   f"{cpu.get('server_busiest_thread', 0.0):.1f}",
+                   fmt(cpu["server"] / t["requests"] * 1e6 if t["requests"] else None, ",.0f")]
+            if key == "planning":
+                row.insert(5, fmt(t["replies_per_s"] / base if base else None, ".2f"))
+            rows.append(row)
+        return rows
+
+    cpu_head = "CPU s: server / workers / load gen. / wall"
+    L.append(f"## Planning-bound throughput (demo site, unique requests, {PLAN_IN_FLIGHT} in "
+             f"flight)")
+    L.append("")
+    L.append(md_table(["workers", "in flight", "requests", "routes/s (median)", "runs min–max",
+                       "speed-up vs 1 worker", "p50 ms", "p99 ms", "errors", "cache hits",
+                       cpu_head, "busiest server thread CPU s", "server CPU µs / request"],
+                      tput_rows("planning")))
+    L.append("")
+    L.append(f"## Cached-reply throughput (demo site, {CACHED_IN_FLIGHT} in flight)")
+    L.append("")
+    L.append(md_table(["workers", "in flight", "requests", "replies/s (median)", "runs min–max",
+                       "p50 ms", "p99 ms", "errors", "cache hits", cpu_head,
+                       "busiest server thread CPU s", "server CPU µs / request"],
+                      tput_rows("cached")))
+    L.append("")
+    c0 = demo[0]["cached"]
+    kb = c0["mean_reply_bytes"] / 1e3 if c0["mean_reply_bytes"] else None
+
+    def busy(d: dict[str, Any]) -> str:
+        c = d["cached"]["cpu_s"]
+        t = c.get("server_busiest_thread", 0.0)
+        return (f"With {d['workers']} worker{'s' if d['workers'] > 1 else ''} the server used "
+                f"{c['server']:.1f} CPU s in {d['cached']['elapsed_s']:.1f} s of runs, its "
+                f"busiest thread (`{c.get('server_busiest_thread_name')}`) {t:.1f} s, i.e. "
+                f"{_share(t, d['cached']['elapsed_s'])} of one core.")
+
+    L.append(f"Mean reply {fmt(kb, '.1f')} kB (a JSON Route with its waypoints). Wrong "
+             f"request ids: "
+             + ", ".join(f"{d['cached']['wrong_request_id']} ({d['workers']} w)" for d in demo)
+             + "; decoded samples failing the check: "
+             + ", ".join(f"{d['cached']['bad_samples']} ({d['workers']} w)" for d in demo)
+             + ". A cached reply never reaches a worker: the server's bus delivery thread "
+               "decodes the request, resolves the points, looks the route up, builds and encodes "
+               "the Route and replies. "
+             + " ".join(busy(d) for d in demo))
+    L.append("")
+
+    L.append("## Memory")
+    L.append("")
+    body = []
+    entries: list[tuple[str, int, dict[str, Any], Any]] = [
+        ("demo (after the runs)", d["workers"], d["memory"],
+         {"every_worker_planned": len(d["planning"]["cpu_s"]["workers"]) == d["workers"]
+          and all(t >= 0.05 for t in d["planning"]["cpu_s"]["workers"])}) for d in demo]
+    entries += [(f"{p['site']} (after {len(p['routes'])} routes)", p["workers"], p["memory"],
+                 p) for p in res.get("pit_memory") or []]
+    for label, w, m, p in entries:
+        planned = "yes" if p["every_worker_planned"] else "**no**"
+        body.append([label, w, _mb(m["sum_pss"]), _mb(m["server_pss"]),
+                     " + ".join(_mb(x) for x in m["worker_pss"]),
+                     " + ".join(_mb(x) for x in m["worker_uss"]),
+                     " + ".join(_mb(x) for x in m["worker_terrain_pss"]),
+                     _mb(m["sum_terrain_pss"]), _mb(m["block_bytes"]), _mb(m["host_total"]),
+                     planned])
+    L.append(md_table(["site", "workers", "Σ PSS MB", "server PSS", "worker PSS", "worker USS",
+                       "worker terrain PSS", "Σ terrain PSS", "shm block MB",
+                       "host total MB (terrain once)", "every worker planned"], body))
+    L.append("")
+    pits = {p["workers"]: p for p in res.get("pit_memory") or []}
+    if 1 in pits and 2 in pits:
+        m1, m2 = pits[1]["memory"], pits[2]["memory"]
+        block = m2["block_allocated"]
+        grow = m2["host_total"] - m1["host_total"]
+        L.append(f"On {pits[1]['site']} the terrain block is {block / 1e6:.0f} MB (elevation, "
+                 f"blocked mask and the move graph). The second worker adds "
+                 f"{grow / 1e6:.0f} MB to the host total (its own USS is "
+                 f"{_mb(m2['worker_uss'][-1] if m2['worker_uss'] else None)} MB: Python, "
+                 f"numpy, numba); a private copy of the terrain per worker would add at least "
+                 f"{block / 1e6:.0f} MB more. With 2 workers the terrain's PSS sums to "
+                 f"{m2['sum_terrain_pss'] / 1e6:.0f} MB over all processes "
+                 f"(≤ the block: each page is counted once, split between the workers that "
+                 f"touched it). Startup to `serving`: "
+                 + ", ".join(f"{p['server']['startup_s']:.1f} s ({w} worker"
+                             f"{'s' if w > 1 else ''})" for w, p in sorted(pits.items()))
+                 + ".")
+        L.append("")
+        L.append(md_table(
+            ["workers", "route", "plan_ms", "nodes expanded", "worker CPU s"],
+            [[w, f"{r['from']} → {r['to']}",
+              fmt_ms(r.get("plan_ms")) if "error" not in r else f"error {r['error']}",
+              fmt(r.get("nodes_expanded"), ","),
+              " + ".join(f"{t:.2f}" for t in p["worker_cpu_s"]) if i == 0 else ""]
+             for w, p in sorted(pits.items()) for i, r in enumerate(p["routes"])]))
+        L.append("")
+    L.append("### Processes")
+    L.append("")
+    body = []
+    for label, w, m, _ in entries:
+        for pr in m["processes"]:
+            body.append([label.split(" ")[0], w, pr["role"], pr["pid"], _mb(pr["rss"]),
+                         _mb(pr["pss"]), _mb(pr["uss"]), _mb(pr["terrain_rss"]),
+                         _mb(pr["terrain_pss"])])
+    L.append(md_table(["site", "workers", "process", "pid", "RSS MB", "PSS MB", "USS MB",
+                       "terrain RSS", "terrain PSS"], body))
+    L.append("")
+    left = [f"{s['cmd'].split('--site ')[1].split()[0]} w{s['cmd'].split('--workers ')[1]}: "
+            f"{s['shm_left_after_stop']}" for s in res["servers"] if s["shm_left_after_stop"]]
+    codes = sorted({s["exit_code"] for s in res["servers"]}, key=str)
+    L.append(f"Every server stopped on SIGINT with exit code(s) {codes} "
+             f"(slowest stop {max(s['stop_s'] for s in res['servers']):.1f} s); shared-memory "
+             f"blocks left in {SHM_DIR} after stopping: "
+             + ("none" if not left else "; ".join(left)) + ".")
+    L.append("")
+
+    L.append("## Targets (2-core machine)")
+    L.append("")
+    body = []
+    for t in res["targets"]:
+        holds = "not measured" if t["holds"] is None else ("yes" if t["holds"] else "**no**")
+        v = t["measured"]
+        meas = "—" if v is None else (f"{v:,.0f} {t['unit']}" if abs(v) >= 100
+                                      else f"{v:.3g} {t['unit']}")
+        body.append([t["target"], meas, holds, t["note"]])
+    L.append(md_table(["target", "measured", "holds", "notes"], body))
+    L.append("")
+    L.append("Planning-bound throughput has no number in the issue; its table above gives "
+             "routes/s with 1 and 2 workers and the speed-up.")
+    L.append("")
+    path.write_text("\n".join(L))
+
+
+# --------------------------------------------------------------------------- main
+def _jsonable(o: Any) -> Any:
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _environment() -> dict[str, Any]:
+    env = _common.environment()
+    for dist in ("eclipse-zenoh", "pydantic"):
+        try:
+            env[dist] = importlib.metadata.version(dist)
+        except importlib.metadata.PackageNotFoundError:
+            env[dist] = "not installed"
+    return env
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true",
+                    help="smoke run: fewer requests, one repetition, the demo site only")
+    ap.add_argument("--reps", type=int, default=None,
+                    help="timed runs per throughput measurement (default 3; 1 with --quick)")
+    ap.add_argument("--out", type=Path, default=None,
+                    help="output directory (default bench/results; bench/results/quick with "
+                         "--quick)")
+    ap.add_argument("--workers", default="1,2", help="comma-separated worker counts")
+    ap.add_argument("--seed", type=int, default=0, help="request and synthetic pit seed")
+    ap.add_argument("--pit-size", type=int, default=None,
+                    help="memory on a synthetic pit of N x N cells (default 2000; 0 = skip, "
+                         "the --quick default)")
+    ap.add_argument("--pit-cell", type=float, default=1.0, help="its cell size in metres")
+    ap.add_argument("--render", type=Path, default=None, metavar="JSON",
+                    help="measure nothing: rewrite dispatcher.md in --out from an earlier "
+                         "dispatcher.json")
+    a = ap.parse_args(argv)
+    a.reps = a.reps or (1 if a.quick else 3)
+    if a.reps < 1:
+        ap.error("--reps must be >= 1")
+    a.out = a.out or (_BENCH_DIR / "results" / ("quick" if a.quick else ""))
+    try:
+        a.workers = [int(w) for w in a.workers.split(",") if w.strip()]
+    except ValueError:
+        ap.error("--workers takes comma-separated integers, e.g. 1,2")
+    if not a.workers or min(a.workers) < 1:
+        ap.error("--workers: each count must be >= 1 (worker processes)")
+    if a.pit_size is None:
+        a.pit_size = 0 if a.quick else 2000
+    a.latency_requests = 40 if a.quick else 300
+    a.floor_requests = 20 if a.quick else 100
+    a.planning_requests = 150 if a.quick else 600
+    a.cached_requests = 2000 if a.quick else 10_000
+    a.warmup_requests = 16
+    return a
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    args = parse_args(argv)
+    if args.render:
+        res = json.loads(args.render.read_text())
+        res["targets"] = targets(res)
+        args.out.mkdir(parents=True, exist_ok=True)
+        write_report(res, args.out / "dispatcher.md")
+        log.info("rewrote %s from %s", args.out / "dispatcher.md", args.render)
+        return 0
+    t_start = time.perf_counter()
+    env = _environment()
+    print("environment:")
+    for k, v in env.items():
+        print(f"  {k}: {v}")
+
+    from dispatcher.site import builtin_site
+    from dispatcher.workers import warm_kernels
+    from planner import plan
+
+    site = builtin_site(SITE)
+    warm_kernels()
+    work = Workload.make(site, args.seed)
+    plan_sets: dict[str, Any] = {
+        "warm": work.pairs(args.warmup_requests, "warm"),
+        "latency": work.pairs(args.latency_requests, "latency"),
+        "planning": [work.pairs(args.planning_requests, f"planning{r}")
+                     for r in range(args.reps)],
+        "cached": work.pairs(CACHED_ROUTES, "cached")}
+    for a, b in plan_sets["warm"]:  # this process's plan(): kernels and MoveGraph warm
+        plan(site.terrain, a, b, site.profile("loaded"), site.planner.options())
+    res: dict[str, Any] = {"env": env, "demo": [], "pit_memory": [], "servers": []}
+    with tempfile.TemporaryDirectory(prefix="bench_dispatcher_") as d:
+        tmp = Path(d)
+        try:
+            for w in args.workers:
+                r = bench_demo(w, args, site, plan_sets, tmp)
+                res["demo"].append(r)
+                res["servers"].append(r["server"])
+            if args.pit_size:
+                path = pit_site_file(tmp, args.pit_size, args.pit_cell, args.seed)
+                for w in args.workers:
+                    p = bench_pit_memory(w, path, tmp)
+                    res["pit_memory"].append(p)
+                    res["servers"].append(p["server"])
+        except BaseException:
+            for f in sorted(tmp.glob("serve_*.log")):
+                log.error("server log %s:\n%s", f.name, f.read_text()[-3000:])
+            raise
+    res["targets"] = targets(res)
+    load = os.getloadavg()
+    res["settings"] = {
+        "quick": args.quick, "reps": args.reps, "workers": args.workers, "seed": args.seed,
+        "site": SITE, "pit_size": args.pit_size, "pit_cell": args.pit_cell,
+        "latency_requests": args.latency_requests, "floor_requests": args.floor_requests,
+        "planning_requests": args.planning_requests, "cached_requests": args.cached_requests,
+        "cached_routes": CACHED_ROUTES, "plan_in_flight": PLAN_IN_FLIGHT,
+        "cached_in_flight": CACHED_IN_FLIGHT, "get_timeout_s": GET_TIMEOUT_S,
+        "cells_used": work.pos, "cells_available": len(work.cells),
+        "command": " ".join([".venv/bin/python", "-m", "bench.dispatcher",
+                             *(sys.argv[1:] if argv is None else argv)]),
+        "wall_s": time.perf_counter() - t_start, "loadavg_at_end": [round(v, 2) for v in load]}
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "dispatcher.json").write_text(json.dumps(res, indent=1, default=_jsonable))
+    write_report(res, args.out / "dispatcher.md")
+    print((args.out / "dispatcher.md").read_text())
+    log.info("wrote %s and %s", args.out / "dispatcher.md", args.out / "dispatcher.json")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
