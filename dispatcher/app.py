@@ -11,8 +11,11 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from types import TracebackType
 
+from dispatcher.bus import Bus, InMemoryBus
 from dispatcher.metrics import DispatcherMetrics, MetricsServer
 from dispatcher.protocol import Keys
 from dispatcher.route_cache import RouteCache
@@ -21,7 +24,7 @@ from dispatcher.settings import ServiceSettings, zenoh_config_json
 from dispatcher.site import Site, load_site
 from dispatcher.workers import PlannerPool, ProcessPool, ThreadPool, warm_kernels
 
-__all__ = ["Service"]
+__all__ = ["Service", "in_process"]
 
 log = logging.getLogger(__name__)
 
@@ -90,3 +93,28 @@ class Service:
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
         self.close()
+
+
+@contextmanager
+def in_process(site: Site, *, prefix: str = "mine", dispatcher_id: str = "embedded",
+               threads: int = 2) -> Iterator[Bus]:
+    """A dispatcher on an in-memory bus in this process; yields a client session of that bus.
+
+    For ``pitdispatch sim --embedded`` and tests: the same service, pool
+    (threads) and protocol, without a network.
+    """
+    bus = InMemoryBus()
+    client = bus.connect()
+    limits = tuple(sorted({p.grade_limit for p in site.profiles.values()}))
+    pool = ThreadPool(site.terrain, workers=threads, grade_limits=limits)
+    dispatcher = Dispatcher(site, bus, pool, keys=Keys(prefix, site.name),
+                            dispatcher_id=dispatcher_id, cache=RouteCache(10_000),
+                            metrics=DispatcherMetrics(dispatcher_id))
+    dispatcher.start()
+    try:
+        yield client
+    finally:
+        dispatcher.stop()
+        pool.close()
+        client.close()
+        bus.close()

@@ -513,8 +513,77 @@ def _add_serve(subparsers: _Subparsers) -> None:
     p.set_defaults(handler=_cmd_serve)
 
 
-_SUBCOMMANDS: tuple[Callable[[_Subparsers], None], ...] = (_add_plan, _add_matrix, _add_serve)
-"""Each adds one subcommand; later: sim, dashboard, demo."""
+def _cmd_sim(args: argparse.Namespace) -> int:
+    from contextlib import AbstractContextManager
+
+    from dispatcher.app import in_process
+    from dispatcher.bus import Bus
+    from dispatcher.protocol import Keys
+    from dispatcher.site import SiteError, load_site
+    from fleet_sim.model import DispatcherTimeout
+    from fleet_sim.run import run_shift
+
+    try:
+        site = load_site(args.site)
+    except SiteError as exc:
+        print(f"{PROG}: error [bad_request]: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    bus_ctx: AbstractContextManager[Bus]
+    if args.embedded:
+        bus_ctx = in_process(site, prefix=args.prefix)
+    else:
+        from dispatcher.zenoh_bus import ZenohBus, client_config
+        try:
+            bus_ctx = ZenohBus(client_config(args.connect or ["tcp/127.0.0.1:7447"]))
+        except (ConnectionError, ValueError) as exc:
+            print(f"{PROG}: error [bad_request]: cannot reach the dispatcher's router: "
+                  f"{_one_line(exc)}", file=sys.stderr)
+            return 1
+    try:
+        with bus_ctx as bus:
+            report = run_shift(site, bus, Keys(args.prefix, site.name), trucks=args.trucks,
+                               hours=args.hours, seed=args.seed, out_dir=args.out,
+                               speedup=args.speedup, progress=not args.no_progress)
+    except (TimeoutError, DispatcherTimeout, ValueError) as exc:
+        print(f"{PROG}: error [timeout]: {_one_line(exc)}", file=sys.stderr)
+        return 1
+    fleet = report["fleet"]
+    _out(f"shift on {site.name}: {args.hours:g} h, {report.get('trucks_n', args.trucks)} trucks, "
+         f"seed {args.seed}")
+    for key in ("trips", "tonnes", "tonnes_per_hour", "eta_error_pct"):
+        value = fleet.get(key)
+        _out(f"  {key:16s} {value:,.2f}" if isinstance(value, float) else f"  {key:16s} {value}")
+    if args.out:
+        _out(f"report, trips and plots in {args.out}")
+    return 0
+
+
+def _add_sim(subparsers: _Subparsers) -> None:
+    p = subparsers.add_parser(
+        "sim", help="run a shift of simulated trucks against a dispatcher",
+        description="Simulate a shift: trucks drive the dispatcher's routes under the "
+                    "slope-speed model; writes report.json, trips.csv and plots to --out.")
+    p.add_argument("--site", default="demo", help="built-in site or site .toml (default demo)")
+    p.add_argument("--trucks", type=int, help="trucks of the site's fleet to use (default all)")
+    p.add_argument("--hours", type=float, default=8.0, help="shift length in sim hours")
+    p.add_argument("--seed", type=int, default=1, help="seed of every random draw")
+    p.add_argument("--out", help="directory for report.json, trips.csv and plots")
+    p.add_argument("--speedup", type=float,
+                   help="pace at N x real time (default: as fast as possible)")
+    p.add_argument("--prefix", default="mine", help="key prefix (default mine)")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--embedded", action="store_true",
+                       help="start a dispatcher in this process (no network)")
+    where.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                       help="Zenoh router of a running dispatcher (default tcp/127.0.0.1:7447)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_verbose(p)
+    p.set_defaults(handler=_cmd_sim)
+
+
+_SUBCOMMANDS: tuple[Callable[[_Subparsers], None], ...] = (_add_plan, _add_matrix, _add_serve,
+                                                          _add_sim)
+"""Each adds one subcommand; later: dashboard, demo."""
 
 
 def build_parser() -> argparse.ArgumentParser:

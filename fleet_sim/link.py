@@ -1,0 +1,157 @@
+"""The boundary to the dispatcher: :class:`DispatchLink`, and :class:`BusLink` over a Bus.
+
+The simulation sends HaulTasks, TruckStates and TripReports and declares one
+liveliness token per truck; it receives Routes (per truck) and TaskStatuses.
+Incoming messages are handed to a ``deliver`` callable as :class:`RouteIn` /
+:class:`StatusIn`; the link calls it on the transport's thread, so ``deliver``
+must only enqueue (the simulation passes a ``queue.Queue.put``).
+
+Only ``dispatcher.protocol`` and the ``dispatcher.bus`` seam are imported from
+the dispatcher: the simulation is a client like any other.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+
+from pydantic import ValidationError
+
+from dispatcher.bus import Bus, Closeable
+from dispatcher.protocol import (
+    HaulTask,
+    Keys,
+    Route,
+    TaskStatus,
+    TripReport,
+    TruckState,
+    decode,
+    encode,
+)
+
+__all__ = ["BusLink", "DispatchLink", "Incoming", "RouteIn", "StatusIn"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class RouteIn:
+    """A route received on truck ``truck_id``'s route key."""
+
+    truck_id: str
+    route: Route
+
+
+@dataclass(frozen=True)
+class StatusIn:
+    status: TaskStatus
+
+
+Incoming = RouteIn | StatusIn
+
+
+class DispatchLink(ABC):
+    """What the simulation needs from the dispatcher's side of the wire."""
+
+    @abstractmethod
+    def start(self, truck_ids: Iterable[str], deliver: Callable[[Incoming], None]) -> None:
+        """Subscribe to the trucks' routes and all task statuses; declare the trucks alive."""
+
+    @abstractmethod
+    def send_task(self, task: HaulTask) -> None: ...
+
+    @abstractmethod
+    def publish_state(self, state: TruckState) -> None: ...
+
+    @abstractmethod
+    def publish_trip(self, trip: TripReport) -> None: ...
+
+    @abstractmethod
+    def close(self) -> None:
+        """Withdraw the tokens and subscriptions (the bus itself belongs to the caller)."""
+
+
+class BusLink(DispatchLink):
+    """A :class:`DispatchLink` over a :class:`dispatcher.bus.Bus` (InMemoryBus or ZenohBus).
+
+    Payloads that do not decode are logged (with the key and the reason) and dropped.
+    """
+
+    def __init__(self, bus: Bus, keys: Keys) -> None:
+        self.bus = bus
+        self.keys = keys
+        self._handles: list[Closeable] = []
+
+    def start(self, truck_ids: Iterable[str], deliver: Callable[[Incoming], None]) -> None:
+        k = self.keys
+        ids = list(truck_ids)
+
+        def on_route(key: str, payload: bytes) -> None:
+            truck_id = k.chunk(key, 1)
+            try:
+                route = decode(Route, payload)
+            except ValidationError as exc:
+                log.warning("route on %s ignored: invalid route: %s", key,
+                            "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}"
+                                      for e in exc.errors()))
+                return
+            deliver(RouteIn(truck_id, route))
+
+        def on_status(key: str, payload: bytes) -> None:
+            try:
+                status = decode(TaskStatus, payload)
+            except ValidationError as exc:
+                log.warning("task status on %s ignored: %s", key, exc.errors()[0]["msg"])
+                return
+            deliver(StatusIn(status))
+
+        self._handles.append(self.bus.subscribe(k.task_status_all(), on_status))
+        for t in ids:
+            self._handles.append(self.bus.subscribe(k.truck_route(t), on_route))
+        for t in ids:
+            self._handles.append(self.bus.token(k.alive_truck(t)))
+
+    def wait_for_dispatcher(self, timeout_s: float = 10.0) -> str:
+        """Block until some dispatcher's liveliness token is seen; return its id.
+
+        A dispatcher declares its token after its subscriptions, so once the
+        token is seen a HaulTask sent from this session reaches it.
+
+        Raises
+        ------
+        TimeoutError
+            If no dispatcher is alive within ``timeout_s``.
+        """
+        seen: list[str] = []
+        ready = threading.Event()
+
+        def on_alive(key: str, alive: bool) -> None:
+            if alive:
+                seen.append(key.rsplit("/", 1)[-1])
+                ready.set()
+
+        handle = self.bus.watch_alive(self.keys.alive_dispatchers_all(), on_alive)
+        try:
+            if not ready.wait(timeout_s):
+                raise TimeoutError(f"no dispatcher alive on {self.keys.root} within "
+                                   f"{timeout_s:g} s")
+        finally:
+            handle.close()
+        return seen[0]
+
+    def send_task(self, task: HaulTask) -> None:
+        self.bus.put(self.keys.task(task.task_id), encode(task))
+
+    def publish_state(self, state: TruckState) -> None:
+        self.bus.put(self.keys.truck_state(state.truck_id), encode(state))
+
+    def publish_trip(self, trip: TripReport) -> None:
+        self.bus.put(self.keys.truck_trip(trip.truck_id), encode(trip))
+
+    def close(self) -> None:
+        for h in reversed(self._handles):
+            h.close()
+        self._handles.clear()

@@ -1,0 +1,561 @@
+"""The discrete-event model: trucks, shovels, dumps and mine control on one simpy clock.
+
+One model, two clocks: :class:`Simulation` runs on a ``simpy.Environment``
+(virtual time, as fast as possible) or a ``simpy.rt.RealtimeEnvironment``
+(``factor = 1 / speedup``, ``strict=False``) for a live demo. Behaviour is
+plain generator functions; a higher route revision is ``process.interrupt(route)``.
+
+Messages from the dispatcher arrive on a transport thread and are handed in
+through a thread-safe queue; only the driver thread (the one in
+:meth:`Simulation.run`) touches the model. In virtual time, while a request to
+the dispatcher is outstanding (a task whose routes have not come, a finished
+task whose ``done`` status has not come) the clock does not advance: the driver
+blocks on the queue (at most ``reply_timeout_s`` of wall time per wait,
+else :class:`DispatcherTimeout`), so results do not depend on wall speed.
+
+Every random draw comes from one seeded ``numpy.random.Generator``, drawn in
+event order: the same seed and the same dispatcher answers give the same
+report, number for number.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime, timedelta
+from typing import Any, Literal
+
+import numpy as np
+import simpy
+import simpy.rt
+
+from dispatcher.protocol import (
+    HaulTask,
+    Header,
+    Point,
+    Route,
+    TaskStatus,
+    TripReport,
+    TruckState,
+    TruckStatus,
+)
+from fleet_sim.config import Feed, ShiftPlan, StationSpec, TruckSpec
+from fleet_sim.kinematics import LegTimes, leg_times
+from fleet_sim.link import DispatchLink, Incoming, RouteIn, StatusIn
+
+__all__ = ["DispatcherTimeout", "DumpRecord", "SimResult", "Simulation", "TripRecord"]
+
+log = logging.getLogger(__name__)
+
+EPOCH = datetime(2026, 1, 1, tzinfo=UTC)
+"""Default wall-clock stamp of sim time 0 (headers carry ``start_time + now``)."""
+
+
+class DispatcherTimeout(RuntimeError):
+    """The dispatcher did not answer an outstanding request within ``reply_timeout_s``."""
+
+
+@dataclass(frozen=True)
+class TripRecord:
+    """One driven leg. ``planned_eta_s`` is the ``eta_s`` of the revision the truck set
+    off on; ``travel_time_s`` includes every re-route (``replans`` of them)."""
+
+    truck_id: str
+    task_id: str
+    route_id: str
+    revision: int
+    leg: str
+    loaded: bool
+    depart_s: float
+    arrive_s: float
+    planned_eta_s: float
+    travel_time_s: float
+    length_m: float
+    replans: int
+
+
+@dataclass(frozen=True)
+class DumpRecord:
+    """A payload delivered: ``tonnes`` from ``shovel`` to ``destination`` at sim time ``t_s``."""
+
+    truck_id: str
+    task_id: str
+    shovel: str
+    destination: str
+    tonnes: float
+    t_s: float
+    queued_shovel_s: float
+    load_s: float
+    queued_dump_s: float
+    dump_s: float
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """What a run produced; :meth:`report` gives the KPIs."""
+
+    duration_s: float
+    seed: int | None
+    truck_ids: tuple[str, ...]
+    trips: tuple[TripRecord, ...]
+    dumps: tuple[DumpRecord, ...]
+    failed_tasks: int
+
+    def report(self) -> dict[str, Any]:
+        """Per-truck and fleet KPIs (plain JSON types)."""
+        hours = self.duration_s / 3600.0
+
+        def kpis(trips: Sequence[TripRecord], dumps: Sequence[DumpRecord]) -> dict[str, Any]:
+            tonnes = float(sum(d.tonnes for d in dumps))
+            timed = [t for t in trips if t.planned_eta_s > 0]
+            err = (float(np.mean([abs(t.travel_time_s - t.planned_eta_s) / t.planned_eta_s
+                                  for t in timed]) * 100) if timed else 0.0)
+            return {"tonnes": tonnes, "tonnes_per_hour": tonnes / hours if hours > 0 else 0.0,
+                    "trips": len(dumps), "legs": len(trips),
+                    "distance_m": float(sum(t.length_m for t in trips)),
+                    "driving_s": float(sum(t.travel_time_s for t in trips)),
+                    "queued_s": float(sum(d.queued_shovel_s + d.queued_dump_s for d in dumps)),
+                    "eta_error_pct": err}
+
+        fleet = kpis(self.trips, self.dumps)
+        fleet["trucks"] = len(self.truck_ids)
+        fleet["failed_tasks"] = self.failed_tasks
+        return {"duration_s": self.duration_s, "seed": self.seed, "fleet": fleet,
+                "trucks": {tid: kpis([t for t in self.trips if t.truck_id == tid],
+                                     [d for d in self.dumps if d.truck_id == tid])
+                           for tid in self.truck_ids}}
+
+    def trip_rows(self) -> list[dict[str, Any]]:
+        return [asdict(t) for t in self.trips]
+
+
+@dataclass
+class _TaskInfo:
+    task: HaulTask
+    feed: Feed
+    truck_id: str | None = None
+
+
+class _Station:
+    def __init__(self, env: simpy.Environment, spec: StationSpec) -> None:
+        self.spec = spec
+        self.resource = simpy.Resource(env, capacity=1)
+
+
+class _Truck:
+    """One truck's state and process."""
+
+    def __init__(self, sim: Simulation, spec: TruckSpec) -> None:
+        self.sim = sim
+        self.spec = spec
+        self.id = spec.truck_id
+        self.pos: tuple[float, float, float] = tuple(map(float, spec.start))  # type: ignore[assignment]
+        self.status: TruckStatus = "idle"
+        self.loaded = False
+        self.task_id: str | None = None
+        self.route: Route | None = None  # the route being driven
+        self.drive: LegTimes | None = None
+        self.drive_t0 = 0.0
+        self.latest: dict[str, Route] = {}  # newest revision seen per route_id
+        self.driven: set[str] = set()  # route ids already driven to the end
+        self.legs: dict[str, dict[str, Route]] = {}  # task_id -> leg -> route, not started
+        self.ready: list[str] = []  # tasks with both legs, in arrival order
+        self.wake: simpy.Event | None = None
+        self.seq = 0
+        self.proc = sim.env.process(self._run())
+
+    # -- messages ---------------------------------------------------------------------
+    def on_route(self, route: Route) -> None:
+        rid = route.route_id
+        if route.truck_id is not None and route.truck_id != self.id:
+            self.sim.ignore(route, self.id, f"it is for truck {route.truck_id}")
+            return
+        if not route.waypoints:
+            self.sim.ignore(route, self.id, "it has no waypoints")
+            return
+        if route.task_id is None or route.leg is None:
+            self.sim.ignore(route, self.id, "it is not a task leg (no task_id or leg)")
+            return
+        known = self.latest.get(rid)
+        if known is not None and route.revision <= known.revision:
+            self.sim.ignore(route, self.id, f"stale revision {route.revision} "
+                                            f"(have {known.revision})")
+            return
+        if rid in self.driven:
+            self.sim.ignore(route, self.id, "that leg has been driven already")
+            return
+        self.latest[rid] = route
+        if self.route is not None and self.route.route_id == rid:
+            log.info("truck %s: route %s rev %d replaces rev %d mid-trip (task %s)", self.id,
+                     rid, route.revision, self.route.revision, route.task_id)
+            self.proc.interrupt(route)
+            return
+        if route.task_id == self.task_id:
+            return  # a later leg of the task under way: _drive reads self.latest
+        legs = self.legs.setdefault(route.task_id, {})
+        fresh = route.leg not in legs
+        legs[route.leg] = route
+        if fresh and len(legs) == 2:
+            self.ready.append(route.task_id)
+            self.sim.routes_arrived(route.task_id, self.id)
+            if self.wake is not None and not self.wake.triggered:
+                self.wake.succeed()
+
+    # -- state ------------------------------------------------------------------------
+    def state(self) -> TruckState:
+        now = self.sim.env.now
+        speed, progress = 0.0, 0.0
+        pos = self.pos
+        if self.drive is not None and self.route is not None:
+            t = now - self.drive_t0
+            pos, speed, _ = self.drive.at(t)
+            length = self.drive.length_m
+            progress = min(1.0, self.drive.distance_at(t) / length) if length > 0 else 1.0
+        self.seq += 1
+        return TruckState(
+            header=self.sim.header(self.id, self.seq), truck_id=self.id, x=pos[0], y=pos[1],
+            z=pos[2], speed_mps=speed, status=self.status, loaded=self.loaded,
+            payload_t=self.spec.payload_t if self.loaded else 0.0, task_id=self.task_id,
+            route_id=self.route.route_id if self.route else None,
+            revision=self.route.revision if self.route else None, progress=progress)
+
+    def set_status(self, status: TruckStatus) -> None:
+        self.status = status
+        self.sim.link.publish_state(self.state())
+
+    # -- behaviour --------------------------------------------------------------------
+    def _run(self) -> Any:
+        sim, env = self.sim, self.sim.env
+        while True:
+            while not self.ready:
+                self.wake = env.event()
+                yield self.wake
+            self.wake = None
+            task_id = self.ready.pop(0)
+            legs = self.legs.pop(task_id)
+            info = sim.tasks.get(task_id)
+            if info is None:
+                log.warning("truck %s: task %s is not one this mine control issued; ignored",
+                            self.id, task_id)
+                continue
+            self.task_id = task_id
+            shovel = sim.stations_for(info.feed.shovel, "shovel")
+            dump = sim.stations_for(info.feed.destination, "dump")
+            yield from self._drive(legs["to_origin"].route_id, loaded=False)
+            q0 = env.now
+            self.set_status("queued")
+            with shovel.resource.request() as req:
+                yield req
+                q_shovel = env.now - q0
+                load_s = shovel.spec.service_time_s(self.spec.payload_t, sim.rng)
+                self.set_status("loading")
+                yield env.timeout(load_s)
+            self.loaded = True
+            yield from self._drive(legs["haul"].route_id, loaded=True)
+            q0 = env.now
+            self.set_status("queued")
+            with dump.resource.request() as req:
+                yield req
+                q_dump = env.now - q0
+                dump_s = dump.spec.service_time_s(self.spec.payload_t, sim.rng)
+                self.set_status("dumping")
+                yield env.timeout(dump_s)
+            self.loaded = False
+            sim.dumps.append(DumpRecord(self.id, task_id, info.feed.shovel, info.feed.destination,
+                                        self.spec.payload_t, env.now, q_shovel, load_s, q_dump,
+                                        dump_s))
+            sim.control_delivered(info, self.spec.payload_t)
+            self.task_id = None
+            self.set_status("idle")
+            yield sim.task_done(task_id)
+            sim.truck_free(self)
+
+    def _drive(self, route_id: str, *, loaded: bool) -> Any:
+        env = self.sim.env
+        route = self.latest[route_id]
+        depart, first_eta, replans = env.now, route.eta_s, 0
+        self.set_status("hauling" if loaded else "to_origin")
+        length = 0.0
+        while True:
+            pts = np.asarray(route.waypoints, dtype=np.float64)
+            if np.any(np.abs(pts[0] - np.asarray(self.pos)) > 1e-9):
+                pts = np.vstack([np.asarray(self.pos), pts])  # drive to the route's start
+            lt = leg_times(pts, self.spec.profile(loaded))
+            self.route, self.drive, self.drive_t0 = route, lt, env.now
+            try:
+                yield env.timeout(lt.total_s)
+                length += lt.length_m
+                break
+            except simpy.Interrupt as intr:
+                t = env.now - self.drive_t0
+                self.pos, _, _ = lt.at(t)
+                length += lt.distance_at(t)
+                assert isinstance(intr.cause, Route)  # only on_route interrupts a truck
+                route = intr.cause
+                replans += 1
+                self.sim.link.publish_state(self.state())
+        end = route.waypoints[-1]
+        self.pos = (float(end[0]), float(end[1]), float(end[2]))
+        self.route, self.drive = None, None
+        self.driven.add(route_id)
+        trip = TripRecord(self.id, route.task_id or "", route.route_id, route.revision,
+                          route.leg or "", loaded, depart, env.now, first_eta, env.now - depart,
+                          length, replans)
+        self.sim.trips.append(trip)
+        self.seq += 1
+        self.sim.link.publish_trip(TripReport(
+            header=self.sim.header(self.id, self.seq), truck_id=self.id,
+            route_id=route.route_id, revision=route.revision, task_id=route.task_id,
+            leg=route.leg, loaded=loaded, planned_eta_s=first_eta,
+            travel_time_s=trip.travel_time_s, length_m=length))
+
+
+class Simulation:
+    """A shift of trucks, shovels and dumps against a dispatcher reached through ``link``.
+
+    Parameters
+    ----------
+    trucks
+        The fleet (ids must be in the dispatcher's site fleet).
+    plan
+        Feeds, station specs, task mode, state period.
+    link
+        The dispatcher boundary; :meth:`run` starts and closes it.
+    seed
+        Seed of the one ``numpy.random.Generator`` every random draw comes from.
+    speedup
+        None: virtual time. A number N: paced at N times real time.
+    run_id
+        Prefix of the task ids (the dispatcher keeps task ids for idempotency:
+        use a fresh one per run against a long-lived dispatcher).
+    reply_timeout_s
+        Wall seconds to wait for an outstanding dispatcher answer (virtual time).
+    start_time
+        UTC stamp of sim time 0 in message headers.
+    """
+
+    def __init__(self, trucks: Sequence[TruckSpec], plan: ShiftPlan, link: DispatchLink, *,
+                 seed: int | None = None, speedup: float | None = None, run_id: str = "sim",
+                 reply_timeout_s: float = 15.0, start_time: datetime = EPOCH) -> None:
+        if not trucks:
+            raise ValueError("a simulation needs at least one truck")
+        ids = [t.truck_id for t in trucks]
+        if len(set(ids)) != len(ids):
+            raise ValueError("truck ids must be unique")
+        self.env: simpy.Environment = (simpy.Environment() if speedup is None else
+                                       simpy.rt.RealtimeEnvironment(factor=1.0 / speedup,
+                                                                    strict=False))
+        self.speedup = speedup
+        self.plan = plan
+        self.link = link
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.run_id = run_id
+        self.reply_timeout_s = reply_timeout_s
+        self.start_time = start_time
+        self.inbox: queue.Queue[Incoming] = queue.Queue()
+        self.stations: dict[str, _Station] = {}
+        self.tasks: dict[str, _TaskInfo] = {}
+        self.trips: list[TripRecord] = []
+        self.dumps: list[DumpRecord] = []
+        self.failed_tasks = 0
+        self._awaiting_routes: set[str] = set()
+        self._done_events: dict[str, simpy.Event] = {}
+        self._done: set[str] = set()
+        self._counter = 0
+        self._delivered = {f: 0.0 for f in plan.feeds}
+        self._inflight = {f: 0 for f in plan.feeds}
+        self.trucks = {t.truck_id: _Truck(self, t) for t in trucks}
+        self.env.process(self._start())
+        self.env.process(self._reporter())
+
+    # -- helpers ----------------------------------------------------------------------
+    def header(self, sender: str, seq: int) -> Header:
+        return Header(sender=sender, seq=seq,
+                      stamp=self.start_time + timedelta(seconds=float(self.env.now)))
+
+    def stations_for(self, name: str, kind: Literal["shovel", "dump"]) -> _Station:
+        st = self.stations.get(name)
+        if st is None:
+            st = self.stations[name] = _Station(self.env, self.plan.station(name, kind))
+        return st
+
+    def ignore(self, route: Route, truck_id: str, why: str) -> None:
+        log.warning("truck %s: route %s rev %d (task %s) ignored: %s", truck_id, route.route_id,
+                    route.revision, route.task_id, why)
+
+    @property
+    def outstanding(self) -> int:
+        """Requests to the dispatcher not yet answered (virtual time waits for them)."""
+        return len(self._awaiting_routes) + len(self._done_events)
+
+    # -- mine control -----------------------------------------------------------------
+    def _start(self) -> Any:
+        for truck in self.trucks.values():
+            self.link.publish_state(truck.state())
+        for truck in self.trucks.values():
+            self.truck_free(truck)
+        yield self.env.timeout(0)
+
+    def _pick_feed(self) -> Feed | None:
+        """The open feed with the fewest trucks on it (ties: plan order)."""
+        open_ = [f for f in self.plan.feeds
+                 if f.target_t is None or self._delivered[f] < f.target_t]
+        return min(open_, key=lambda f: self._inflight[f]) if open_ else None
+
+    def truck_free(self, truck: _Truck) -> None:
+        """Issue the next HaulTask for ``truck`` (named mode) or for whoever is free."""
+        feed = self._pick_feed()
+        if feed is None:
+            log.info("truck %s: every feed has reached its target; parked", truck.id)
+            return
+        self._counter += 1
+        task_id = f"{self.run_id}-{self._counter:05d}"
+        named = self.plan.mode == "named"
+        task = HaulTask(task_id=task_id, origin=Point(location=feed.shovel),
+                        destination=Point(location=feed.destination),
+                        truck_id=truck.id if named else None,
+                        payload_t=truck.spec.payload_t)
+        self.tasks[task_id] = _TaskInfo(task, feed, truck.id if named else None)
+        self._inflight[feed] += 1
+        self._awaiting_routes.add(task_id)
+        log.info("task %s: %s -> %s for %s at t=%.1f s", task_id, feed.shovel, feed.destination,
+                 truck.id if named else "any truck", self.env.now)
+        self.link.send_task(task)
+
+    def control_delivered(self, info: _TaskInfo, tonnes: float) -> None:
+        self._delivered[info.feed] += tonnes
+        self._inflight[info.feed] -= 1
+
+    def routes_arrived(self, task_id: str, truck_id: str) -> None:
+        self._awaiting_routes.discard(task_id)
+        info = self.tasks.get(task_id)
+        if info is not None:
+            info.truck_id = truck_id
+
+    def task_done(self, task_id: str) -> simpy.Event:
+        """An event that fires once the dispatcher has said the task is ``done``."""
+        ev = self.env.event()
+        if task_id in self._done:
+            ev.succeed()
+        else:
+            self._done_events[task_id] = ev
+        return ev
+
+    def _retry(self, truck: _Truck) -> Any:
+        yield self.env.timeout(self.plan.retry_s)
+        self.truck_free(truck)
+
+    def _on_status(self, status: TaskStatus) -> None:
+        info = self.tasks.get(status.task_id)
+        if info is None:
+            return  # another client's task
+        if status.status == "done":
+            self._done.add(status.task_id)
+            ev = self._done_events.pop(status.task_id, None)
+            if ev is not None:
+                ev.succeed()
+        elif status.status == "failed" and status.task_id in self._awaiting_routes:
+            self._awaiting_routes.discard(status.task_id)
+            self._inflight[info.feed] -= 1
+            self.failed_tasks += 1
+            err = status.error
+            log.warning("task %s failed: %s %s; retrying in %.0f s", status.task_id,
+                        err.code.value if err else "?", err.message if err else "",
+                        self.plan.retry_s)
+            truck = self.trucks.get(info.task.truck_id or "") or next(iter(self.trucks.values()))
+            self.env.process(self._retry(truck))
+
+    def handle(self, msg: Incoming) -> None:
+        """Apply one dispatcher message to the model (driver thread only)."""
+        if isinstance(msg, RouteIn):
+            truck = self.trucks.get(msg.truck_id)
+            if truck is None:
+                self.ignore(msg.route, msg.truck_id, "no such truck in this simulation")
+            else:
+                truck.on_route(msg.route)
+        elif isinstance(msg, StatusIn):
+            self._on_status(msg.status)
+
+    def _reporter(self) -> Any:
+        period = self.plan.state_period_s
+        while True:
+            yield self.env.timeout(period)
+            for truck in self.trucks.values():
+                self.link.publish_state(truck.state())
+
+    # -- drivers ----------------------------------------------------------------------
+    def run(self, duration_s: float, *,
+            progress: Callable[[float], None] | None = None) -> SimResult:
+        """Run the shift for ``duration_s`` sim seconds; ``progress(now)`` after each event."""
+        if duration_s <= 0:
+            raise ValueError("duration_s must be > 0")
+        self.link.start(list(self.trucks), self.inbox.put)
+        try:
+            if self.speedup is None:
+                self._run_virtual(duration_s, progress)
+            else:
+                self._run_realtime(duration_s, progress)
+        finally:
+            self.link.close()
+        return SimResult(duration_s=duration_s, seed=self.seed, truck_ids=tuple(self.trucks),
+                         trips=tuple(self.trips), dumps=tuple(self.dumps),
+                         failed_tasks=self.failed_tasks)
+
+    def _drain(self) -> None:
+        while True:
+            try:
+                msg = self.inbox.get_nowait()
+            except queue.Empty:
+                return
+            self.handle(msg)
+
+    def _run_virtual(self, until: float, progress: Callable[[float], None] | None) -> None:
+        env = self.env
+        while True:
+            self._drain()
+            if self.outstanding:
+                try:
+                    msg = self.inbox.get(timeout=self.reply_timeout_s)
+                except queue.Empty:
+                    raise DispatcherTimeout(
+                        f"no answer from the dispatcher within {self.reply_timeout_s:g} s: "
+                        f"tasks without routes {sorted(self._awaiting_routes)}, without "
+                        f"'done' {sorted(self._done_events)} (sim t={env.now:.1f} s)") from None
+                self.handle(msg)
+                continue
+            if env.peek() > until:
+                break
+            env.step()
+            if progress is not None:
+                progress(float(env.now))
+
+    def _run_realtime(self, until: float, progress: Callable[[float], None] | None) -> None:
+        env = self.env
+        assert isinstance(env, simpy.rt.RealtimeEnvironment)
+
+        def sim_now() -> float:
+            return float(env.env_start + (time.monotonic() - env.real_start) / env.factor)
+
+        env.sync()
+        while env.now < until:
+            t_next = min(env.peek(), until)
+            wait = (t_next - sim_now()) * env.factor
+            try:
+                msg = self.inbox.get(timeout=wait) if wait > 0 else None
+            except queue.Empty:
+                msg = None
+            if msg is None:
+                if env.peek() > until:
+                    break
+                env.step()
+                if progress is not None:
+                    progress(float(env.now))
+                continue
+            target = min(sim_now(), until)
+            if target > env.now:
+                env.run(until=target)  # catch the model up to the wall clock
+            self.handle(msg)
