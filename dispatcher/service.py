@@ -17,6 +17,7 @@ Nothing here imports Zenoh: the service is tested over an in-memory bus.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import logging
 import queue
@@ -47,6 +48,7 @@ from dispatcher.protocol import (
     TerrainUpdate,
     TripReport,
     TruckState,
+    check_id,
     decode,
     encode,
 )
@@ -80,6 +82,7 @@ class _Leg:
     route: Route | None = None
     cells: NDArray[np.int64] | None = None
     done: bool = False
+    start: Cell | None = None  # where its latest plan started
 
 
 @dataclass
@@ -257,6 +260,8 @@ class Dispatcher:
             cached = self.cache.get(key)
             self.metrics.cache(cached is not None)
             if cached is not None:
+                if cached.terrain_version != terrain.version:  # carried over by an update
+                    cached = dataclasses.replace(cached, terrain_version=terrain.version)
                 self._answer(query, req, cached, True, t0)
                 return
 
@@ -347,6 +352,12 @@ class Dispatcher:
     def _handle_task(self, key: str, payload: bytes) -> None:
         key_id = key.rsplit("/", 1)[-1]
         if not self._owns(key_id):
+            return
+        try:
+            check_id(key_id, "task_id")
+        except ValueError as exc:  # no status key can be built for it: count and drop
+            self._count_error("task", to_error(BadRequest(str(exc), field="task_id")))
+            log.info("task on key %s dropped: %s", key, exc)
             return
         try:
             task = decode(HaulTask, payload)
@@ -453,8 +464,11 @@ class Dispatcher:
                 code=ErrorCode.UNREACHABLE, message="no alive truck can reach the origin"))
             self._dispatch_pending()
             return
-        best = min(ok, key=lambda tid: ok[tid].result.eta_s)  # type: ignore[union-attr]
-        self._assign(rec, self._trucks[best])
+        best = min(ok, key=lambda tid: (ok[tid].result.eta_s, tid))  # type: ignore[union-attr]
+        try:
+            self._assign(rec, self._trucks[best])
+        except Exception as exc:  # e.g. overloaded: fail it, as the named-truck path does
+            self._fail(rec, to_error(exc, context=f"task {task_id}"))
         self._dispatch_pending()
 
     def _assign(self, rec: _Task, truck: _Truck) -> None:
@@ -477,12 +491,16 @@ class Dispatcher:
 
     def _plan_leg(self, leg: _Leg, start: Cell) -> None:
         terrain = self.terrain
+        leg.start = start
         self._submit(terrain, start, leg.goal, leg.profile, self._options(),
                      lambda outcome: self._inbox.put(("planned", (leg, terrain, outcome))))
 
     def _handle_planned(self, leg: _Leg, terrain: Terrain, outcome: PlanOutcome) -> None:
         rec = self._tasks.get(leg.task_id)
         if rec is None or rec.status in ("failed", "done") or rec.truck_id != leg.truck_id:
+            return
+        if terrain.version != self.terrain.version and leg.start is not None:
+            self._plan_leg(leg, leg.start)  # planned on a version replaced meanwhile: again
             return
         if outcome.error is not None or outcome.result is None:
             self._fail(rec, outcome.error or Error(code=ErrorCode.INTERNAL, message="no result"))
@@ -528,10 +546,13 @@ class Dispatcher:
         if truck is None:
             self.metrics.request("state", "unknown_truck")
             return
+        # a position off the map would make every plan from this truck fail: refuse it here
+        self.terrain.cell_of_world(state.x, state.y, field="truck_state")
         was_new = truck.state is None
         truck.state = state
         rec = self._tasks.get(state.task_id) if state.task_id else None
-        if rec is not None and rec.status == "assigned" and state.status not in ("idle",):
+        if (rec is not None and rec.status == "assigned" and rec.truck_id == state.truck_id
+                and state.status not in ("idle",)):
             rec.status = "in_progress"
             self._publish_status(rec)
         if was_new:

@@ -1,0 +1,1214 @@
+"""The Dispatcher over the in-memory bus: routes, haul tasks, trucks, terrain updates, metrics.
+
+Every test starts a :class:`~dispatcher.service.Dispatcher` on the built-in
+``demo`` site with a client session and a :class:`Recorder` subscribed to
+``mine/demo/**`` on the same in-memory network. The oracle for every route is
+:func:`planner.plan` called directly with the inputs the dispatcher uses (the
+site's terrain or its edited copy from :func:`~dispatcher.terrain_edit.apply_update`,
+the site's profile, the site's planner defaults); no golden numbers.
+
+Synchronisation: waits are conditions on what the recorder has seen, with a
+timeout; loops are bounded. Where a test needs to know that the control
+thread has handled everything sent before, it re-sends a task it already
+sent (same content): the dispatcher answers a repeat by re-publishing the
+task's status, in inbox order, so once that status arrives every earlier
+message has been handled. Tests that need planning jobs to wait use
+:class:`HeldPool`, a planner pool that holds jobs until released; with it,
+:meth:`Rig.quiesce` waits until the dispatcher has nothing left to do.
+
+Two tests are ``xfail(strict=True)``: they state behaviour the service does
+not have yet (see their reasons).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import queue
+import threading
+import zlib
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any, TypeVar
+
+import numpy as np
+import pytest
+from pydantic import BaseModel
+
+from dispatcher.bus import Closeable, InMemoryBus, key_matches
+from dispatcher.metrics import DispatcherMetrics
+from dispatcher.protocol import (
+    Error,
+    ErrorCode,
+    Header,
+    Keys,
+    Metrics,
+    Route,
+    TaskStatus,
+    TerrainUpdate,
+    TripReport,
+    TruckState,
+    decode,
+    encode,
+)
+from dispatcher.route_cache import RouteCache
+from dispatcher.service import Dispatcher
+from dispatcher.site import builtin_site
+from dispatcher.terrain_edit import apply_update
+from dispatcher.wire_errors import to_error
+from dispatcher.workers import PlanJob, PlannerPool, PlanOutcome, ThreadPool
+from planner import Cell, PlanResult, Terrain, plan
+from planner.errors import PlannerError
+
+TIMEOUT = 10.0  # the longest any single condition is waited for
+KEYS = Keys()
+SITE = builtin_site("demo")
+LOC: dict[str, Cell] = dict(SITE.terrain.locations)
+
+M = TypeVar("M", bound=BaseModel)
+T = TypeVar("T")
+Point = str | Cell  # a location name or a (col, row) cell
+Done = Callable[[PlanOutcome], None]
+
+
+# -- oracle and geometry ----------------------------------------------------------------
+def cell_of(p: Point) -> Cell:
+    return LOC[p] if isinstance(p, str) else (int(p[0]), int(p[1]))
+
+
+def oracle(start: Point, goal: Point, profile: str = "loaded",
+           terrain: Terrain = SITE.terrain, **options: Any) -> PlanResult:
+    """planner.plan with the dispatcher's inputs: the site profile and planner defaults."""
+    return plan(terrain, cell_of(start), cell_of(goal), SITE.profile(profile),
+                SITE.planner.options(**options))
+
+
+def route_cells(route: Route) -> list[Cell]:
+    """The cells under a route's waypoints (updates never move cell centres)."""
+    return [SITE.terrain.cell_of_world(x, y) for x, y, _ in route.waypoints]
+
+
+def rect_cells(rect: tuple[int, int, int, int]) -> set[Cell]:
+    c0, r0, c1, r1 = rect
+    return {(c, r) for c in range(c0, c1 + 1) for r in range(r0, r1 + 1)}
+
+
+def chebyshev(cells: list[Cell] | tuple[Cell, ...], rect: tuple[int, int, int, int]) -> int:
+    """Smallest Chebyshev distance from any of ``cells`` to the rectangle."""
+    c0, r0, c1, r1 = rect
+    return min(max(max(c0 - c, 0, c - c1), max(r0 - r, 0, r - r1)) for c, r in cells)
+
+
+def block(update_id: str, *rects: tuple[int, int, int, int]) -> dict[str, Any]:
+    return {"update_id": update_id,
+            "ops": [{"op": "block", "region": {"rect": list(r)}} for r in rects]}
+
+
+def edited(update: dict[str, Any], terrain: Terrain = SITE.terrain) -> Terrain:
+    """The oracle's copy of the terrain after ``update``."""
+    return apply_update(terrain, TerrainUpdate.model_validate(update)).terrain
+
+
+def block_across(route: list[Cell] | tuple[Cell, ...], *, avoid: tuple[tuple[Cell, ...], ...] = (),
+                 half: int = 1) -> tuple[int, int, int, int]:
+    """A (2 half + 1)^2 block on a middle cell of ``route`` that leaves the route's ends
+    reachable, touches no location and stays 3+ cells away from the ``avoid`` routes."""
+    n = len(route)
+    for i in sorted(range(n // 4, 3 * n // 4), key=lambda i: abs(i - n // 2)):
+        c, r = route[i]
+        rect = (c - half, r - half, c + half, r + half)
+        if rect_cells(rect) & set(LOC.values()):
+            continue
+        if any(chebyshev(other, rect) <= 2 for other in avoid):
+            continue
+        try:
+            oracle(route[0], route[-1], terrain=edited(block("probe", rect)))
+        except PlannerError:  # e.g. the block cuts a ramp: unreachable
+            continue
+        return rect
+    raise AssertionError("no block position found on the route")  # pragma: no cover
+
+
+# -- a planner pool that holds jobs ---------------------------------------------------------
+class HeldPool(PlannerPool):
+    """A PlannerPool that holds every accepted job until :meth:`release`.
+
+    Same contract as ThreadPool (one outcome per job, ``conflict`` for a job
+    naming a version that is not current, a job runs on the version it was
+    accepted on), except that a job counts as in flight until its callback
+    has returned. ``set_terrain_gate``, when set, is waited on inside
+    :meth:`set_terrain` after the switch (to widen a race on purpose).
+    """
+
+    def __init__(self, terrain: Terrain, workers: int = 2) -> None:
+        self.workers = workers
+        self._terrain = terrain
+        self._cv = threading.Condition()
+        self._held: list[tuple[PlanJob, Terrain | None, Done]] = []
+        self._in_flight = 0
+        self.submitted: list[PlanJob] = []
+        self.set_terrain_entered = threading.Event()
+        self.set_terrain_gate: threading.Event | None = None
+        self.holding = True
+        self._executor = ThreadPoolExecutor(workers, thread_name_prefix="held-plan")
+
+    def submit(self, job: PlanJob, done: Done) -> None:
+        with self._cv:
+            terrain = self._terrain if job.terrain_version == self._terrain.version else None
+            self.submitted.append(job)
+            self._in_flight += 1
+            self._cv.notify_all()
+            if self.holding:
+                self._held.append((job, terrain, done))
+                return
+        self._executor.submit(self._run, job, terrain, done)
+
+    def pass_through(self) -> None:
+        """Stop holding: run what is held and every later job at once."""
+        with self._cv:
+            self.holding = False
+        self.release()
+
+    def wait_held(self, n: int) -> list[PlanJob]:
+        with self._cv:
+            assert self._cv.wait_for(lambda: len(self._held) >= n, TIMEOUT), (
+                f"{len(self._held)} of {n} jobs held after {TIMEOUT} s")
+            return [job for job, _, _ in self._held]
+
+    def release(self, where: Callable[[PlanJob], bool] = lambda job: True) -> int:
+        """Run the held jobs matching ``where``; returns how many."""
+        with self._cv:
+            go = [h for h in self._held if where(h[0])]
+            self._held = [h for h in self._held if not where(h[0])]
+        for job, terrain, done in go:
+            self._executor.submit(self._run, job, terrain, done)
+        return len(go)
+
+    def _run(self, job: PlanJob, terrain: Terrain | None, done: Done) -> None:
+        result: PlanResult | None = None
+        error: Error | None = None
+        if terrain is None:
+            error = Error(code=ErrorCode.CONFLICT,
+                          message=f"terrain version {job.terrain_version} is no longer current")
+        else:
+            try:
+                result = plan(terrain, job.start, job.goal, job.profile, job.options)
+            except Exception as exc:
+                error = to_error(exc)
+        try:
+            done(PlanOutcome(job.job_id, result, error, 0.0, 0.0, "held"))
+        finally:
+            with self._cv:
+                self._in_flight -= 1
+                self._cv.notify_all()
+
+    def set_terrain(self, terrain: Terrain) -> None:
+        with self._cv:
+            self._terrain = terrain
+        self.set_terrain_entered.set()
+        if self.set_terrain_gate is not None:
+            assert self.set_terrain_gate.wait(TIMEOUT), "set_terrain gate never opened"
+
+    def in_flight(self) -> int:
+        with self._cv:
+            return self._in_flight
+
+    def wait_idle(self) -> None:
+        with self._cv:
+            assert self._cv.wait_for(lambda: self._in_flight == 0 and not self._held, TIMEOUT), (
+                f"{self._in_flight} jobs still in flight after {TIMEOUT} s")
+
+    def close(self) -> None:
+        self.pass_through()
+        self._executor.shutdown(wait=True)
+
+
+# -- the recorder -----------------------------------------------------------------------
+class Recorder:
+    """Every put under ``mine/demo/**`` and every liveliness change, in arrival order."""
+
+    def __init__(self, bus: InMemoryBus) -> None:
+        self._cv = threading.Condition(threading.RLock())
+        self.puts: list[tuple[str, bytes]] = []
+        self.alive: list[tuple[str, bool]] = []
+        self._handles = [bus.subscribe(f"{KEYS.root}/**", self._on_put),
+                         bus.watch_alive(f"{KEYS.root}/alive/**", self._on_alive)]
+
+    def _on_put(self, key: str, payload: bytes) -> None:
+        with self._cv:
+            self.puts.append((key, payload))
+            self._cv.notify_all()
+
+    def _on_alive(self, key: str, alive: bool) -> None:
+        with self._cv:
+            self.alive.append((key, alive))
+            self._cv.notify_all()
+
+    def close(self) -> None:
+        for h in self._handles:
+            h.close()
+
+    def wait(self, cond: Callable[[], T | None], what: str | Callable[[], str],
+             timeout: float = TIMEOUT) -> T:
+        """Wait until ``cond()`` is truthy (it runs under the recorder's lock); return it.
+
+        ``what`` describes the condition for the failure message (a callable is
+        called then, to show the state at the timeout)."""
+        found: list[T] = []
+
+        def check() -> bool:
+            value = cond()
+            if value:
+                found.append(value)
+                return True
+            return False
+
+        with self._cv:
+            if not self._cv.wait_for(check, timeout):
+                recent = [k for k, _ in self.puts[-8:]]
+                what = what() if callable(what) else what
+                raise AssertionError(f"timed out after {timeout} s waiting for {what}; "
+                                     f"{len(self.puts)} puts seen, the last on {recent}")
+            return found[0]
+
+    # decoded views
+    def messages(self, key_expr: str, model: type[M]) -> list[M]:
+        with self._cv:
+            return [decode(model, p) for k, p in self.puts if key_matches(key_expr, k)]
+
+    def statuses(self, task_id: str) -> list[TaskStatus]:
+        return self.messages(KEYS.task_status(task_id), TaskStatus)
+
+    def states(self, task_id: str) -> list[str]:
+        return [s.status for s in self.statuses(task_id)]
+
+    def routes(self, truck_id: str = "*") -> list[Route]:
+        key = KEYS.truck_routes_all() if truck_id == "*" else KEYS.truck_route(truck_id)
+        return self.messages(key, Route)
+
+    def metrics(self, dispatcher_id: str = "d1") -> list[Metrics]:
+        return self.messages(KEYS.metrics(dispatcher_id), Metrics)
+
+    def wait_status(self, task_id: str, status: str, *, count: int = 1) -> TaskStatus:
+        """The ``count``-th status ``status`` of the task."""
+        def found() -> TaskStatus | None:
+            hits = [s for s in self.statuses(task_id) if s.status == status]
+            return hits[count - 1] if len(hits) >= count else None
+        return self.wait(found, lambda: f"status #{count} {status!r} of task {task_id} "
+                                        f"(seen {self.states(task_id)})")
+
+    def wait_n_statuses(self, task_id: str, n: int) -> list[TaskStatus]:
+        def found() -> list[TaskStatus] | None:
+            got = self.statuses(task_id)
+            return got if len(got) >= n else None
+        return self.wait(found, lambda: f"{n} statuses of task {task_id} "
+                                        f"(seen {self.states(task_id)})")
+
+    def wait_route(self, route_id: str, revision: int = 1, truck_id: str = "*") -> Route:
+        def found() -> Route | None:
+            hits = [r for r in self.routes(truck_id)
+                    if r.route_id == route_id and r.revision == revision]
+            return hits[0] if hits else None
+        return self.wait(found, f"route {route_id} revision {revision}")
+
+    def wait_metrics(self, cond: Callable[[Metrics], bool], what: str,
+                     dispatcher_id: str = "d1") -> Metrics:
+        def found() -> Metrics | None:
+            hits = [m for m in self.metrics(dispatcher_id) if cond(m)]
+            return hits[-1] if hits else None
+        def last() -> Metrics | None:
+            seen = self.metrics(dispatcher_id)
+            return seen[-1] if seen else None
+        return self.wait(found, lambda: f"metrics of {dispatcher_id} with {what} "
+                                        f"(last: {last()})")
+
+    def wait_alive(self, key: str, alive: bool) -> None:
+        self.wait(lambda: (key, alive) in self.alive, f"liveliness {key} -> {alive}")
+
+
+# -- the rig: a dispatcher and a client ---------------------------------------------------------
+def loc(name: str) -> dict[str, Any]:
+    return {"location": name}
+
+
+def route_request(start: dict[str, Any] | str, goal: dict[str, Any] | str,
+                  request_id: str = "r1", **fields: Any) -> dict[str, Any]:
+    return {"request_id": request_id, "start": loc(start) if isinstance(start, str) else start,
+            "goal": loc(goal) if isinstance(goal, str) else goal, **fields}
+
+
+def haul_task(task_id: str, origin: dict[str, Any] | str = "shovel-1",
+              destination: dict[str, Any] | str = "crusher", truck_id: str | None = None,
+              **fields: Any) -> dict[str, Any]:
+    task: dict[str, Any] = {
+        "task_id": task_id, "origin": loc(origin) if isinstance(origin, str) else origin,
+        "destination": loc(destination) if isinstance(destination, str) else destination,
+        **fields}
+    if truck_id is not None:
+        task["truck_id"] = truck_id
+    return task
+
+
+def raw(payload: dict[str, Any] | bytes) -> bytes:
+    return payload if isinstance(payload, bytes) else json.dumps(payload).encode()
+
+
+@dataclass
+class Rig:
+    dispatcher: Dispatcher
+    bus: InMemoryBus  # the dispatcher's session
+    client: InMemoryBus
+    rec: Recorder
+    pool: PlannerPool
+    _seq: int = 0
+    _tokens: list[Closeable] = field(default_factory=list)
+    _first_sent: dict[str, bytes] = field(default_factory=dict)
+
+    @property
+    def held(self) -> HeldPool:
+        assert isinstance(self.pool, HeldPool)
+        return self.pool
+
+    def request(self, payload: dict[str, Any] | bytes, timeout: float = TIMEOUT) -> Route | Error:
+        """One route request; asserts exactly one answer came, within ``timeout``."""
+        replies = self.client.get(KEYS.plan(), raw(payload), timeout_s=timeout)
+        assert len(replies) == 1, f"expected exactly one answer, got {replies}"
+        reply = replies[0]
+        assert reply.payload != b"Timeout", "the request was not answered in time"
+        if reply.ok:
+            assert reply.key == KEYS.plan()
+            return decode(Route, reply.payload)
+        return decode(Error, reply.payload)
+
+    def route(self, payload: dict[str, Any] | bytes) -> Route:
+        got = self.request(payload)
+        assert isinstance(got, Route), f"expected a route, got {got}"
+        return got
+
+    def error(self, payload: dict[str, Any] | bytes) -> Error:
+        got = self.request(payload)
+        assert isinstance(got, Error), f"expected an error, got {got}"
+        return got
+
+    def put_task(self, task_id: str, origin: dict[str, Any] | str = "shovel-1",
+                 destination: dict[str, Any] | str = "crusher", truck_id: str | None = None,
+                 **fields: Any) -> None:
+        self.put_raw_task(task_id, haul_task(task_id, origin, destination, truck_id, **fields))
+
+    def put_raw_task(self, key_id: str, payload: dict[str, Any] | bytes) -> None:
+        self._first_sent.setdefault(key_id, raw(payload))
+        self.client.put(f"{KEYS.root}/tasks/{key_id}", raw(payload))
+
+    def header(self, sender: str) -> Header:
+        self._seq += 1
+        return Header(sender=sender, seq=self._seq, stamp=datetime.now(UTC))
+
+    def alive(self, truck_id: str) -> Closeable:
+        token = self.client.token(KEYS.alive_truck(truck_id))
+        self._tokens.append(token)
+        return token
+
+    def report(self, truck_id: str, at: Point, status: str = "idle", **fields: Any) -> None:
+        x, y, z = SITE.terrain.world(*cell_of(at))
+        state = TruckState(header=self.header(truck_id), truck_id=truck_id, x=x, y=y, z=z,
+                           status=status, **fields)  # type: ignore[arg-type]
+        self.client.put(KEYS.truck_state(truck_id), encode(state))
+
+    def trip(self, route: Route) -> None:
+        assert route.truck_id is not None
+        report = TripReport(header=self.header(route.truck_id), truck_id=route.truck_id,
+                            route_id=route.route_id, revision=route.revision,
+                            task_id=route.task_id, leg=route.leg, loaded=route.leg == "haul",
+                            planned_eta_s=route.eta_s, travel_time_s=route.eta_s,
+                            length_m=route.length_m)
+        self.client.put(KEYS.truck_trip(route.truck_id), encode(report))
+
+    def update_terrain(self, update: dict[str, Any] | bytes) -> None:
+        self.client.put(KEYS.terrain_updates(), raw(update))
+
+    def wait_terrain(self, version: str) -> Metrics:
+        """Wait until the dispatcher serves terrain ``version`` (its metrics name it)."""
+        return self.rec.wait_metrics(lambda m: m.terrain_version == version,
+                                     f"terrain {version}", self.dispatcher.dispatcher_id)
+
+    def barrier(self, task_id: str) -> TaskStatus:
+        """Re-send task ``task_id`` as first sent; once its re-published status arrives, the
+        control thread has handled everything sent before. Returns that status."""
+        n = len(self.rec.statuses(task_id))
+        self.client.put(KEYS.task(task_id), self._first_sent[task_id])
+        return self.rec.wait_n_statuses(task_id, n + 1)[n]
+
+    def quiesce(self, task_id: str) -> None:
+        """Wait until the dispatcher has nothing left to do (needs a pass-through HeldPool
+        and a task ``task_id`` it owns): no job in flight, every outcome handled, and
+        handling them submitted no new job."""
+        pool = self.held
+        for _ in range(10):
+            n = len(pool.submitted)
+            pool.wait_idle()  # every outcome is in the inbox (callbacks have returned)
+            self.barrier(task_id)  # ... and handled
+            if len(pool.submitted) == n:
+                return
+        raise AssertionError("the dispatcher kept submitting jobs")
+
+    def close(self) -> None:
+        self.dispatcher.stop()
+        for t in self._tokens:
+            t.close()
+        self.rec.close()
+        self.client.close()
+        self.bus.close()
+        self.pool.close()
+
+
+MakeRig = Callable[..., Rig]
+
+
+@pytest.fixture
+def make_rig() -> Iterator[MakeRig]:
+    """Factory: ``make_rig(dispatcher_id="d1", queue_bound=64, pool=None, net=None)``.
+
+    ``pool`` is a factory ``terrain -> PlannerPool`` (default ThreadPool with 2
+    workers; ``HeldPool`` for one that holds jobs); ``net`` an existing session
+    whose network to join.
+    """
+    made: list[Rig] = []
+
+    def make(*, dispatcher_id: str = "d1", queue_bound: int = 64,
+             pool: Callable[[Terrain], PlannerPool] | None = None,
+             net: InMemoryBus | None = None, **kwargs: Any) -> Rig:
+        bus = net.connect() if net is not None else InMemoryBus()
+        client = bus.connect()
+        rec = Recorder(client)
+        planner_pool = (pool or (lambda t: ThreadPool(t, workers=2)))(SITE.terrain)
+        dispatcher = Dispatcher(site=SITE, bus=bus, pool=planner_pool, keys=KEYS,
+                                dispatcher_id=dispatcher_id, cache=RouteCache(1000),
+                                metrics=DispatcherMetrics(dispatcher_id, process_metrics=False),
+                                queue_bound=queue_bound, metrics_interval_s=0.2, **kwargs)
+        dispatcher.start()
+        rig = Rig(dispatcher, bus, client, rec, planner_pool)
+        made.append(rig)
+        return rig
+
+    yield make
+    for rig in reversed(made):
+        rig.close()
+
+
+@pytest.fixture
+def rig(make_rig: MakeRig) -> Rig:
+    return make_rig()
+
+
+def assert_matches(route: Route, expected: PlanResult) -> None:
+    """A published route is the oracle's route: same cells, cost, ETA and terrain version."""
+    assert route_cells(route) == list(expected.cells)
+    assert route.cost == pytest.approx(expected.cost, rel=1e-9)
+    assert route.eta_s == pytest.approx(expected.eta_s, rel=1e-9)
+    assert route.length_m == pytest.approx(expected.length_m, rel=1e-9)
+    assert route.terrain_version == expected.terrain_version
+
+
+def first_blocked() -> Cell:
+    r, c = np.argwhere(np.asarray(SITE.terrain.blocked))[0]
+    return int(c), int(r)
+
+
+# =========================================================================== route requests
+def test_route_request_is_the_planners_route_and_a_repeat_comes_from_the_cache(rig: Rig) -> None:
+    expected = oracle("park", "shovel-1")
+    first = rig.route(route_request("park", "shovel-1", "r1"))
+    assert_matches(first, expected)
+    assert (first.request_id, first.route_id, first.revision) == ("r1", "rq-r1", 1)
+    assert first.cache_hit is False and first.header.sender == "d1"
+
+    again = rig.route(route_request("park", "shovel-1", "r2"))
+    assert again.cache_hit is True
+    assert again.cost == first.cost and again.waypoints == first.waypoints
+    assert (again.request_id, again.route_id) == ("r2", "rq-r2")
+    assert again.header.seq > first.header.seq
+    # one search in all: the repeat expanded nothing new
+    m = rig.rec.wait_metrics(lambda m: m.cache_hits == 1, "one cache hit")
+    assert (m.cache_misses, m.nodes_expanded, m.plan_ms.count) == (1, expected.nodes_expanded, 1)
+    assert m.requests.get("route:ok") == 2
+
+
+def test_the_three_point_forms_name_the_same_cell(rig: Rig) -> None:
+    c, r = LOC["park"]
+    x, y, _ = SITE.terrain.world(c, r)
+    by_name = rig.route(route_request("park", "crusher", "r1"))
+    by_cell = rig.route(route_request({"cell": [c, r]}, "crusher", "r2"))
+    by_xy = rig.route(route_request({"x": x + 1.4, "y": y - 1.4}, "crusher", "r3"))  # snapped
+    assert by_name.cache_hit is False and by_cell.cache_hit and by_xy.cache_hit
+    assert by_name.waypoints == by_cell.waypoints == by_xy.waypoints
+    assert_matches(by_name, oracle("park", "crusher"))
+
+
+def test_request_options_and_profiles_reach_the_planner(rig: Rig) -> None:
+    exact = rig.route(route_request("shovel-2", "crusher", "r1", algorithm="exact"))
+    default = rig.route(route_request("shovel-2", "crusher", "r2"))
+    empty = rig.route(route_request("shovel-2", "crusher", "r3", profile="empty"))
+    assert_matches(exact, oracle("shovel-2", "crusher", algorithm="exact"))
+    assert_matches(default, oracle("shovel-2", "crusher"))
+    assert_matches(empty, oracle("shovel-2", "crusher", "empty"))
+    assert exact.optimal and exact.algorithm == "exact" and default.algorithm == "improved"
+    assert exact.cost <= default.cost * (1 + 1e-12)  # exact is optimal
+    assert not (exact.cache_hit or default.cache_hit or empty.cache_hit)  # distinct keys
+    assert empty.profile == "empty" and default.profile == "loaded"
+
+
+_B = first_blocked()
+_GOOD = route_request("park", "crusher", "ok")
+BAD_ROUTE_REQUESTS: list[tuple[str, dict[str, Any] | bytes, ErrorCode]] = [
+    ("not json", b"this is not json", ErrorCode.BAD_REQUEST),
+    ("not utf-8", b"\xff\xfe\x00", ErrorCode.BAD_REQUEST),
+    ("empty", b"", ErrorCode.BAD_REQUEST),
+    ("json array", b"[1, 2]", ErrorCode.BAD_REQUEST),
+    ("wrong type", {**_GOOD, "request_id": 7}, ErrorCode.BAD_REQUEST),
+    ("wrong point type", {**_GOOD, "start": {"cell": "park"}}, ErrorCode.BAD_REQUEST),
+    ("unknown field", {**_GOOD, "colour": "red"}, ErrorCode.BAD_REQUEST),
+    ("unknown point field", {**_GOOD, "goal": {"location": "crusher", "z": 1}},
+     ErrorCode.BAD_REQUEST),
+    ("two point forms", {**_GOOD, "goal": {"location": "crusher", "x": 1.0, "y": 2.0}},
+     ErrorCode.BAD_REQUEST),
+    ("x without y", {**_GOOD, "goal": {"x": 1.0}}, ErrorCode.BAD_REQUEST),
+    ("missing goal", {"request_id": "r", "start": loc("park")}, ErrorCode.BAD_REQUEST),
+    ("schema version", {**_GOOD, "schema_version": 2}, ErrorCode.BAD_REQUEST),
+    ("zero budget", {**_GOOD, "max_expansions": 0}, ErrorCode.BAD_REQUEST),
+    ("negative budget", {**_GOOD, "max_expansions": -5}, ErrorCode.BAD_REQUEST),
+    ("alpha above 1", {**_GOOD, "alpha": 1.5}, ErrorCode.BAD_REQUEST),
+    ("unknown algorithm", {**_GOOD, "algorithm": "dijkstra"}, ErrorCode.BAD_REQUEST),
+    ("alpha with exact", {**_GOOD, "algorithm": "exact", "alpha": 0.5}, ErrorCode.BAD_REQUEST),
+    ("unknown profile", {**_GOOD, "profile": "hovercraft"}, ErrorCode.BAD_REQUEST),
+    *[(f"id with {ch}", {**_GOOD, "request_id": f"r{ch}1"}, ErrorCode.BAD_REQUEST)
+      for ch in "/*$#?"],
+    ("location with /", {**_GOOD, "goal": loc("crusher/1")}, ErrorCode.BAD_REQUEST),
+    ("unknown location", {**_GOOD, "goal": loc("nowhere")}, ErrorCode.UNKNOWN_LOCATION),
+    ("cell off the map", {**_GOOD, "goal": {"cell": [SITE.terrain.cols, 0]}},
+     ErrorCode.OUT_OF_BOUNDS),
+    ("negative cell", {**_GOOD, "start": {"cell": [-1, 5]}}, ErrorCode.OUT_OF_BOUNDS),
+    ("x, y off the map", {**_GOOD, "start": {"x": -1000.0, "y": 10.0}}, ErrorCode.OUT_OF_BOUNDS),
+    ("start blocked", {**_GOOD, "start": {"cell": list(_B)}}, ErrorCode.START_BLOCKED),
+    ("goal blocked", {**_GOOD, "goal": {"cell": list(_B)}}, ErrorCode.GOAL_BLOCKED),
+    ("budget of one", route_request("park", "shovel-1", "r", max_expansions=1), ErrorCode.TIMEOUT),
+]
+
+
+@pytest.mark.parametrize(("payload", "code"), [(p, c) for _, p, c in BAD_ROUTE_REQUESTS],
+                         ids=[name for name, _, _ in BAD_ROUTE_REQUESTS])
+def test_bad_route_request_gets_its_error_is_counted_and_service_goes_on(
+        rig: Rig, payload: dict[str, Any] | bytes, code: ErrorCode) -> None:
+    err = rig.error(payload)
+    assert err.code == code, err
+    assert err.message
+    if code in (ErrorCode.UNKNOWN_LOCATION, ErrorCode.OUT_OF_BOUNDS, ErrorCode.START_BLOCKED,
+                ErrorCode.GOAL_BLOCKED):
+        assert err.field in ("start", "goal")
+    good = rig.route(_GOOD)
+    assert_matches(good, oracle("park", "crusher"))
+    m = rig.rec.wait_metrics(lambda m: m.requests.get("route:ok") == 1, "the good request")
+    assert m.errors == {code.value: 1}
+    assert m.requests == {"route:ok": 1, f"route:{code.value}": 1}
+    assert m.e2e_ms.count == 2
+
+
+def test_unreachable_after_an_update_walls_off_a_location(rig: Rig) -> None:
+    c, r = LOC["shovel-3"]
+    ring = [(c - 4, r - 4, c + 4, r - 3), (c - 4, r + 3, c + 4, r + 4),
+            (c - 4, r - 4, c - 3, r + 4), (c + 3, r - 4, c + 4, r + 4)]
+    update = block("wall", *ring)
+    walled = edited(update)
+    assert rig.route(route_request("park", "shovel-3", "before")).cache_hit is False
+    rig.update_terrain(update)
+    rig.wait_terrain(walled.version)
+
+    err = rig.error(route_request("park", "shovel-3", "after"))
+    assert err.code == ErrorCode.UNREACHABLE, err
+    assert rig.error(route_request({"cell": [c + 1, r]}, "crusher", "out")).code == \
+        ErrorCode.UNREACHABLE
+    # elsewhere the new terrain is served
+    other = rig.route(route_request("park", "shovel-1", "other"))
+    assert_matches(other, oracle("park", "shovel-1", terrain=walled))
+    # and a haul task to the walled-off shovel fails with the same code
+    rig.put_task("t1", origin="shovel-3", truck_id="truck-1")
+    failed = rig.rec.wait_status("t1", "failed")
+    assert failed.error is not None and failed.error.code == ErrorCode.UNREACHABLE
+
+
+def _run_concurrently(rig: Rig, payloads: list[dict[str, Any]]) -> queue.Queue[Any]:
+    """Send each request from its own thread at once; answers (or exceptions) arrive on a queue."""
+    answers: queue.Queue[Any] = queue.Queue()
+    start = threading.Barrier(len(payloads), timeout=TIMEOUT)
+
+    def one(p: dict[str, Any]) -> None:
+        try:
+            start.wait()
+            answers.put((p["request_id"], rig.request(p, timeout=3 * TIMEOUT)))
+        except Exception as exc:  # an assertion in a thread: hand it to the test
+            answers.put(exc)
+
+    for p in payloads:
+        threading.Thread(target=one, args=(p,), daemon=True).start()
+    return answers
+
+
+def _distinct_requests(n: int) -> list[dict[str, Any]]:
+    names = sorted(LOC)
+    pairs = [(a, b) for a in names for b in names if a != b]
+    assert len(pairs) >= n
+    return [route_request(a, b, f"q{i}") for i, (a, b) in enumerate(pairs[:n])]
+
+
+def test_past_the_queue_bound_requests_are_refused_overloaded_and_none_is_lost(
+        make_rig: MakeRig) -> None:
+    bound, n = 3, 12
+    rig = make_rig(queue_bound=bound, pool=HeldPool)
+    pool = rig.held
+    answers = _run_concurrently(rig, _distinct_requests(n))
+    got: dict[str, Route | Error] = {}
+    for _ in range(n - bound):  # the refusals come while the admitted ones are held
+        item = answers.get(timeout=TIMEOUT)
+        assert not isinstance(item, Exception), item
+        got[item[0]] = item[1]
+    assert len(pool.wait_held(bound)) == bound and pool.in_flight() == bound
+    assert all(isinstance(a, Error) and a.code == ErrorCode.OVERLOADED for a in got.values())
+    pool.release()
+    for _ in range(bound):
+        item = answers.get(timeout=TIMEOUT)
+        assert not isinstance(item, Exception), item
+        got[item[0]] = item[1]
+    assert answers.empty() and len(got) == n  # exactly one answer each
+    routes = {rid: a for rid, a in got.items() if isinstance(a, Route)}
+    assert len(routes) == bound and all(r.request_id == rid for rid, r in routes.items())
+    m = rig.rec.wait_metrics(lambda m: m.requests.get("route:ok") == bound, "the routes")
+    assert m.errors == {"overloaded": n - bound}
+
+
+def test_concurrent_requests_on_a_thread_pool_each_get_one_answer(make_rig: MakeRig) -> None:
+    n = 24
+    rig = make_rig(queue_bound=2)
+    answers = _run_concurrently(rig, _distinct_requests(n))
+    got: dict[str, Route | Error] = {}
+    for _ in range(n):
+        item = answers.get(timeout=3 * TIMEOUT)
+        assert not isinstance(item, Exception), item
+        got[item[0]] = item[1]
+    assert len(got) == n
+    kinds = {rid: (a.code if isinstance(a, Error) else "route") for rid, a in got.items()}
+    assert set(kinds.values()) <= {"route", ErrorCode.OVERLOADED}, kinds
+    ok = sum(k == "route" for k in kinds.values())
+    assert ok >= 1  # the first request always fits
+    m = rig.rec.wait_metrics(lambda m: sum(m.requests.values()) == n, f"{n} requests")
+    assert m.requests.get("route:ok", 0) == ok
+    assert m.errors.get("overloaded", 0) == n - ok
+
+
+# ============================================================================ haul tasks
+def test_named_task_goes_accepted_planned_assigned_in_progress_done(rig: Rig) -> None:
+    rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-1")
+    assigned = rig.rec.wait_status("t1", "assigned")
+    statuses = rig.rec.statuses("t1")
+    assert [s.status for s in statuses] == ["accepted", "planned", "assigned"]
+    assert {s.header.sender for s in statuses} == {"d1"}
+    assert [s.header.seq for s in statuses] == sorted(s.header.seq for s in statuses)
+
+    to_origin = rig.rec.wait_route("t1.to_origin", truck_id="truck-1")
+    haul = rig.rec.wait_route("t1.haul", truck_id="truck-1")
+    # the truck has not reported: it starts from its start location (park)
+    assert_matches(to_origin, oracle("park", "shovel-1", "empty"))
+    assert_matches(haul, oracle("shovel-1", "crusher", "loaded"))
+    for r, leg in ((to_origin, "to_origin"), (haul, "haul")):
+        assert (r.task_id, r.truck_id, r.leg, r.revision) == ("t1", "truck-1", leg, 1)
+    assert assigned.truck_id == "truck-1"
+    assert set(assigned.route_ids) == {"t1.to_origin", "t1.haul"}
+    assert assigned.eta_s == pytest.approx(to_origin.eta_s + haul.eta_s)
+    assert statuses[1].eta_s == assigned.eta_s
+
+    # an idle report naming the task does not start it
+    rig.report("truck-1", "park", "idle", task_id="t1")
+    assert rig.barrier("t1").status == "assigned"
+    # a moving report does
+    rig.report("truck-1", "park", "to_origin", task_id="t1", route_id="t1.to_origin", revision=1)
+    rig.rec.wait_status("t1", "in_progress")
+    rig.trip(to_origin)
+    assert rig.barrier("t1").status == "in_progress"  # the first leg does not end the task
+    rig.report("truck-1", "crusher", "dumping", task_id="t1", route_id="t1.haul", revision=1)
+    rig.trip(haul)
+    done = rig.rec.wait_status("t1", "done")
+    assert done.truck_id == "truck-1"
+    assert rig.rec.states("t1") == ["accepted", "planned", "assigned", "assigned",  # barrier
+                                    "in_progress", "in_progress", "done"]
+
+    # the truck is free again; its next task starts where it last reported (the crusher)
+    rig.put_task("t2", "shovel-2", "dump-1", truck_id="truck-1")
+    rig.rec.wait_status("t2", "assigned")
+    assert_matches(rig.rec.wait_route("t2.to_origin"), oracle("crusher", "shovel-2", "empty"))
+    assert_matches(rig.rec.wait_route("t2.haul"), oracle("shovel-2", "dump-1", "loaded"))
+
+
+def test_to_origin_starts_at_the_trucks_reported_position(rig: Rig) -> None:
+    rig.report("truck-4", "shovel-3", "idle")
+    rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-4")
+    rig.rec.wait_status("t1", "assigned")
+    to_origin = rig.rec.wait_route("t1.to_origin", truck_id="truck-4")
+    assert route_cells(to_origin)[0] == LOC["shovel-3"]
+    assert_matches(to_origin, oracle("shovel-3", "shovel-1", "empty"))
+
+
+def test_a_state_of_another_truck_naming_the_task_does_not_start_it(rig: Rig) -> None:
+    rig.put_task("t1", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    rig.report("truck-2", "park", "hauling", task_id="t1", route_id="t1.haul", revision=1)
+    assert rig.barrier("t1").status == "assigned"
+
+
+def test_unnamed_task_goes_to_the_alive_idle_truck_with_the_smallest_eta(rig: Rig) -> None:
+    origin = "shovel-1"
+    where: dict[str, Point] = {"truck-1": "park", "truck-2": "crusher", "truck-3": "shovel-3",
+                               "truck-4": "shovel-2", "truck-5": "dump-1"}
+    for truck, at in where.items():
+        rig.alive(truck)
+        if truck != "truck-1":  # truck-1 has not reported: it is at its start, park
+            rig.report(truck, at, "idle")
+    rig.report("truck-6", origin, "idle")  # right at the origin, but never alive
+    rig.put_task("t1", origin, "crusher")
+
+    etas = {t: oracle(at, origin, "empty").eta_s for t, at in where.items()}
+    best = min(etas, key=lambda t: etas[t])
+    assert sorted(etas.values())[0] < sorted(etas.values())[1], "the oracle needs a clear winner"
+    assigned = rig.rec.wait_status("t1", "assigned")
+    assert assigned.truck_id == best
+    assert_matches(rig.rec.wait_route("t1.to_origin", truck_id=best),
+                   oracle(where[best], origin, "empty"))
+    # the next unnamed task goes to the best of the others
+    rig.put_task("t2", origin, "dump-1")
+    etas.pop(best)
+    assert rig.rec.wait_status("t2", "assigned").truck_id == min(etas, key=lambda t: etas[t])
+
+
+def test_unnamed_task_waits_for_a_truck_to_come_alive(rig: Rig) -> None:
+    rig.put_task("t1")
+    assert rig.barrier("t1").status == "accepted"
+    rig.report("truck-7", "shovel-2", "idle")
+    rig.alive("truck-7")
+    assert rig.rec.wait_status("t1", "assigned").truck_id == "truck-7"
+    assert_matches(rig.rec.wait_route("t1.to_origin"), oracle("shovel-2", "shovel-1", "empty"))
+
+
+def test_a_repeat_with_the_same_content_is_not_planned_twice(rig: Rig) -> None:
+    rig.put_task("t1", truck_id="truck-1", payload_t=200.0)
+    rig.rec.wait_status("t1", "assigned")
+    n_statuses = len(rig.rec.statuses("t1"))
+    # same content, another header: a harmless repeat
+    repeat = {**haul_task("t1", truck_id="truck-1", payload_t=200.0),
+              "header": rig.header("client").model_dump(mode="json")}
+    rig.put_raw_task("t1", repeat)
+    again = rig.rec.wait_n_statuses("t1", n_statuses + 1)[-1]
+    assert again.status == "assigned" and again.truck_id == "truck-1"
+    # a later task's routes come after anything a repeat could have caused
+    rig.put_task("t2", truck_id="truck-2")
+    rig.rec.wait_status("t2", "assigned")
+    assert sorted(r.route_id for r in rig.rec.routes()) == \
+        ["t1.haul", "t1.to_origin", "t2.haul", "t2.to_origin"]
+    m = rig.rec.wait_metrics(lambda m: m.requests.get("task:accepted") == 2, "two tasks")
+    assert m.requests.get("task:repeat") == 1 and m.errors == {}
+
+
+def test_a_repeat_with_other_content_is_refused_and_the_original_stands(rig: Rig) -> None:
+    rig.put_task("t1", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    n = len(rig.rec.statuses("t1"))
+    rig.put_task("t1", destination="dump-1", truck_id="truck-1")
+    refused, original = rig.rec.wait_n_statuses("t1", n + 2)[n:]
+    assert refused.status == "failed" and refused.error is not None
+    assert refused.error.code == ErrorCode.CONFLICT and refused.error.field == "task_id"
+    assert original.status == "assigned" and original.truck_id == "truck-1"
+    assert len(rig.rec.routes()) == 2
+    # still the original: the haul goes to the crusher
+    haul = rig.rec.wait_route("t1.haul")
+    assert route_cells(haul)[-1] == LOC["crusher"]
+
+
+def test_an_offline_truck_gets_no_new_tasks(rig: Rig) -> None:
+    token = rig.alive("truck-2")
+    rig.report("truck-2", "shovel-1", "idle")  # it would be the best truck for shovel-1
+    rig.alive("truck-3")
+    rig.report("truck-3", "crusher", "idle")
+    token.close()
+    rig.put_task("t1", truck_id="truck-2")
+    failed = rig.rec.wait_status("t1", "failed")
+    assert failed.error is not None and failed.error.code == ErrorCode.CONFLICT
+    assert "offline" in failed.error.message
+    rig.put_task("t2")
+    assert rig.rec.wait_status("t2", "assigned").truck_id == "truck-3"
+    # back alive, it takes tasks again
+    rig.alive("truck-2")
+    rig.put_task("t3", truck_id="truck-2")
+    assert rig.rec.wait_status("t3", "assigned").truck_id == "truck-2"
+
+
+def test_a_busy_truck_named_again_is_a_conflict(rig: Rig) -> None:
+    rig.put_task("t1", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    rig.put_task("t2", "shovel-2", "dump-1", truck_id="truck-1")
+    failed = rig.rec.wait_status("t2", "failed")
+    assert failed.error is not None and failed.error.code == ErrorCode.CONFLICT
+    assert rig.rec.states("t1")[-1] == "assigned"
+
+
+_GOOD_TASK = haul_task("t1", truck_id="truck-1")
+BAD_TASKS: list[tuple[str, dict[str, Any] | bytes, ErrorCode]] = [
+    ("not json", b"{not json", ErrorCode.BAD_REQUEST),
+    ("not utf-8", b"\xff\xfe\x00", ErrorCode.BAD_REQUEST),
+    ("wrong type", {**_GOOD_TASK, "priority": "high"}, ErrorCode.BAD_REQUEST),
+    ("wrong point type", {**_GOOD_TASK, "origin": {"x": "east", "y": 1}}, ErrorCode.BAD_REQUEST),
+    ("unknown field", {**_GOOD_TASK, "deadline": "soon"}, ErrorCode.BAD_REQUEST),
+    ("negative payload", {**_GOOD_TASK, "payload_t": -5.0}, ErrorCode.BAD_REQUEST),
+    ("priority over 100", {**_GOOD_TASK, "priority": 101}, ErrorCode.BAD_REQUEST),
+    ("other task id", {**_GOOD_TASK, "task_id": "t2"}, ErrorCode.BAD_REQUEST),
+    *[(f"task id with {ch}", {**_GOOD_TASK, "task_id": f"t{ch}1"}, ErrorCode.BAD_REQUEST)
+      for ch in "/*$#?"],
+    ("truck id with /", {**_GOOD_TASK, "truck_id": "truck/1"}, ErrorCode.BAD_REQUEST),
+    ("unknown truck", {**_GOOD_TASK, "truck_id": "truck-99"}, ErrorCode.BAD_REQUEST),
+    ("unknown location", {**_GOOD_TASK, "origin": loc("nowhere")}, ErrorCode.UNKNOWN_LOCATION),
+    ("cell off the map", {**_GOOD_TASK, "destination": {"cell": [0, SITE.terrain.rows]}},
+     ErrorCode.OUT_OF_BOUNDS),
+    ("x, y off the map", {**_GOOD_TASK, "destination": {"x": 1e6, "y": 0.0}},
+     ErrorCode.OUT_OF_BOUNDS),
+    ("destination blocked", {**_GOOD_TASK, "destination": {"cell": list(_B)}},
+     ErrorCode.GOAL_BLOCKED),
+]
+
+
+@pytest.mark.parametrize(("payload", "code"), [(p, c) for _, p, c in BAD_TASKS],
+                         ids=[name for name, _, _ in BAD_TASKS])
+def test_bad_task_fails_with_its_code_is_counted_and_service_goes_on(
+        rig: Rig, payload: dict[str, Any] | bytes, code: ErrorCode) -> None:
+    rig.put_raw_task("t1", payload)
+    failed = rig.rec.wait_status("t1", "failed")
+    assert failed.error is not None and failed.error.code == code, failed.error
+    assert failed.header.sender == "d1"
+    rig.put_task("t9", truck_id="truck-2")
+    rig.rec.wait_status("t9", "assigned")
+    m = rig.rec.wait_metrics(lambda m: m.routes_published == 2, "the good task's routes")
+    assert m.errors == {code.value: 1}
+    assert m.requests.get(f"task:{code.value}") == 1
+    assert rig.rec.states("t1")[-1] == "failed"
+    assert [r.route_id for r in rig.rec.routes()] in (["t9.to_origin", "t9.haul"],
+                                                      ["t9.haul", "t9.to_origin"])
+    # the truck of a failed task stays free
+    rig.put_task("t8", "shovel-2", "dump-1", truck_id="truck-1")
+    rig.rec.wait_status("t8", "assigned")
+
+
+@pytest.mark.parametrize("key_id", ["t$1", "t#1", "t?1", "*"])
+def test_a_task_on_a_key_that_is_no_id_is_counted_as_bad_request(rig: Rig, key_id: str) -> None:
+    rig.put_raw_task(key_id, haul_task("t1", truck_id="truck-1"))
+    rig.put_task("t9", truck_id="truck-2")
+    rig.rec.wait_status("t9", "assigned")
+    m = rig.rec.wait_metrics(lambda m: m.requests.get("task:accepted") == 1, "the good task")
+    assert m.errors == {"bad_request": 1}
+    assert m.requests.get("task:bad_request") == 1
+    assert rig.rec.statuses("t1") == []
+
+
+def test_bad_truck_reports_and_updates_are_counted_and_ignored(rig: Rig) -> None:
+    rig.put_task("t1", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    rig.client.put(KEYS.truck_state("truck-1"), b"not json")
+    rig.client.put(KEYS.truck_trip("truck-1"), b'{"truck_id": "truck-1"}')
+    rig.update_terrain({"update_id": "u1", "ops": []})
+    rig.update_terrain(block("u2", (10_000, 10_000, 10_001, 10_001)))  # entirely off the grid
+    assert rig.barrier("t1").status == "assigned"
+    m = rig.rec.wait_metrics(lambda m: sum(m.errors.values()) == 4, "four errors")
+    assert m.errors == {"bad_request": 3, "out_of_bounds": 1}
+    assert m.terrain_version == SITE.terrain.version
+
+
+# ========================================================================= terrain updates
+def test_a_block_across_a_planned_route_sends_a_new_revision_that_avoids_it(rig: Rig) -> None:
+    rig.put_task("t1", "crusher", "shovel-1", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    to_origin = rig.rec.wait_route("t1.to_origin")
+    haul = rig.rec.wait_route("t1.haul")
+    rect = block_across(route_cells(haul), avoid=(tuple(route_cells(to_origin)),))
+    update = block("slide", rect)
+    new = edited(update)
+    rig.update_terrain(update)
+
+    rev2 = rig.rec.wait_route("t1.haul", revision=2, truck_id="truck-1")
+    assert rev2.terrain_version == new.version != haul.terrain_version
+    cells = route_cells(rev2)
+    assert not set(cells) & rect_cells(rect)
+    assert not any(new.blocked[r, c] for c, r in cells)
+    assert_matches(rev2, oracle("crusher", "shovel-1", "loaded", terrain=new))
+    assert (rev2.task_id, rev2.leg, rev2.truck_id) == ("t1", "haul", "truck-1")
+    assert rev2.cost >= haul.cost * (1 - 1e-12)  # a block never makes a route cheaper
+    # the leg the block does not touch is not re-sent (checked after a later task's routes)
+    rig.put_task("t2", truck_id="truck-2")
+    rig.rec.wait_status("t2", "assigned")
+    assert [r.revision for r in rig.rec.routes() if r.route_id == "t1.to_origin"] == [1]
+    assert rig.rec.states("t1")[-1] == "assigned"
+
+
+def test_a_truck_on_its_haul_is_replanned_from_where_it_is(rig: Rig) -> None:
+    rig.put_task("t1", "crusher", "shovel-1", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    haul = route_cells(rig.rec.wait_route("t1.haul"))
+    rect = block_across(haul)
+    first_touched = next(i for i, c in enumerate(haul) if chebyshev([c], rect) <= 2)
+    behind = haul[max(1, first_touched - 5)]  # on the haul, before the block
+    rig.report("truck-1", behind, "hauling", task_id="t1", route_id="t1.haul", revision=1,
+               loaded=True)
+    update = block("slide", rect)
+    rig.update_terrain(update)
+    rev2 = rig.rec.wait_route("t1.haul", revision=2)
+    assert route_cells(rev2)[0] == behind
+    assert_matches(rev2, oracle(behind, "shovel-1", "loaded", terrain=edited(update)))
+
+
+def test_cached_routes_crossing_a_block_are_dropped_and_others_kept(rig: Rig) -> None:
+    crossing = rig.route(route_request("park", "shovel-1", "a1"))
+    far = rig.route(route_request("crusher", "dump-1", "b1"))
+    rect = block_across(route_cells(crossing), avoid=(tuple(route_cells(far)),))
+    update = block("slide", rect)
+    new = edited(update)
+    rig.update_terrain(update)
+    rig.wait_terrain(new.version)
+
+    replanned = rig.route(route_request("park", "shovel-1", "a2"))
+    assert replanned.cache_hit is False
+    assert not set(route_cells(replanned)) & rect_cells(rect)
+    assert_matches(replanned, oracle("park", "shovel-1", terrain=new))
+    kept = rig.route(route_request("crusher", "dump-1", "b2"))
+    assert kept.cache_hit is True
+    assert kept.waypoints == far.waypoints and kept.cost == far.cost
+    assert kept.terrain_version == new.version  # served for the current terrain
+    assert_matches(kept, oracle("crusher", "dump-1", terrain=new))
+
+
+def test_an_update_far_from_every_route_keeps_the_cache(rig: Rig) -> None:
+    first = rig.route(route_request("park", "crusher", "a1"))
+    cells = route_cells(first)
+    rows, cols = SITE.terrain.shape
+    corners = [(0, 0, 2, 2), (cols - 3, 0, cols - 1, 2), (0, rows - 3, 2, rows - 1),
+               (cols - 3, rows - 3, cols - 1, rows - 1)]
+    rect = max(corners, key=lambda r: chebyshev(cells, r))
+    assert chebyshev(cells, rect) > 2
+    update = block("far", rect)
+    new = edited(update)
+    assert new.version != SITE.terrain.version  # the corner was open: a new version
+    rig.update_terrain(update)
+    rig.wait_terrain(new.version)
+    again = rig.route(route_request("park", "crusher", "a2"))
+    assert again.cache_hit is True and again.waypoints == first.waypoints
+    assert again.terrain_version == new.version
+    m = rig.rec.wait_metrics(lambda m: m.cache_hits == 1, "the hit after the update")
+    assert m.cache_misses == 1 and m.requests.get("terrain:applied") == 1
+
+
+# ================================================================================ metrics
+def test_metrics_are_published_periodically_and_count_what_happened(rig: Rig) -> None:
+    first = rig.rec.wait(lambda: rig.rec.metrics()[:1], "a first metrics message")[0]
+    assert first.dispatcher_id == "d1" and first.header.sender == "d1" and first.workers == 2
+    assert first.terrain_version == SITE.terrain.version
+    rig.alive("truck-5")
+    rig.route(route_request("park", "shovel-2", "r1"))
+    rig.route(route_request("park", "shovel-2", "r2"))
+    rig.error(b"nope")
+    rig.put_task("t1", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    m = rig.rec.wait_metrics(lambda m: m.routes_published == 2 and m.trucks_alive == 1,
+                             "the task's routes and one truck alive")
+    expected_nodes = sum(r.nodes_expanded for r in (
+        oracle("park", "shovel-2"), oracle("park", "shovel-1", "empty"),
+        oracle("shovel-1", "crusher")))
+    assert m.requests == {"route:ok": 2, "route:bad_request": 1, "task:accepted": 1}
+    assert m.errors == {"bad_request": 1}
+    assert (m.cache_hits, m.cache_misses) == (1, 1)
+    assert m.nodes_expanded == expected_nodes and m.plan_ms.count == 3
+    assert m.e2e_ms.count == 3 and m.e2e_ms.p50 <= m.e2e_ms.p95 <= m.e2e_ms.p99
+    assert (m.tasks_active, m.queue_depth) == (1, 0)
+    history = rig.rec.metrics()
+    assert len(history) >= 2
+    assert all(a.header.seq < b.header.seq and a.uptime_s <= b.uptime_s
+               for a, b in itertools.pairwise(history))
+
+
+# ======================================================================== two dispatchers
+def _owner(task_id: str, alive: tuple[str, ...] = ("d1", "d2")) -> str:
+    """The documented self-selection: index crc32(task_id) % n of the sorted alive ids."""
+    ids = sorted(alive)
+    return ids[zlib.crc32(task_id.encode()) % len(ids)]
+
+
+def test_two_dispatchers_plan_each_task_exactly_once(make_rig: MakeRig) -> None:
+    d1 = make_rig(dispatcher_id="d1")
+    d2 = make_rig(dispatcher_id="d2", net=d1.bus)
+    tasks = [f"t{i}" for i in range(1, 13)]
+    assert {_owner(t) for t in tasks} == {"d1", "d2"}, "pick ids that both dispatchers own"
+    for i, t in enumerate(tasks, start=1):
+        d1.put_task(t, truck_id=f"truck-{i}")
+    for t in tasks:
+        d1.rec.wait_status(t, "assigned")
+    routes = d1.rec.routes()
+    rev1 = [r.route_id for r in routes if r.revision == 1]
+    expected = sorted(f"{t}.{leg}" for t in tasks for leg in ("to_origin", "haul"))
+    assert sorted(rev1) == expected  # exactly one put each
+    for t in tasks:
+        senders = {s.header.sender for s in d1.rec.statuses(t)}
+        assert senders == {_owner(t)}, (t, senders)
+        assert {r.header.sender for r in routes if r.task_id == t} == {_owner(t)}
+    for rig in (d1, d2):
+        assert rig.rec.wait_metrics(lambda m: m.routes_published > 0, "routes",
+                                    rig.dispatcher.dispatcher_id)
+    # d2 goes: d1 takes the tasks d2 would have owned
+    d2.dispatcher.stop()
+    d1.rec.wait_alive(KEYS.alive_dispatcher("d2"), False)
+    later = [t for t in (f"u{i}" for i in range(1, 40)) if _owner(t) == "d2"][:3]
+    assert len(later) == 3
+    for t in later:
+        d1.put_task(t, "shovel-2", "dump-1")  # unnamed; every truck is busy: they wait
+    for t in later:
+        d1.rec.wait_status(t, "accepted")
+        assert {s.header.sender for s in d1.rec.statuses(t)} == {"d1"}, t
+
+
+def test_two_dispatchers_plan_each_unnamed_task_exactly_once(make_rig: MakeRig) -> None:
+    d1 = make_rig(dispatcher_id="d1")
+    make_rig(dispatcher_id="d2", net=d1.bus)
+    trucks = [f"truck-{i}" for i in range(1, 13)]
+    for t in trucks:
+        d1.alive(t)
+    tasks = [f"t{i}" for i in range(1, 13)]
+    for t in tasks:
+        d1.put_task(t)
+    for t in tasks:
+        d1.rec.wait_status(t, "assigned")
+    rev1 = sorted(r.route_id for r in d1.rec.routes() if r.revision == 1)
+    assert rev1 == sorted(f"{t}.{leg}" for t in tasks for leg in ("to_origin", "haul"))
+    for t in tasks:
+        assert {s.header.sender for s in d1.rec.statuses(t)} == {_owner(t)}
+
+
+# ===================================================================================== stop
+def test_stop_answers_in_flight_requests_and_withdraws_the_token(make_rig: MakeRig) -> None:
+    rig = make_rig(pool=HeldPool)
+    pool = rig.held
+    token = KEYS.alive_dispatcher("d1")
+    rig.rec.wait_alive(token, True)
+    answers = _run_concurrently(rig, _distinct_requests(3))
+    pool.wait_held(3)
+    stopped = threading.Event()
+
+    def stop() -> None:
+        rig.dispatcher.stop()
+        stopped.set()
+
+    stopper = threading.Thread(target=stop, daemon=True)
+    stopper.start()
+    rig.rec.wait_alive(token, False)  # the token goes first, while the plans are held
+    assert not stopped.is_set()
+    pool.release()
+    got = [answers.get(timeout=TIMEOUT) for _ in range(3)]
+    assert all(isinstance(a, Route) for _, a in got), got
+    assert stopped.wait(TIMEOUT)
+    stopper.join(TIMEOUT)
+    assert rig.client.get(KEYS.plan(), raw(_GOOD), timeout_s=1.0) == []  # nobody serves now
+
+
+# ================================================================ races forced with HeldPool
+def test_a_leg_planned_on_a_terrain_replaced_meanwhile_is_replanned(make_rig: MakeRig) -> None:
+    rig = make_rig(pool=HeldPool)
+    pool = rig.held
+    haul = oracle("crusher", "shovel-1")
+    to_origin = oracle("park", "crusher", "empty")
+    rect = block_across(haul.cells, avoid=(to_origin.cells,))
+    update = block("slide", rect)
+    new = edited(update)
+    rig.put_task("t1", "crusher", "shovel-1", truck_id="truck-1")
+    pool.wait_held(2)  # both legs accepted on the old terrain
+    rig.update_terrain(update)
+    rig.wait_terrain(new.version)
+    pool.pass_through()
+    rig.rec.wait_status("t1", "assigned")
+    hauls = [r for r in rig.rec.routes() if r.route_id == "t1.haul"]
+    assert [r.terrain_version for r in hauls] == [new.version]
+    assert not set(route_cells(hauls[0])) & rect_cells(rect)
+    assert_matches(hauls[0], oracle("crusher", "shovel-1", terrain=new))
+    assert_matches(rig.rec.wait_route("t1.to_origin"),
+                   oracle("park", "crusher", "empty", terrain=new))
+
+
+def test_an_unnamed_task_refused_at_assignment_fails_instead_of_hanging(
+        make_rig: MakeRig) -> None:
+    rig = make_rig(queue_bound=3, pool=HeldPool)
+    pool = rig.held
+    rig.alive("truck-1")
+    rig.put_task("t1")
+    candidate = pool.wait_held(1)[0]  # truck-1's ETA to the origin
+    answers = _run_concurrently(rig, _distinct_requests(2))
+    pool.wait_held(3)  # the bound is full
+    pool.release(lambda job: job.job_id == candidate.job_id)
+    failed = rig.rec.wait_status("t1", "failed")
+    assert failed.error is not None and failed.error.code == ErrorCode.OVERLOADED
+    pool.release()
+    for _ in range(2):
+        assert isinstance(answers.get(timeout=TIMEOUT)[1], Route)
+
+
+@pytest.mark.xfail(strict=True, reason="service.py: a route request resolved on the old terrain "
+                   "while the pool already has the new one gets `conflict`; DISPATCHER.md says "
+                   "a caller racing set_terrain should re-resolve and retry")
+def test_a_request_racing_a_terrain_swap_is_retried_not_refused(make_rig: MakeRig) -> None:
+    rig = make_rig(pool=HeldPool)
+    pool = rig.held
+    pool.pass_through()
+    gate = threading.Event()
+    pool.set_terrain_gate = gate
+    update = block("far", (0, 0, 2, 2))
+    new = edited(update)
+    rig.update_terrain(update)
+    assert pool.set_terrain_entered.wait(TIMEOUT)  # the pool has switched, the service not yet
+    answers = _run_concurrently(rig, [route_request("park", "crusher", "r1")])
+    item = answers.get(timeout=TIMEOUT)
+    gate.set()
+    assert not isinstance(item, Exception), item
+    assert isinstance(item[1], Route), item[1]
+    assert item[1].terrain_version == new.version
+
+
+@pytest.mark.xfail(strict=True, reason="design: each dispatcher keeps its own truck table, so two "
+                   "dispatchers give the same idle truck to two unnamed tasks")
+def test_two_dispatchers_do_not_give_one_truck_two_tasks(make_rig: MakeRig) -> None:
+    rigs = [make_rig(dispatcher_id="d1", pool=HeldPool)]
+    rigs.append(make_rig(dispatcher_id="d2", pool=HeldPool, net=rigs[0].bus))
+    for r in rigs:
+        r.held.pass_through()
+    ids = [f"t{i}" for i in range(1, 40)]
+    tasks = [next(t for t in ids if _owner(t) == r.dispatcher.dispatcher_id) for r in rigs]
+    rigs[0].alive("truck-1")  # the only truck
+    for r, t in zip(rigs, tasks, strict=True):
+        r.put_task(t)
+    for r, t in zip(rigs, tasks, strict=True):
+        r.quiesce(t)
+    # each owner's own recorder has seen its barrier, so every status before it
+    truck_of = {t: r.rec.statuses(t)[-1].truck_id for r, t in zip(rigs, tasks, strict=True)}
+    assert list(truck_of.values()).count("truck-1") == 1, truck_of
+
+
+def test_a_truck_reporting_off_the_map_does_not_block_dispatch(rig: Rig) -> None:
+    rig.alive("truck-1")
+    rig.alive("truck-2")
+    state = TruckState(header=rig.header("truck-2"), truck_id="truck-2", x=-1000.0, y=0.0)
+    rig.client.put(KEYS.truck_state("truck-2"), encode(state))
+    rig.put_task("t1")
+    outcome = rig.rec.wait(lambda: [s for s in rig.rec.statuses("t1")
+                                    if s.status in ("assigned", "failed")], "t1 decided")[0]
+    rig.put_task("t2", "shovel-2", "dump-1", truck_id="truck-1")
+    other = rig.rec.wait(lambda: [s for s in rig.rec.statuses("t2")
+                                  if s.status in ("assigned", "failed")], "t2 decided")[0]
+    assert (outcome.status, outcome.truck_id) == ("assigned", "truck-1"), outcome
+    assert other.status == "failed"  # truck-1 is busy with t1
