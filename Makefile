@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test lint bench paper clean
+.PHONY: demo test lint bench bench-dispatcher paper clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -27,6 +27,9 @@ lint: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/pip install -q -e '.[dev,bench]'
 	$(BIN)/python -m bench.planner
+
+bench-dispatcher: $(STAMP)
+	$(BIN)/python -m bench.dispatcher
 
 paper: $(STAMP)
 	$(BIN)/python -m bench.paper

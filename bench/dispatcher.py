@@ -80,13 +80,17 @@ GET_TIMEOUT_S = 10.0
 START_TIMEOUT_S = 300.0  # the 2000² pit builds its terrain and move graph before serving
 STOP_TIMEOUT_S = 60.0
 PHASE_DEADLINE_S = 180.0  # no phase issues new requests past this
-PIT_PAIRS = (("shovel-1", "crusher"), ("shovel-2", "crusher"), ("shovel-3", "crusher"),
-             ("shovel-1", "dump-1"))
+# (from, to, algorithm): astar, which finishes floor -> rim at 2000² within the default
+# 2,000,000-expansion budget, and last one request with the site's defaults (improved)
+PIT_REQUESTS: tuple[tuple[str, str, str | None], ...] = (
+    ("shovel-1", "crusher", "astar"), ("shovel-2", "crusher", "astar"),
+    ("shovel-3", "crusher", "astar"), ("shovel-1", "dump-1", "astar"),
+    ("shovel-1", "crusher", None))
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
 # --------------------------------------------------------------------------- statistics
-def _pct(values: Sequence[float], q: float) -> float | None:
+def _pct(values: Sequence[float] | np.ndarray, q: float) -> float | None:
     return float(np.percentile(np.asarray(values, dtype=float), q)) if len(values) else None
 
 
@@ -130,7 +134,7 @@ def process_tree(root: int) -> list[dict[str, Any]]:
     """``root`` and its descendants, each with a role: server, forkserver, resource tracker,
     worker (a child of the forkserver) or other."""
     procs: list[dict[str, Any]] = []
-    todo = [(root, None)]
+    todo: list[tuple[int, int | None]] = [(root, None)]
     forkservers: set[int] = set()
     while todo and len(procs) < 64:  # bounded
         pid, parent = todo.pop(0)
@@ -177,12 +181,19 @@ def thread_times(pid: int) -> dict[int, tuple[str, float]]:
 
 def busiest_thread(before: dict[int, tuple[str, float]],
                    after: dict[int, tuple[str, float]]) -> dict[str, Any]:
-    best = {"name": None, "cpu_s": 0.0}
+    best: dict[str, Any] = {"name": None, "cpu_s": 0.0}
     for tid, (name, t) in after.items():
         d = t - before.get(tid, (name, 0.0))[1]
         if d > best["cpu_s"]:
             best = {"name": name, "tid": tid, "cpu_s": d}
     return best
+
+
+def host_busy_cpu() -> float:
+    """CPU seconds the whole host spent busy (user, nice, system, irq, softirq) so far."""
+    fields = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
+    user, nice, system, _idle, _iowait, irq, softirq = (int(x) for x in fields[:7])
+    return (user + nice + system + irq + softirq) / CLK_TCK
 
 
 def _self_cpu() -> float:
@@ -205,23 +216,28 @@ def _rollup(pid: int) -> dict[str, int]:
 
 
 def _terrain_maps(pid: int) -> dict[str, int]:
-    """Rss and Pss (bytes) of the mappings of ``/dev/shm/pitdispatch_*`` in ``pid``."""
-    rss = pss = 0
+    """Rss, Pss and private bytes of the mappings of ``/dev/shm/pitdispatch_*`` in ``pid``.
+
+    A shared-memory page mapped by one process only is *private* to it (counted in its
+    USS): with one worker, the terrain pages it touched show up in its USS.
+    """
+    rss = pss = private = 0
     inside = False
     try:
         lines = Path(f"/proc/{pid}/smaps").read_text().splitlines()
     except OSError:
-        return {"rss": 0, "pss": 0}
+        return {"rss": 0, "pss": 0, "private": 0}
     for line in lines:
         head = line.split(maxsplit=5)
         if head and "-" in head[0] and not head[0].endswith(":"):
             inside = len(head) >= 6 and f"{SHM_DIR}/{SHM_PREFIX}" in head[5]
-        elif inside and head[0] in ("Rss:", "Pss:"):
-            if head[0] == "Rss:":
-                rss += int(head[1]) * 1024
-            else:
-                pss += int(head[1]) * 1024
-    return {"rss": rss, "pss": pss}
+        elif inside and head[0] == "Rss:":
+            rss += int(head[1]) * 1024
+        elif inside and head[0] == "Pss:":
+            pss += int(head[1]) * 1024
+        elif inside and head[0] in ("Private_Clean:", "Private_Dirty:"):
+            private += int(head[1]) * 1024
+    return {"rss": rss, "pss": pss, "private": private}
 
 
 def shm_blocks(server_pid: int) -> list[dict[str, Any]]:
@@ -247,7 +263,9 @@ def memory_snapshot(server_pid: int) -> dict[str, Any]:
         procs.append({**p, "rss": r.get("Rss", 0), "pss": r.get("Pss", 0),
                       "uss": r.get("Private_Clean", 0) + r.get("Private_Dirty", 0),
                       "pss_shmem": r.get("Pss_Shmem", 0), "terrain_rss": tm["rss"],
-                      "terrain_pss": tm["pss"], "cpu_s": st[1] if st else None})
+                      "terrain_pss": tm["pss"], "terrain_private": tm["private"],
+                      "cpu_s": st[1] if st else None})
+        procs[-1]["uss_excl_terrain"] = procs[-1]["uss"] - tm["private"]
     blocks = shm_blocks(server_pid)
     sum_pss = sum(p["pss"] for p in procs)
     sum_terrain = sum(p["terrain_pss"] for p in procs)
@@ -261,6 +279,8 @@ def memory_snapshot(server_pid: int) -> dict[str, Any]:
             "workers": len(workers),
             "server_pss": sum(p["pss"] for p in procs if p["role"] == "server"),
             "worker_pss": [p["pss"] for p in workers], "worker_uss": [p["uss"] for p in workers],
+            "worker_uss_excl_terrain": [p["uss_excl_terrain"] for p in workers],
+            "worker_terrain_rss": [p["terrain_rss"] for p in workers],
             "worker_terrain_pss": [p["terrain_pss"] for p in workers]}
 
 
@@ -403,13 +423,15 @@ class Client:
         self.close()
 
 
-def error_code(data: bytes) -> str:
+def error_code(data: bytes, *, message: bool = False) -> str:
+    """The wire error code of an error reply (with its message if asked)."""
     from dispatcher.protocol import Error, decode
 
     try:
-        return str(decode(Error, data).code.value)
+        e = decode(Error, data)
     except Exception:
         return f"zenoh: {data[:60].decode(errors='replace')}"
+    return f"{e.code.value}: {e.message}" if message else str(e.code.value)
 
 
 def wait_ready(client: Client, payload: bytes, attempts: int = 50) -> None:
@@ -467,13 +489,14 @@ class Workload:
         return list(zip(chunk[0::2], chunk[1::2], strict=True))
 
 
-def request_bytes(rid: str, start: Any, goal: Any) -> bytes:
+def request_bytes(rid: str, start: Any, goal: Any, algorithm: str | None = None) -> bytes:
     from dispatcher.protocol import Point, RouteRequest, encode
 
     def point(p: Any) -> Any:
         return Point(location=p) if isinstance(p, str) else Point(cell=tuple(p))
 
-    return encode(RouteRequest(request_id=rid, start=point(start), goal=point(goal)))
+    return encode(RouteRequest(request_id=rid, start=point(start), goal=point(goal),
+                               algorithm=algorithm))  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------- phases
@@ -670,11 +693,14 @@ def phase_throughput(client: Client, server: Server, pairs_per_rep: list[list[An
         payloads = [request_bytes(rid, a, b) for rid, (a, b) in zip(rids, pairs, strict=True)]
         tree = process_tree(server.pid)
         before, self0, load0 = cpu_times(server.pid), _self_cpu(), os.getloadavg()[0]
-        threads0 = thread_times(server.pid)
+        threads0, host0 = thread_times(server.pid), host_busy_cpu()
         r = run_window(client, payloads, rids, window, expect_hit=expect_hit,
                        sample_every=max(1, len(payloads) // 50))
+        host = host_busy_cpu() - host0
         cpu = _cpu_delta(before, cpu_times(server.pid), tree)
         cpu["load_generator"] = _self_cpu() - self0
+        cpu["other_jobs"] = max(0.0, host - cpu["load_generator"] - cpu["server"]
+                                - cpu["helpers"] - sum(cpu["workers"]))
         cpu["server_busiest_thread"] = busiest_thread(threads0, thread_times(server.pid))
         r["cpu_s"] = cpu
         r["loadavg_1m_before"] = round(load0, 2)
@@ -702,6 +728,7 @@ def phase_throughput(client: Client, server: Server, pairs_per_rep: list[list[An
                       "workers": [sum(w) for w in zip(*(r["cpu_s"]["workers"] for r in runs),
                                                      strict=False)],
                       "load_generator": sum(r["cpu_s"]["load_generator"] for r in runs),
+                      "other_jobs": sum(r["cpu_s"]["other_jobs"] for r in runs),
                       "server_busiest_thread": sum(r["cpu_s"]["server_busiest_thread"]["cpu_s"]
                                                    for r in runs),
                       "server_busiest_thread_name": runs[0]["cpu_s"]["server_busiest_thread"]
@@ -806,21 +833,26 @@ def bench_pit_memory(workers: int, site_path: Path, log_dir: Path) -> dict[str, 
         wait_ready(client, request_bytes(f"ready-{name}", "nowhere", "crusher"))
         tree = process_tree(server.pid)
         before = cpu_times(server.pid)
-        rids = [f"pit-w{workers}-{i}" for i in range(len(PIT_PAIRS))]
-        payloads = [request_bytes(rid, a, b) for rid, (a, b) in zip(rids, PIT_PAIRS,
-                                                                    strict=True)]
+        rids = [f"pit-w{workers}-{i}" for i in range(len(PIT_REQUESTS))]
+        payloads = [request_bytes(rid, a, b, alg)
+                    for rid, (a, b, alg) in zip(rids, PIT_REQUESTS, strict=True)]
         # all in flight at once: the pool sends each new job to the least-loaded worker
+        t0 = time.perf_counter()
         handlers = [client.issue(p) for p in payloads]
         routes = []
-        for (a, b), h in zip(PIT_PAIRS, handlers, strict=True):
+        for (a, b, alg), h in zip(PIT_REQUESTS, handlers, strict=True):
             kind, data = client.drain(h)
+            row: dict[str, Any] = {"from": a, "to": b,
+                                   "algorithm": alg or "site default (improved)",
+                                   "e2e_ms": (time.perf_counter() - t0) * 1e3}
             if kind == "ok":
                 r = decode(Route, data)
-                routes.append({"from": a, "to": b, "plan_ms": r.plan_ms,
-                               "nodes_expanded": r.nodes_expanded, "cache_hit": r.cache_hit})
+                row.update(plan_ms=r.plan_ms, nodes_expanded=r.nodes_expanded,
+                           cache_hit=r.cache_hit, algorithm_used=r.algorithm)
             else:
-                routes.append({"from": a, "to": b,
-                               "error": error_code(data) if kind == "err" else "no reply"})
+                row["error"] = (error_code(data, message=True) if kind == "err"
+                                else "no reply")
+            routes.append(row)
         cpu = _cpu_delta(before, cpu_times(server.pid), tree)
         out["routes"] = routes
         out["worker_cpu_s"] = cpu["workers"]
@@ -849,7 +881,10 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
         lt = d["latency"]
         uncached = lt["cache_hits"] == 0 and lt["errors"] == 0
         note = (f"{lt['ok']} unique requests, {lt['cache_hits']} cache hits"
-                + ("" if uncached else "; NOT all uncached successes"))
+                + ("" if uncached else "; NOT all uncached successes")
+                + f"; sequential floor p50: cache hit {fmt_ms(d['floor_hit']['e2e_ms']['p50'])}"
+                  f" ms, `ProcessPool` hop alone "
+                  f"{fmt_ms(d.get('pool_hop', {}).get('hop_ms', {}).get('p50'))} ms")
         for key, what in (("added_reply_ms", "e2e − the reply's plan_ms"),
                           ("added_alone_ms", "e2e − plan() alone")):
             v = lt[key]["p50"]
@@ -864,7 +899,12 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
             v is not None and v >= TARGET_CACHED_RPS, "/s",
             f"median of {len(c['runs'])} runs ({fmt(c['replies_per_s_min'], ',.0f')}–"
             f"{fmt(c['replies_per_s_max'], ',.0f')}); {c['errors']} errors, "
-            f"{c['cache_misses']} misses")
+            f"{c['cache_misses']} misses; server CPU "
+            f"{fmt(c['cpu_s']['server'] / c['requests'] * 1e6 if c['requests'] else None, ',.0f')}"
+            f" µs per reply, busiest server thread "
+            f"{_share(c['cpu_s'].get('server_busiest_thread', 0.0), c['elapsed_s'])} of a core; "
+            f"other jobs {c['cpu_s'].get('other_jobs', 0.0):.1f} CPU s in "
+            f"{c['elapsed_s']:.1f} s")
     errs = sum(d["cached"]["errors"] for d in demo.values())
     add("cached-reply runs without errors", float(errs), errs == 0, "errors",
         f"{sum(d['cached']['requests'] for d in demo.values()):,} requests")
@@ -873,14 +913,21 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
     if 1 in by and 2 in by:
         m1, m2 = by[1]["memory"], by[2]["memory"]
         block = m2["block_allocated"]
+        planned = by[1]["every_worker_planned"] and by[2]["every_worker_planned"]
+        t1, t2 = m1["sum_terrain_pss"], m2["sum_terrain_pss"]
+        once = planned and t2 <= min(block * 1.01, t1 * 1.02 + 1e6)
+        site = pits[0]["site"]
+        add(f"terrain counted once ({site}): Σ terrain PSS with 2 workers <= with 1 worker "
+            f"(+2 %) and <= the block", t2 / 1e6, once, "MB",
+            f"1 worker {t1 / 1e6:.0f} MB; the 2 workers map "
+            + " + ".join(f"{x / 1e6:.0f}" for x in m2["worker_terrain_rss"])
+            + f" MB of it (RSS); block {block / 1e6:.0f} MB; every worker planned: "
+            + ("yes" if planned else "no"))
         grow = m2["host_total"] - m1["host_total"]
-        once = (m2["sum_terrain_pss"] <= block * 1.01 and grow < block
-                and by[1]["every_worker_planned"] and by[2]["every_worker_planned"])
-        add(f"terrain in memory once ({pits[0]['site']}): extra worker adds < one terrain "
-            f"block", grow / 1e6, once, "MB",
-            f"block {block / 1e6:.0f} MB; Σ terrain PSS with 2 workers "
-            f"{m2['sum_terrain_pss'] / 1e6:.0f} MB; a check of the shared-memory design, "
-            f"not a number in the issue")
+        add(f"Σ PSS grows by less than one terrain block per extra worker ({site})",
+            grow / 1e6, planned and grow < block, "MB",
+            f"block {block / 1e6:.0f} MB; the second worker's own memory (USS without the "
+            f"terrain) {_mb(max(m2['worker_uss_excl_terrain'], default=None))} MB")
     return out
 
 
@@ -917,10 +964,13 @@ def write_report(res: dict[str, Any], path: Path) -> None:
     L.append("## Method")
     L.append("")
     pit_line = (f" Big pit: a site file with `[terrain.synthetic] size = {st['pit_size']}, "
-                f"cell_size = {st['pit_cell']:g}, seed = {st['seed']}`; {len(PIT_PAIRS)} "
+                f"cell_size = {st['pit_cell']:g}, seed = {st['seed']}` (no other table), "
+                f"snapshots once the server is ready (idle) and after {len(PIT_REQUESTS)} "
                 f"location-to-location requests sent at once (the pool gives each new job to "
                 f"the least-loaded worker), a worker counted as having planned when its CPU "
-                f"time grew by ≥ 0.05 s." if st["pit_size"] else
+                f"time grew by ≥ 0.05 s. These requests name `astar`, which finishes floor → "
+                f"rim within the default budget; the last one uses the site's defaults."
+                if st["pit_size"] else
                 " No big pit in this run (`--pit-size 0`).")
     L.append(textwrap.dedent(f"""\
         - Service: `pitdispatch serve --site SITE --listen tcp/127.0.0.1:<free port>
@@ -951,7 +1001,9 @@ def write_report(res: dict[str, Any], path: Path) -> None:
           outstanding gets. Each reply is checked while timing (request id, `cache_hit`
           flag, error replies counted by code); about 50 per run are fully decoded after.
           CPU seconds are user + system from `/proc/<pid>/stat` over the timed runs
-          (the busiest server thread from `/proc/<pid>/task/*/stat`).
+          (the busiest server thread from `/proc/<pid>/task/*/stat`); "other jobs" is the
+          host's busy CPU time from `/proc/stat` minus that of the server, its children and
+          this process: the other work on the shared machine during the runs.
           Planning-bound: {st['reps']} run(s) of {st['planning_requests']} unique requests,
           W = {PLAN_IN_FLIGHT}. Cached: {CACHED_ROUTES} routes planned once, then
           {st['reps']} run(s) of {st['cached_requests']:,} requests cycling over them (new
@@ -1030,6 +1082,7 @@ def write_report(res: dict[str, Any], path: Path) -> None:
                    + " + ".join(f"{w:.1f}" for w in cpu["workers"])
                    + f" / {cpu['load_generator']:.1f} / {t['elapsed_s']:.1f}",
                    f"{cpu.get('server_busiest_thread', 0.0):.1f}",
+                   fmt(cpu.get("other_jobs"), ".1f"),
                    fmt(cpu["server"] / t["requests"] * 1e6 if t["requests"] else None, ",.0f")]
             if key == "planning":
                 row.insert(5, fmt(t["replies_per_s"] / base if base else None, ".2f"))
@@ -1042,15 +1095,15 @@ def write_report(res: dict[str, Any], path: Path) -> None:
     L.append("")
     L.append(md_table(["workers", "in flight", "requests", "routes/s (median)", "runs min–max",
                        "speed-up vs 1 worker", "p50 ms", "p99 ms", "errors", "cache hits",
-                       cpu_head, "busiest server thread CPU s", "server CPU µs / request"],
-                      tput_rows("planning")))
+                       cpu_head, "busiest server thread CPU s", "other jobs' CPU s",
+                       "server CPU µs / request"], tput_rows("planning")))
     L.append("")
     L.append(f"## Cached-reply throughput (demo site, {CACHED_IN_FLIGHT} in flight)")
     L.append("")
     L.append(md_table(["workers", "in flight", "requests", "replies/s (median)", "runs min–max",
                        "p50 ms", "p99 ms", "errors", "cache hits", cpu_head,
-                       "busiest server thread CPU s", "server CPU µs / request"],
-                      tput_rows("cached")))
+                       "busiest server thread CPU s", "other jobs' CPU s",
+                       "server CPU µs / request"], tput_rows("cached")))
     L.append("")
     c0 = demo[0]["cached"]
     kb = c0["mean_reply_bytes"] / 1e3 if c0["mean_reply_bytes"] else None
@@ -1060,7 +1113,7 @@ def write_report(res: dict[str, Any], path: Path) -> None:
         t = c.get("server_busiest_thread", 0.0)
         return (f"With {d['workers']} worker{'s' if d['workers'] > 1 else ''} the server used "
                 f"{c['server']:.1f} CPU s in {d['cached']['elapsed_s']:.1f} s of runs, its "
-                f"busiest thread (`{c.get('server_busiest_thread_name')}`) {t:.1f} s, i.e. "
+                f"busiest OS thread {t:.1f} s, i.e. "
                 f"{_share(t, d['cached']['elapsed_s'])} of one core.")
 
     L.append(f"Mean reply {fmt(kb, '.1f')} kB (a JSON Route with its waypoints). Wrong "
@@ -1081,17 +1134,23 @@ def write_report(res: dict[str, Any], path: Path) -> None:
         ("demo (after the runs)", d["workers"], d["memory"],
          {"every_worker_planned": len(d["planning"]["cpu_s"]["workers"]) == d["workers"]
           and all(t >= 0.05 for t in d["planning"]["cpu_s"]["workers"])}) for d in demo]
-    entries += [(f"{p['site']} (after {len(p['routes'])} routes)", p["workers"], p["memory"],
-                 p) for p in res.get("pit_memory") or []]
+    for p in res.get("pit_memory") or []:
+        entries.append((f"{p['site']} (idle, after start)", p["workers"], p["memory_idle"],
+                        None))
+        entries.append((f"{p['site']} (after {len(p['routes'])} routes)", p["workers"],
+                        p["memory"], p))
+
+    def each(values: list[Any]) -> str:
+        return " + ".join(_mb(x) for x in values) or "—"
+
     for label, w, m, p in entries:
-        planned = "yes" if p["every_worker_planned"] else "**no**"
-        body.append([label, w, _mb(m["sum_pss"]), _mb(m["server_pss"]),
-                     " + ".join(_mb(x) for x in m["worker_pss"]),
-                     " + ".join(_mb(x) for x in m["worker_uss"]),
-                     " + ".join(_mb(x) for x in m["worker_terrain_pss"]),
-                     _mb(m["sum_terrain_pss"]), _mb(m["block_bytes"]), _mb(m["host_total"]),
-                     planned])
-    L.append(md_table(["site", "workers", "Σ PSS MB", "server PSS", "worker PSS", "worker USS",
+        planned = "—" if p is None else ("yes" if p["every_worker_planned"] else "**no**")
+        body.append([label, w, _mb(m["sum_pss"]), _mb(m["server_pss"]), each(m["worker_pss"]),
+                     each(m["worker_uss_excl_terrain"]), each(m["worker_terrain_rss"]),
+                     each(m["worker_terrain_pss"]), _mb(m["sum_terrain_pss"]),
+                     _mb(m["block_bytes"]), _mb(m["host_total"]), planned])
+    L.append(md_table(["site", "workers", "Σ PSS MB", "server PSS", "worker PSS",
+                       "worker USS without terrain", "worker terrain RSS",
                        "worker terrain PSS", "Σ terrain PSS", "shm block MB",
                        "host total MB (terrain once)", "every worker planned"], body))
     L.append("")
@@ -1100,24 +1159,34 @@ def write_report(res: dict[str, Any], path: Path) -> None:
         m1, m2 = pits[1]["memory"], pits[2]["memory"]
         block = m2["block_allocated"]
         grow = m2["host_total"] - m1["host_total"]
-        L.append(f"On {pits[1]['site']} the terrain block is {block / 1e6:.0f} MB (elevation, "
-                 f"blocked mask and the move graph). The second worker adds "
-                 f"{grow / 1e6:.0f} MB to the host total (its own USS is "
-                 f"{_mb(m2['worker_uss'][-1] if m2['worker_uss'] else None)} MB: Python, "
-                 f"numpy, numba); a private copy of the terrain per worker would add at least "
-                 f"{block / 1e6:.0f} MB more. With 2 workers the terrain's PSS sums to "
-                 f"{m2['sum_terrain_pss'] / 1e6:.0f} MB over all processes "
-                 f"(≤ the block: each page is counted once, split between the workers that "
-                 f"touched it). Startup to `serving`: "
-                 + ", ".join(f"{p['server']['startup_s']:.1f} s ({w} worker"
-                             f"{'s' if w > 1 else ''})" for w, p in sorted(pits.items()))
-                 + ".")
+        L.append(
+            f"On {pits[1]['site']} the terrain block (elevation, blocked mask and the move "
+            f"graph, one tmpfs file) is {block / 1e6:.0f} MB. Its pages mapped by the "
+            f"processes sum to {m1['sum_terrain_pss'] / 1e6:.0f} MB of PSS with 1 worker and "
+            f"{m2['sum_terrain_pss'] / 1e6:.0f} MB with 2, while each of the 2 workers maps "
+            f"{each(m2['worker_terrain_rss'])} MB of it: the same pages, counted once and "
+            f"split between the workers. (A shared-memory page mapped by one process only is "
+            f"private to it, so with 1 worker the terrain shows in its USS; the USS column "
+            f"leaves the terrain mapping out.) The second worker adds {grow / 1e6:.0f} MB to "
+            f"the host total: its own interpreter, numpy and numba (USS without the terrain "
+            f"{each(m2['worker_uss_excl_terrain'])} MB for the two workers), less what the "
+            f"others' PSS drops as the shared libraries are split one way more; a private "
+            f"terrain copy per worker would add up to {block / 1e6:.0f} MB more each. Startup "
+            f"to the `serving` line: "
+            + ", ".join(f"{p['server']['startup_s']:.1f} s ({w} worker{'s' if w > 1 else ''})"
+                        for w, p in sorted(pits.items()))
+            + " (terrain generation, move graph, shared-memory block, workers ready).")
+        L.append("")
+        L.append(f"The {len(PIT_REQUESTS)} requests sent at once on {pits[1]['site']} (e2e from "
+                 f"sending all of them):")
         L.append("")
         L.append(md_table(
-            ["workers", "route", "plan_ms", "nodes expanded", "worker CPU s"],
-            [[w, f"{r['from']} → {r['to']}",
-              fmt_ms(r.get("plan_ms")) if "error" not in r else f"error {r['error']}",
-              fmt(r.get("nodes_expanded"), ","),
+            ["workers", "route", "algorithm", "result", "nodes expanded", "e2e ms",
+             "worker CPU s"],
+            [[w, f"{r['from']} → {r['to']}", r["algorithm"],
+              f"plan_ms {fmt_ms(r.get('plan_ms'))}" if "error" not in r
+              else f"error `{r['error']}`",
+              fmt(r.get("nodes_expanded"), ","), fmt_ms(r.get("e2e_ms")),
               " + ".join(f"{t:.2f}" for t in p["worker_cpu_s"]) if i == 0 else ""]
              for w, p in sorted(pits.items()) for i, r in enumerate(p["routes"])]))
         L.append("")
@@ -1126,11 +1195,11 @@ def write_report(res: dict[str, Any], path: Path) -> None:
     body = []
     for label, w, m, _ in entries:
         for pr in m["processes"]:
-            body.append([label.split(" ")[0], w, pr["role"], pr["pid"], _mb(pr["rss"]),
-                         _mb(pr["pss"]), _mb(pr["uss"]), _mb(pr["terrain_rss"]),
-                         _mb(pr["terrain_pss"])])
+            body.append([label, w, pr["role"], pr["pid"], _mb(pr["rss"]),
+                         _mb(pr["pss"]), _mb(pr["uss"]), _mb(pr["uss_excl_terrain"]),
+                         _mb(pr["terrain_rss"]), _mb(pr["terrain_pss"])])
     L.append(md_table(["site", "workers", "process", "pid", "RSS MB", "PSS MB", "USS MB",
-                       "terrain RSS", "terrain PSS"], body))
+                       "USS without terrain", "terrain RSS", "terrain PSS"], body))
     L.append("")
     left = [f"{s['cmd'].split('--site ')[1].split()[0]} w{s['cmd'].split('--workers ')[1]}: "
             f"{s['shm_left_after_stop']}" for s in res["servers"] if s["shm_left_after_stop"]]
@@ -1224,10 +1293,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     args = parse_args(argv)
     if args.render:
-        res = json.loads(args.render.read_text())
-        res["targets"] = targets(res)
+        old = json.loads(args.render.read_text())
+        old["targets"] = targets(old)
         args.out.mkdir(parents=True, exist_ok=True)
-        write_report(res, args.out / "dispatcher.md")
+        write_report(old, args.out / "dispatcher.md")
         log.info("rewrote %s from %s", args.out / "dispatcher.md", args.render)
         return 0
     t_start = time.perf_counter()

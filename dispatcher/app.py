@@ -63,8 +63,13 @@ class Service:
                 metrics_interval_s=settings.metrics_interval_s)
             self.dispatcher.start()
             if settings.metrics_port is not None:
-                self.metrics_server = self.metrics.serve_http(settings.metrics_port,
-                                                              settings.metrics_addr)
+                try:
+                    self.metrics_server = self.metrics.serve_http(settings.metrics_port,
+                                                                  settings.metrics_addr)
+                except OSError as exc:  # port taken, address not local: like a zenoh listener
+                    raise ConnectionError(
+                        f"cannot serve /metrics on {settings.metrics_addr}:"
+                        f"{settings.metrics_port}: {exc.strerror or exc}") from exc
         except BaseException:
             self.close()
             raise

@@ -247,8 +247,8 @@ class Dispatcher:
         self.metrics.error(error.code.value)
 
     # -- route requests (bus delivery thread) --------------------------------------------
-    def _on_plan_query(self, query: Query) -> None:
-        t0 = time.perf_counter()
+    def _on_plan_query(self, query: Query, t0: float | None = None, retried: bool = False) -> None:
+        t0 = time.perf_counter() if t0 is None else t0
         try:
             req = decode(RouteRequest, query.payload)
             terrain = self.terrain
@@ -270,6 +270,11 @@ class Dispatcher:
                     self.cache.put(key, outcome.result)
                     self.metrics.plan_done(outcome.result.plan_ms, outcome.result.nodes_expanded)
                     self._answer(query, req, outcome.result, False, t0)
+                elif outcome.error is not None and outcome.error.code == ErrorCode.CONFLICT \
+                        and not retried:
+                    # the pool took a new terrain version while this request was resolved
+                    # on the old one: resolve it again once the control thread has the swap
+                    self._inbox.put(("retry_plan", (query, t0)))
                 else:
                     assert outcome.error is not None
                     self._refuse(query, outcome.error, t0)
@@ -318,6 +323,7 @@ class Dispatcher:
             "terrain": self._handle_terrain, "truck_alive": self._handle_truck_alive,
             "dispatcher_alive": self._handle_dispatcher_alive, "planned": self._handle_planned,
             "candidates": self._handle_candidates,
+            "retry_plan": lambda query, t0: self._on_plan_query(query, t0, retried=True),
         }
         while True:
             item = self._inbox.get()

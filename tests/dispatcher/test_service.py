@@ -16,8 +16,8 @@ message has been handled. Tests that need planning jobs to wait use
 :class:`HeldPool`, a planner pool that holds jobs until released; with it,
 :meth:`Rig.quiesce` waits until the dispatcher has nothing left to do.
 
-Two tests are ``xfail(strict=True)``: they state behaviour the service does
-not have yet (see their reasons).
+One test is ``xfail(strict=True)``: it states behaviour the service does
+not have yet (see its reason).
 """
 
 from __future__ import annotations
@@ -1159,9 +1159,6 @@ def test_an_unnamed_task_refused_at_assignment_fails_instead_of_hanging(
         assert isinstance(answers.get(timeout=TIMEOUT)[1], Route)
 
 
-@pytest.mark.xfail(strict=True, reason="service.py: a route request resolved on the old terrain "
-                   "while the pool already has the new one gets `conflict`; DISPATCHER.md says "
-                   "a caller racing set_terrain should re-resolve and retry")
 def test_a_request_racing_a_terrain_swap_is_retried_not_refused(make_rig: MakeRig) -> None:
     rig = make_rig(pool=HeldPool)
     pool = rig.held
@@ -1173,8 +1170,9 @@ def test_a_request_racing_a_terrain_swap_is_retried_not_refused(make_rig: MakeRi
     rig.update_terrain(update)
     assert pool.set_terrain_entered.wait(TIMEOUT)  # the pool has switched, the service not yet
     answers = _run_concurrently(rig, [route_request("park", "crusher", "r1")])
-    item = answers.get(timeout=TIMEOUT)
+    # the retry runs once the control thread has finished the swap, so let it finish
     gate.set()
+    item = answers.get(timeout=TIMEOUT)
     assert not isinstance(item, Exception), item
     assert isinstance(item[1], Route), item[1]
     assert item[1].terrain_version == new.version
