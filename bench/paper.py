@@ -147,8 +147,8 @@ def _searcher(terrain: Terrain, start: tuple[int, int], goal: tuple[int, int],
         graph = move_graph(terrain, profile.grade_limit, opts.connectivity)
         s, g = graph.index(*start), graph.index(*goal)
         try:
-            run(graph, s, g, profile, opts, 0.0)
-            return (lambda: run(graph, s, g, profile, opts, 0.0)), "search"
+            run(graph, s, g, profile, opts)
+            return (lambda: run(graph, s, g, profile, opts)), "search"
         except TypeError:
             pass
     return (lambda: plan(terrain, start, goal, profile, opts)), "plan"

@@ -217,14 +217,16 @@ def _trace(parent, start, end):  # pragma: no cover - jit
 
 @njit(cache=True, nogil=True)
 def astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f, inv_imax,
-                 alpha, near, conn8, max_expansions, deadline):  # pragma: no cover
+                 alpha, near, conn8, max_expansions, time_budget):  # pragma: no cover
     """Unidirectional A* from ``start`` to ``goal`` (padded flat indices).
 
     Returns ``(status, cost, nodes_expanded, path)``; ``path`` is empty unless
     ``status == FOUND``. Closed nodes are never reopened, so with an
     inconsistent heuristic (``alpha > 0``, dynamic alpha) the cost may exceed
-    the optimum. ``deadline`` is a ``time.perf_counter`` value, or <= 0 for none.
+    the optimum. ``time_budget`` is in seconds from the start of the search (so a
+    first call's compile time does not count), or <= 0 for none.
     """
+    deadline = _now() + time_budget if time_budget > 0 else 0.0
     n = z.size
     state = np.full(n, UNSEEN, dtype=np.int32)
     g = np.empty(n, dtype=np.float64)
@@ -266,7 +268,7 @@ def astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f, 
 @njit(cache=True, nogil=True)
 def bidirectional_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f,
                          inv_imax, alpha, near, conn8, virtual_targets, smaller_open,
-                         max_expansions, deadline):  # pragma: no cover
+                         max_expansions, time_budget):  # pragma: no cover
     """Two A* searches, forward from ``start`` and backward from ``goal``.
 
     The sides take turns, one expansion each (the paper's synchronous
@@ -283,6 +285,7 @@ def bidirectional_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal,
     Returns ``(status, cost, nodes_expanded, path)`` like :func:`astar_kernel`;
     ``nodes_expanded`` counts both sides.
     """
+    deadline = _now() + time_budget if time_budget > 0 else 0.0
     n = z.size
     diag = math.sqrt(cx * cx + cy * cy)
     inv_step = 1.0 / step_xy

@@ -264,8 +264,7 @@ def plan(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile | 
         raise Unreachable(
             f"no route from {s_cell} to {g_cell} with {options.connectivity} moves, grades up "
             f"to {profile.grade_limit * 100:g} % and the current obstacles", field="goal")
-    deadline = t0 + options.max_time_s if options.max_time_s else 0.0
-    status, cost, expanded, path = _run(graph, s, g, profile, options, deadline)
+    status, cost, expanded, path = _run(graph, s, g, profile, options)
     if status in (kernels.OUT_OF_EXPANSIONS, kernels.OUT_OF_TIME):
         reason = "expansions" if status == kernels.OUT_OF_EXPANSIONS else "time"
         limit = (f"{options.max_expansions} expansions" if reason == "expansions"
@@ -290,8 +289,8 @@ def plan(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile | 
         profile=profile.name)
 
 
-def _run(graph: MoveGraph, s: int, g: int, profile: VehicleProfile, options: PlanOptions,
-         deadline: float) -> tuple[int, float, int, NDArray[np.int64]]:
+def _run(graph: MoveGraph, s: int, g: int, profile: VehicleProfile,
+         options: PlanOptions) -> tuple[int, float, int, NDArray[np.int64]]:
     if s == g:
         return kernels.FOUND, 0.0, 0, np.array([s], dtype=np.int64)
     alpha = options.effective_alpha
@@ -307,9 +306,10 @@ def _run(graph: MoveGraph, s: int, g: int, profile: VehicleProfile, options: Pla
               weight, near, graph.connectivity == 8)
     budget = options.max_expansions or _NO_LIMIT
     if options.algorithm in ("astar", "exact"):
-        out = kernels.astar_kernel(*common, budget, deadline)
+        out = kernels.astar_kernel(*common, budget, options.max_time_s or 0.0)
     else:
         out = kernels.bidirectional_kernel(*common, options.algorithm == "improved",
-                                           options.balance == "smaller_open", budget, deadline)
+                                           options.balance == "smaller_open", budget,
+                                           options.max_time_s or 0.0)
     status, cost, expanded, path = out
     return int(status), float(cost), int(expanded), path
