@@ -21,6 +21,8 @@ from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 __all__ = [
     "environment",
     "fmt",
@@ -87,16 +89,20 @@ def median(values: Iterable[float]) -> float:
     return statistics.median(vals) if vals else math.nan
 
 
-def time_calls(fn: Callable[[], Any], reps: int, *, warmup: int = 1) -> tuple[list[float], Any]:
+def time_calls(fn: Callable[[], Any], reps: int, *, warmup: int = 1,
+               collect: bool = True) -> tuple[list[float], Any]:
     """Call ``fn`` ``warmup`` times untimed, then ``reps`` times timed (GC off while timing).
 
-    Returns the wall times in seconds and the last return value.
+    ``collect`` runs ``gc.collect()`` first; callers timing thousands of tiny
+    batches turn it off and collect now and then themselves. Returns the wall
+    times in seconds and the last return value.
     """
     result = None
     for _ in range(warmup):
         result = fn()
     times: list[float] = []
-    gc.collect()
+    if collect:
+        gc.collect()
     was_enabled = gc.isenabled()
     gc.disable()
     try:
@@ -153,3 +159,18 @@ def md_table(headers: Sequence[str], rows: Iterable[Sequence[Any]]) -> str:
     align = "|" + "|".join("---:" if r else "---" for r in right) + "|"
     body = ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join([head, align, *body])
+
+
+def jsonable(o: Any) -> Any:
+    """``json.dumps(default=...)`` for numpy scalars and arrays and paths."""
+    if isinstance(o, np.bool_):
+        return bool(o)
+    if isinstance(o, np.integer):
+        return int(o)
+    if isinstance(o, np.floating):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from bench import _common
-from bench._common import fmt, fmt_ms, md_table, median
+from bench._common import fmt, fmt_ms, jsonable, md_table, median
 
 log = logging.getLogger("bench.dispatcher")
 
@@ -1228,18 +1228,6 @@ def write_report(res: dict[str, Any], path: Path) -> None:
 
 
 # --------------------------------------------------------------------------- main
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 def _environment() -> dict[str, Any]:
     env = _common.environment()
     for dist in ("eclipse-zenoh", "pydantic"):
@@ -1352,7 +1340,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                              *(sys.argv[1:] if argv is None else argv)]),
         "wall_s": time.perf_counter() - t_start, "loadavg_at_end": [round(v, 2) for v in load]}
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "dispatcher.json").write_text(json.dumps(res, indent=1, default=_jsonable))
+    (args.out / "dispatcher.json").write_text(json.dumps(res, indent=1, default=jsonable))
     write_report(res, args.out / "dispatcher.md")
     print((args.out / "dispatcher.md").read_text())
     log.info("wrote %s and %s", args.out / "dispatcher.md", args.out / "dispatcher.json")

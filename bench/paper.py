@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from bench import _common
-from bench._common import median
+from bench._common import jsonable, median, time_calls
 from bench._paper_map import (
     DEFAULT_CELL_M,
     PAPER_PAIRS,
@@ -186,7 +186,7 @@ class Runner:
             gc.collect()
         if reps:
             fn, what = _searcher(self.terrain, start, goal, self.profile, opts)
-            times, res = _time(fn, reps)
+            times, res = time_calls(fn, reps, warmup=0, collect=False)
             if what == "search" and int(res[2]) != r.nodes_expanded:
                 raise RuntimeError(f"search and plan() disagree on {cfg}: {res[2]} vs "
                                    f"{r.nodes_expanded} expansions")
@@ -194,37 +194,14 @@ class Runner:
             out["ms"] = median(out["ms_all"])
             out["timer"] = what
         if plan_reps:
-            times, _ = _time(lambda: plan(self.terrain, start, goal, self.profile, opts),
-                             plan_reps)
+            times, _ = time_calls(lambda: plan(self.terrain, start, goal, self.profile, opts),
+                                  plan_reps, warmup=0, collect=False)
             out["plan_ms_all"] = [t * 1e3 for t in times]
             out["plan_ms"] = median(out["plan_ms_all"])
         if keep_cells:
             out["cells"] = cells.tolist()
         self.cache[key] = out
         return out
-
-
-def _time(fn: Callable[[], Any], reps: int) -> tuple[list[float], Any]:
-    """``reps`` timed calls with the garbage collector off.
-
-    Like :func:`bench._common.time_calls` without its ``gc.collect()`` per
-    batch: with thousands of sub-millisecond batches and matplotlib loaded, the
-    collections cost more than the searches (:meth:`Runner.run` collects once
-    every 256 runs instead).
-    """
-    times: list[float] = []
-    result = None
-    was_enabled = gc.isenabled()
-    gc.disable()
-    try:
-        for _ in range(reps):
-            t0 = time.perf_counter()
-            result = fn()
-            times.append(time.perf_counter() - t0)
-    finally:
-        if was_enabled:
-            gc.enable()
-    return times, result
 
 
 def _gap_pct(cost: float, optimum: float) -> float:
@@ -583,20 +560,6 @@ def map_seed_check(seeds: Sequence[int], cell_m: float,
 
 
 # --------------------------------------------------------------------------- main
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.bool_):
-        return bool(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument("--quick", action="store_true",
@@ -705,7 +668,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.figures:
         res["figures"] = _paper_figs.draw_all(res, args.img)
     (args.out / "paper.json").write_text(json.dumps(res, separators=(",", ":"),
-                                                    default=_jsonable))
+                                                    default=jsonable))
     _paper_report.write_report(res, args.out / "paper.md")
     print((args.out / "paper.md").read_text())
     log.info("wrote %s, %s and %d figures in %s", args.out / "paper.md",

@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from bench import _common
-from bench._common import fmt, fmt_ms, md_table, median, time_calls
+from bench._common import fmt, fmt_ms, jsonable, md_table, median, time_calls
 from planner import (
     ALGORITHMS,
     PlanOptions,
@@ -803,18 +803,6 @@ def write_report(res: dict[str, Any], path: Path) -> None:
 
 
 # --------------------------------------------------------------------------- main
-def _jsonable(o: Any) -> Any:
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 def _warm_up(profile: VehicleProfile) -> float:
     """Load every compiled kernel once (numba cache) on a tiny pit, so maps are steady state."""
     t0 = time.perf_counter()
@@ -922,7 +910,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "command": " ".join([".venv/bin/python", "-m", "bench.planner", *(argv or sys.argv[1:])]),
         "wall_s": time.perf_counter() - t_start, "loadavg_at_end": [round(v, 2) for v in load]}
     args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "planner.json").write_text(json.dumps(res, indent=1, default=_jsonable))
+    (args.out / "planner.json").write_text(json.dumps(res, indent=1, default=jsonable))
     write_report(res, args.out / "planner.md")
     print((args.out / "planner.md").read_text())
     log.info("wrote %s and %s", args.out / "planner.md", args.out / "planner.json")
