@@ -245,24 +245,10 @@ class _Truck:
             shovel = sim.stations_for(info.feed.shovel, "shovel")
             dump = sim.stations_for(info.feed.destination, "dump")
             yield from self._drive(legs["to_origin"].route_id, loaded=False)
-            q0 = env.now
-            self.set_status("queued")
-            with shovel.resource.request() as req:
-                yield req
-                q_shovel = env.now - q0
-                load_s = shovel.spec.service_time_s(self.spec.payload_t, sim.rng)
-                self.set_status("loading")
-                yield env.timeout(load_s)
+            q_shovel, load_s = yield from self._serve(shovel, "loading")
             self.loaded = True
             yield from self._drive(legs["haul"].route_id, loaded=True)
-            q0 = env.now
-            self.set_status("queued")
-            with dump.resource.request() as req:
-                yield req
-                q_dump = env.now - q0
-                dump_s = dump.spec.service_time_s(self.spec.payload_t, sim.rng)
-                self.set_status("dumping")
-                yield env.timeout(dump_s)
+            q_dump, dump_s = yield from self._serve(dump, "dumping")
             self.loaded = False
             sim.dumps.append(DumpRecord(self.id, task_id, info.feed.shovel, info.feed.destination,
                                         self.spec.payload_t, env.now, q_shovel, load_s, q_dump,
@@ -272,6 +258,19 @@ class _Truck:
             self.set_status("idle")
             yield sim.task_done(task_id)
             sim.truck_free(self)
+
+    def _serve(self, station: _Station, status: TruckStatus) -> Any:
+        """Queue at ``station`` (one truck at a time), be served; return (queue_s, service_s)."""
+        env = self.sim.env
+        q0 = env.now
+        self.set_status("queued")
+        with station.resource.request() as req:
+            yield req
+            queued = env.now - q0
+            service = station.spec.service_time_s(self.spec.payload_t, self.sim.rng)
+            self.set_status(status)
+            yield env.timeout(service)
+        return queued, service
 
     def _drive(self, route_id: str, *, loaded: bool) -> Any:
         env = self.sim.env
