@@ -174,3 +174,9 @@ def jsonable(o: Any) -> Any:
     if isinstance(o, Path):
         return str(o)
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def environment_section(env: dict[str, Any]) -> list[str]:
+    """The ``## Environment`` section of a benchmark report, as Markdown lines."""
+    rows = [[k, f"`{v}`" if k == "executable" else v] for k, v in env.items()]
+    return ["## Environment", "", md_table(["item", "value"], rows), ""]

@@ -9,7 +9,7 @@ import textwrap
 from pathlib import Path
 from typing import Any
 
-from bench._common import fmt, fmt_ms, md_table
+from bench._common import environment_section, fmt, fmt_ms, md_table
 from bench._paper_map import (
     HILL_H_M,
     HILL_SIGMA_CELLS,
@@ -214,11 +214,7 @@ def write_report(res: dict[str, Any], path: Path) -> None:
              f"{env['loadavg_at_start']} at the start, {st['loadavg_at_end']} at the end): "
              f"differences under about 20 % are noise. Nodes expanded are deterministic.")
     L.append("")
-    L.append("## Environment")
-    L.append("")
-    L.append(md_table(["item", "value"], [[k, f"`{v}`" if k == "executable" else v]
-                                          for k, v in env.items()]))
-    L.append("")
+    L += environment_section(env)
     L.append("## Method")
     L.append("")
     L.append(textwrap.dedent(f"""\

@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from bench import _common
-from bench._common import fmt, fmt_ms, jsonable, md_table, median
+from bench._common import environment_section, fmt, fmt_ms, jsonable, md_table, median
 
 log = logging.getLogger("bench.dispatcher")
 
@@ -956,11 +956,7 @@ def write_report(res: dict[str, Any], path: Path) -> None:
              f"{st['loadavg_at_end']} at the end; other jobs ran at the same time), so "
              f"throughput differences under about 20 % are noise.")
     L.append("")
-    L.append("## Environment")
-    L.append("")
-    L.append(md_table(["item", "value"], [[k, f"`{v}`" if k == "executable" else v]
-                                          for k, v in env.items()]))
-    L.append("")
+    L += environment_section(env)
     L.append("## Method")
     L.append("")
     pit_line = (f" Big pit: a site file with `[terrain.synthetic] size = {st['pit_size']}, "

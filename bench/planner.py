@@ -37,7 +37,15 @@ from typing import Any
 import numpy as np
 
 from bench import _common
-from bench._common import fmt, fmt_ms, jsonable, md_table, median, time_calls
+from bench._common import (
+    environment_section,
+    fmt,
+    fmt_ms,
+    jsonable,
+    md_table,
+    median,
+    time_calls,
+)
 from planner import (
     ALGORITHMS,
     PlanOptions,
@@ -642,11 +650,7 @@ def write_report(res: dict[str, Any], path: Path) -> None:
              f"20 % are noise on this shared 2-core machine (load average "
              f"{env['loadavg_at_start']} at the start, {st['loadavg_at_end']} at the end).")
     L.append("")
-    L.append("## Environment")
-    L.append("")
-    L.append(md_table(["item", "value"], [[k, f"`{v}`" if k == "executable" else v]
-                                 for k, v in env.items()]))
-    L.append("")
+    L += environment_section(env)
     maze_line = (f" maze512: MovingAI `maze512-32-9`, flat, 1 m cells, the "
                  f"{st['maze_scenarios']} longest scenarios." if res.get("maze") else "")
     L.append("## Method")
