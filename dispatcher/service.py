@@ -355,6 +355,12 @@ class Dispatcher:
         alive = sorted(self._dispatchers)
         return alive[zlib.crc32(task_id.encode()) % len(alive)] == self.dispatcher_id
 
+    def _refuse_task(self, task_id: str, error: Error) -> None:
+        """A failed status for a task message that was not taken (no task record)."""
+        self._count_error("task", error)
+        self.bus.put(self.keys.task_status(task_id), encode(TaskStatus(
+            header=self.header(), task_id=task_id, status="failed", error=error)))
+
     def _handle_task(self, key: str, payload: bytes) -> None:
         key_id = key.rsplit("/", 1)[-1]
         if not self._owns(key_id):
@@ -371,10 +377,7 @@ class Dispatcher:
                 raise BadRequest(f"task_id {task.task_id!r} differs from the key's {key_id!r}",
                                  field="task_id")
         except (ValidationError, BadRequest, ValueError) as exc:
-            err = to_error(exc)
-            self._count_error("task", err)
-            self.bus.put(self.keys.task_status(key_id), encode(TaskStatus(
-                header=self.header(), task_id=key_id, status="failed", error=err)))
+            self._refuse_task(key_id, to_error(exc))
             return
         known = self._tasks.get(task.task_id)
         if known is not None:
@@ -382,12 +385,9 @@ class Dispatcher:
                 self.metrics.request("task", "repeat")
                 self._publish_status(known)
             else:
-                err = to_error(Conflict(
+                self._refuse_task(task.task_id, to_error(Conflict(
                     f"task {task.task_id!r} exists with different content; the original "
-                    f"stands (status {known.status})", field="task_id"))
-                self._count_error("task", err)
-                self.bus.put(self.keys.task_status(task.task_id), encode(TaskStatus(
-                    header=self.header(), task_id=task.task_id, status="failed", error=err)))
+                    f"stands (status {known.status})", field="task_id")))
                 self._publish_status(known)
             return
         rec = _Task(task=task, content=task.content_key())
