@@ -2,8 +2,8 @@
 
 ``Service`` owns the Zenoh session, the planner pool, the metrics server and
 the :class:`~dispatcher.service.Dispatcher`, and shuts them down in order:
-intake first (in-flight requests are still answered), then the token, the
-pool, the metrics server and the session. ``pitdispatch serve`` and
+the token and intake first, then the pool (in-flight requests are still
+answered), the dispatcher's threads, the metrics server and the session. ``pitdispatch serve`` and
 ``pitdispatch demo`` use it.
 """
 
@@ -82,11 +82,13 @@ class Service:
         """Stop in order; safe to call twice."""
         dispatcher = getattr(self, "dispatcher", None)
         if dispatcher is not None:
+            dispatcher.close_intake()
+        if self.pool is not None:
+            self.pool.close()  # answers accepted jobs and waits for their callbacks
+            self.pool = None
+        if dispatcher is not None:
             dispatcher.stop()
             self.dispatcher = None  # type: ignore[assignment]
-        if self.pool is not None:
-            self.pool.close()
-            self.pool = None
         if self.metrics_server is not None:
             self.metrics_server.close()
             self.metrics_server = None
@@ -119,7 +121,8 @@ def in_process(site: Site, *, prefix: str = "mine", dispatcher_id: str = "embedd
     try:
         yield client
     finally:
-        dispatcher.stop()
+        dispatcher.close_intake()
         pool.close()
+        dispatcher.stop()
         client.close()
         bus.close()

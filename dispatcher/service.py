@@ -185,13 +185,23 @@ class Dispatcher:
         log.info("dispatcher %s serving site %s (terrain %s) on %s", self.dispatcher_id,
                  self.site.name, self.terrain.version, k.root)
 
-    def stop(self, timeout_s: float = 10.0) -> None:
-        """Stop intake, answer what is in flight, withdraw the token, stop the threads."""
-        if self._stopping.is_set():
-            return
-        for h in reversed(self._handles):  # the token goes first, then intake stops
+    def close_intake(self) -> None:
+        """Withdraw the token, then stop taking requests and messages (idempotent)."""
+        for h in reversed(self._handles):  # the token was declared last: it goes first
             h.close()
         self._handles.clear()
+
+    def stop(self, timeout_s: float = 10.0) -> None:
+        """Stop intake, answer what is in flight, stop the threads.
+
+        Planning jobs already accepted are waited for (at most ``timeout_s``).
+        A pool reports a job done just before its callback runs, so an owner
+        that wants every callback handled calls :meth:`close_intake`, closes
+        the pool (which waits for its callbacks) and then calls ``stop``.
+        """
+        if self._stopping.is_set():
+            return
+        self.close_intake()
         deadline = time.monotonic() + timeout_s
         while self.pool.in_flight() > 0 and time.monotonic() < deadline:
             time.sleep(0.01)  # bounded drain of planning jobs already accepted
