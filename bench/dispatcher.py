@@ -385,7 +385,7 @@ class Client:
         import zenoh
 
         from dispatcher.protocol import Keys
-        from dispatcher.zenoh_bus import client_config
+        from dispatcher.transport.zenoh_bus import client_config
 
         self._zenoh = zenoh
         self._fifo = zenoh.handlers.FifoChannel
@@ -654,7 +654,7 @@ def phase_pool_hop(workers: int, site: Any, pairs: list[Any]) -> dict[str, Any]:
     ``early`` callback (the encoded route, sent ahead of the pickled result) − plan_ms:
     the service answers a route request there.
     """
-    from dispatcher.workers import PlanJob, PlannerPool, PlanOutcome, ProcessPool, ThreadPool
+    from dispatcher.pool import PlanJob, PlannerPool, PlanOutcome, ProcessPool, ThreadPool
 
     terrain, profile, options = site.terrain, site.profile("loaded"), site.planner.options()
     pool: PlannerPool = (
@@ -1347,8 +1347,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     env = _environment()
     _common.print_environment(env)
 
+    from dispatcher.pool import warm_kernels
     from dispatcher.site import builtin_site
-    from dispatcher.workers import warm_kernels
     from planner import plan
 
     site = builtin_site(SITE)

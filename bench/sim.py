@@ -12,7 +12,7 @@ default shift plan: three shovels, 180 s loads, 60 s dumps, seed 1) is simulated
 (b) through a real ``pitdispatch serve`` subprocess over Zenoh on loopback
     (``--listen tcp/127.0.0.1:<free port>``, multicast scouting off, a fresh
     server per run), with :class:`fleet_sim.link.BusLink` on a
-    :class:`dispatcher.zenoh_bus.ZenohBus` client session. The served site is a
+    :class:`dispatcher.transport.zenoh_bus.ZenohBus` client session. The served site is a
     temporary site TOML naming the same 100 trucks (``[fleet] count = 100``).
 
 Both run in virtual time; the sim waits for every dispatcher answer, so (b)
@@ -140,7 +140,7 @@ def run_served(site: Any, site_path: Path, hours: float, tmp: Path, workers: int
                ) -> dict[str, Any]:
     from bench.dispatcher import Server
     from dispatcher.protocol import Keys
-    from dispatcher.zenoh_bus import ZenohBus, client_config
+    from dispatcher.transport.zenoh_bus import ZenohBus, client_config
     from fleet_sim.config import trucks_from_site
     from fleet_sim.link import BusLink
     from fleet_sim.model import Simulation

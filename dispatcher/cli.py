@@ -69,7 +69,7 @@ from planner.terrain import Terrain
 from planner.vehicle import VehicleProfile
 
 if TYPE_CHECKING:
-    from dispatcher.zenoh_bus import ZenohBus
+    from dispatcher.transport.zenoh_bus import ZenohBus
 
 __all__ = ["build_parser", "main"]
 
@@ -458,7 +458,7 @@ def _add_verbose(p: argparse.ArgumentParser, default: object = argparse.SUPPRESS
 def _cmd_serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
-    from dispatcher.app import Service
+    from dispatcher.server import Server
     from dispatcher.settings import SettingsFileError, build_settings
     from dispatcher.site import SiteError
 
@@ -473,7 +473,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         return _fail("bad_request", f"settings: {_one_line(exc)}")
     stop = _stop_on_signals()
     try:
-        service = Service(settings)
+        service = Server(settings)
     except (SiteError, ConnectionError, ValueError) as exc:
         return _fail("bad_request", _one_line(exc))
     with service:
@@ -545,7 +545,7 @@ def _client_bus(args: argparse.Namespace) -> ZenohBus:
     Raises ``ConnectionError`` naming the endpoints, or ``ValueError`` for a config file
     zenoh or pitdispatch refuses.
     """
-    from dispatcher.zenoh_bus import ZenohBus, client_config
+    from dispatcher.transport.zenoh_bus import ZenohBus, client_config
 
     endpoints = args.connect or ["tcp/127.0.0.1:7447"]
     try:
@@ -558,10 +558,10 @@ def _client_bus(args: argparse.Namespace) -> ZenohBus:
 def _cmd_sim(args: argparse.Namespace) -> int:
     from contextlib import AbstractContextManager
 
-    from dispatcher.app import in_process
-    from dispatcher.bus import Bus
     from dispatcher.protocol import Keys
+    from dispatcher.server import in_process
     from dispatcher.site import SiteError, load_site
+    from dispatcher.transport import Bus
     from fleet_sim.model import DispatcherTimeout
     from fleet_sim.run import run_shift
 

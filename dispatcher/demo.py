@@ -1,7 +1,7 @@
 """``pitdispatch demo``: the whole system in one process, until Ctrl-C.
 
 Part of the command-line edge (like :mod:`dispatcher.cli`): it wires the
-dispatcher :class:`~dispatcher.app.Service` (with its embedded Zenoh router),
+dispatcher :class:`~dispatcher.server.Server` (with its embedded Zenoh router),
 a simulated fleet (:func:`fleet_sim.run.run_shift` in real time at a
 speed-up) and the dashboard, each on its own Zenoh session connected to that
 router, exactly as separate processes would be. Nothing here is demo-only
@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dispatcher.app import Service
+from dispatcher.server import Server
 from dispatcher.settings import build_settings
 
 __all__ = ["DemoOptions", "run_demo"]
@@ -63,13 +63,13 @@ def run_demo(opts: DemoOptions, stop: threading.Event,
     dispatcher.site.SiteError, ValueError
         A bad site or option.
     """
-    from dispatcher.zenoh_bus import ZenohBus, client_config  # the transport, at the edge
+    from dispatcher.transport.zenoh_bus import ZenohBus, client_config  # the transport, at the edge
     from fleet_sim.run import run_shift
 
     settings = build_settings({"site": opts.site, "listen": [opts.listen],
                                "metrics_port": opts.metrics_port, "workers": opts.workers,
                                "metrics_addr": opts.host, "dispatcher_id": "dispatcher-1"})
-    with Service(settings) as service:
+    with Server(settings) as service:
         site, keys = service.site, service.keys
         dashboard = None
         if opts.dashboard_port is not None:

@@ -2,9 +2,10 @@
 
 The key is ``(terrain version, start cell, goal cell, profile, options)``
 (:meth:`RouteCache.key`). A repeat of a request is answered without a search.
-After a terrain update, :meth:`RouteCache.drop_crossing` drops the routes that
-cross a changed cell and :meth:`RouteCache.drop_version` the entries of a
-version no longer served.
+After a terrain update that only blocks cells, :meth:`RouteCache.carry_over`
+moves the routes clear of the change to the new version and drops the rest
+(:meth:`RouteCache.drop_crossing` does the dropping); after any other update
+:meth:`RouteCache.drop_version` drops every entry of the old version.
 
 Notes
 -----
@@ -20,7 +21,7 @@ for a site's fixed profiles; pass the :class:`~planner.vehicle.VehicleProfile`
 itself when one name may stand for different parameters (the cached result's
 ``eta_s`` depends on the mass and power).
 
-``drop_crossing`` uses a tile index: each entry is listed under the 16 x 16
+Dropping uses a tile index: each entry is listed under the 16 x 16
 cell tiles its route passes through, so a change touches only the entries of
 the changed tiles, and those are then checked cell by cell against the mask.
 """
@@ -56,12 +57,11 @@ class CacheKey(NamedTuple):
 
 @dataclass(eq=False)
 class _Entry:
-    result: PlanResult | None  # None: a body put ahead of its result (put_body)
-    body: bytes | None = None  # the result's encoded Route part, if the caller gave it
-    # the spatial index of the route (none for a body without its result)
-    cols: NDArray[np.int64] | None = None
-    rows: NDArray[np.int64] | None = None
-    tiles: frozenset[tuple[int, int]] = frozenset()
+    result: PlanResult
+    body: bytes | None  # the result's encoded Route part, if the caller gave it
+    cols: NDArray[np.int64]  # the route's cells: the spatial index
+    rows: NDArray[np.int64]
+    tiles: frozenset[tuple[int, int]]
 
 
 class RouteCache:
@@ -116,19 +116,15 @@ class RouteCache:
         """The cached result of ``key`` (now the most recently used), or None; counted."""
         with self._lock:
             entry = self._entries.get(key)
-            if entry is None or entry.result is None:
+            if entry is None:
                 self._misses += 1
                 return None
             self._entries.move_to_end(key)
             self._hits += 1
             return entry.result
 
-    def lookup(self, key: CacheKey) -> tuple[PlanResult | None, bytes | None] | None:
-        """Like :meth:`get`, with the ``body`` stored beside the result.
-
-        Either part may be None, never both: a :meth:`put_body` entry has no
-        result yet, a :meth:`put` without a body has no body.
-        """
+    def lookup(self, key: CacheKey) -> tuple[PlanResult, bytes | None] | None:
+        """Like :meth:`get`, with the ``body`` stored beside the result (None if none was)."""
         with self._lock:
             entry = self._entries.get(key)
             if entry is None:
@@ -137,25 +133,6 @@ class RouteCache:
             self._entries.move_to_end(key)
             self._hits += 1
             return entry.result, entry.body
-
-    def put_body(self, key: CacheKey, body: bytes) -> None:
-        """Store only the encoded Route part under ``key``, ahead of its result.
-
-        For a caller that answers as soon as the body exists: repeats find it
-        at once. Its :meth:`put` follows and completes the entry; until then
-        :meth:`get` misses it, and invalidation drops it (dropping is always
-        safe). Does not replace a complete entry.
-        """
-        if self.max_entries == 0:
-            return
-        with self._lock:
-            if key in self._entries:
-                return
-            self._entries[key] = _Entry(None, body)
-            self._by_version.setdefault(key.terrain_version, set()).add(key)
-            while len(self._entries) > self.max_entries:
-                self._remove(next(iter(self._entries)))
-                self._evictions += 1
 
     def put(self, key: CacheKey, result: PlanResult, body: bytes | None = None) -> None:
         """Store ``result`` under ``key`` (replacing any), evicting the least recently used.
@@ -181,12 +158,6 @@ class RouteCache:
             while len(self._entries) > self.max_entries:
                 self._remove(next(iter(self._entries)))
                 self._evictions += 1
-
-    def _drop_bodies_locked(self) -> None:
-        """Drop the bodies still without a result: their routes are unknown, so no
-        invalidation can tell whether they cross changed cells (dropping is safe)."""
-        for key in [k for k, e in self._entries.items() if e.result is None]:
-            self._remove(key)
 
     # -- invalidation ------------------------------------------------------------------
     def drop_crossing(self, changed: NDArray[np.bool_], *, version: str | None = None) -> int:
@@ -216,7 +187,6 @@ class RouteCache:
         n_rows, n_cols = changed.shape
         dropped = 0
         with self._lock:
-            self._drop_bodies_locked()
             candidates: set[CacheKey] = set()
             for t in tiles:
                 candidates |= self._by_tile.get(t, set())
@@ -224,7 +194,6 @@ class RouteCache:
                 if version is not None and key.terrain_version != version:
                     continue
                 e = self._entries[key]
-                assert e.cols is not None and e.rows is not None
                 ok = (e.cols < n_cols) & (e.rows < n_rows) & (e.cols >= 0) & (e.rows >= 0)
                 if changed[e.rows[ok], e.cols[ok]].any():
                     self._remove(key)
@@ -243,7 +212,6 @@ class RouteCache:
         """
         dropped = self.drop_crossing(touched, version=old_version)
         with self._lock:
-            self._drop_bodies_locked()
             keys = list(self._by_version.get(old_version, ()))
             moved = [(k, self._entries[k]) for k in keys]
             for k in keys:
@@ -251,8 +219,6 @@ class RouteCache:
         for k, entry in moved:
             new_key = k._replace(terrain_version=new_version)
             with self._lock:
-                if entry.result is None:  # a body put after the pass above
-                    continue
                 self._entries[new_key] = entry
                 for t in entry.tiles:
                     self._by_tile.setdefault(t, set()).add(new_key)

@@ -5,7 +5,7 @@
 
     SiteError (ValueError)     a site file or a Site is unusable; the message starts
                                with the file and names the key
-    BadRequest (wire_errors)   Site.profile / Site.truck with an unknown name
+    BadRequest (dispatcher.errors)   Site.profile / Site.truck with an unknown name
     UnknownLocation, OutOfBounds (planner.errors)
                                Site.resolve with a point the terrain does not have
 
@@ -76,8 +76,8 @@ from pathlib import Path
 from types import MappingProxyType
 from typing import Any, Literal
 
-from dispatcher.protocol import Point, check_id
-from dispatcher.wire_errors import BadRequest
+from dispatcher.errors import BadRequest
+from dispatcher.protocol import check_id
 from planner.errors import PlannerError
 from planner.loaders import load_terrain
 from planner.search import ALGORITHMS, HEURISTICS, PlanOptions
@@ -94,7 +94,6 @@ __all__ = [
     "TruckSpec",
     "builtin_site",
     "load_site",
-    "resolve_point",
 ]
 
 DEFAULT_PROFILE = "default"
@@ -185,25 +184,6 @@ class PlannerDefaults:
             max_time_s=max_time_s if max_time_s is not None else self.max_time_s)
 
 
-def resolve_point(terrain: Terrain, point: Point, *, field: str) -> Cell:
-    """The cell of a wire :class:`~dispatcher.protocol.Point` on ``terrain``.
-
-    A location name, world ``x, y`` (nearest cell centre) or a ``cell``.
-
-    Raises
-    ------
-    planner.errors.UnknownLocation, planner.errors.OutOfBounds
-        With ``field`` set, for the wire error.
-    """
-    if point.location is not None:
-        return terrain.cell_of_location(point.location, field=field)
-    if point.cell is not None:
-        return terrain.check_cell(point.cell, field=field)
-    if point.x is None or point.y is None:  # pragma: no cover - Point's validator forbids it
-        raise BadRequest("a point needs both x and y", field=field)
-    return terrain.cell_of_world(point.x, point.y, field=field)
-
-
 @dataclass(frozen=True, eq=False)
 class Site:
     """A mine site: its terrain, vehicle profiles, fleet and planner defaults.
@@ -284,7 +264,7 @@ class Site:
         object.__setattr__(self, "shift", MappingProxyType(dict(self.shift)))
 
     def profile(self, name: str) -> VehicleProfile:
-        """The profile ``name``, or :class:`~dispatcher.wire_errors.BadRequest` listing them."""
+        """The profile ``name``, or :class:`~dispatcher.errors.BadRequest` listing them."""
         try:
             return self.profiles[name]
         except KeyError:
@@ -292,7 +272,7 @@ class Site:
                              f"{', '.join(sorted(self.profiles))}", field="profile") from None
 
     def truck(self, truck_id: str) -> TruckSpec:
-        """The fleet entry of ``truck_id``, or :class:`~dispatcher.wire_errors.BadRequest`."""
+        """The fleet entry of ``truck_id``, or :class:`~dispatcher.errors.BadRequest`."""
         for t in self.fleet:
             if t.truck_id == truck_id:
                 return t
@@ -304,14 +284,6 @@ class Site:
         spec = self.truck(truck_id)
         empty_name, loaded_name = _truck_profiles(spec.profile)
         return self.profiles[loaded_name if loaded else empty_name]
-
-    def resolve(self, point: Point, field: str = "point",
-                terrain: Terrain | None = None) -> Cell:
-        """The cell of ``point`` on ``terrain`` (default the site's initial terrain).
-
-        See :func:`resolve_point`; the terrain's planner errors propagate.
-        """
-        return resolve_point(self.terrain if terrain is None else terrain, point, field=field)
 
 
 def _truck_profiles(profile: str) -> tuple[str, str]:

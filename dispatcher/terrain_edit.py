@@ -25,7 +25,7 @@ A region that sticks out of the grid is clipped to it. Errors (raised before
 anything is returned; the terrain is unchanged)::
 
     OutOfBounds (planner.errors)   a region lies entirely off the grid
-    BadRequest (wire_errors)       a polygon on the grid contains no cell centre;
+    BadRequest (dispatcher.errors)       a polygon on the grid contains no cell centre;
                                    an elevation would not be finite
 """
 
@@ -38,8 +38,8 @@ import numpy as np
 from matplotlib.path import Path
 from numpy.typing import NDArray
 
+from dispatcher.errors import BadRequest
 from dispatcher.protocol import Region, TerrainOp, TerrainUpdate
-from dispatcher.wire_errors import BadRequest
 from planner.errors import OutOfBounds
 from planner.terrain import Terrain
 
@@ -88,7 +88,7 @@ def apply_update(terrain: Terrain, update: TerrainUpdate) -> TerrainEdit:
     ------
     planner.errors.OutOfBounds
         A region lies entirely off the grid; ``field`` is ``ops.<i>.region``.
-    dispatcher.wire_errors.BadRequest
+    dispatcher.errors.BadRequest
         A polygon contains no cell centre, or an op makes an elevation
         non-finite; ``field`` names the op.
 
@@ -135,7 +135,7 @@ def region_mask(shape: tuple[int, int], region: Region, *, op_index: int = 0) ->
     """Boolean mask, shape ``(rows, cols)``, of the grid cells in ``region`` (clipped).
 
     Raises :class:`~planner.errors.OutOfBounds` if the region lies entirely
-    off the grid and :class:`~dispatcher.wire_errors.BadRequest` if a polygon
+    off the grid and :class:`~dispatcher.errors.BadRequest` if a polygon
     holds no cell centre; ``op_index`` names the op in their messages.
 
     >>> region_mask((3, 3), Region(polygon=((0, 0), (2, 0), (0, 2)))).astype(int).tolist()

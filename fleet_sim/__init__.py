@@ -5,7 +5,7 @@ Trucks drive the dispatcher's routes under the planner's slope-speed model
 a mine control issues HaulTasks from the site's shift plan. See docs/FLEET_SIM.md.
 
 Imports from the dispatcher are limited to ``dispatcher.protocol``, the
-``dispatcher.bus`` seam and ``dispatcher.wire_errors`` (the one error mapping).
+``dispatcher.transport`` seam and ``dispatcher.errors`` (the one error mapping).
 """
 
 from fleet_sim.config import DEMO_FEED, Feed, ShiftPlan, StationSpec, TruckSpec, trucks_from_site

@@ -25,6 +25,7 @@ from collections.abc import Callable, Iterable
 from datetime import UTC, datetime
 from typing import Any
 
+from dispatcher.errors import BadRequest, DispatchError, to_error
 from dispatcher.protocol import (
     HaulTask,
     Header,
@@ -34,7 +35,6 @@ from dispatcher.protocol import (
     TripReport,
     TruckState,
 )
-from dispatcher.wire_errors import BadRequest, DispatchError, to_error
 from fleet_sim.link import DispatchLink, Incoming, RouteIn, StatusIn
 from planner.errors import PlannerError
 from planner.search import PlanOptions, PlanResult, plan
@@ -78,7 +78,7 @@ class PlannerLink(DispatchLink):
       published :class:`~dispatcher.protocol.TruckState`, as in the dispatcher;
       a task for a truck that has published no state starts nowhere and fails.
     - A planner failure becomes a ``failed`` :class:`TaskStatus` carrying the
-      wire error of ``dispatcher.wire_errors.to_error`` (the one mapping), so
+      wire error of ``dispatcher.errors.to_error`` (the one mapping), so
       the simulation's retry logic runs as it would against the dispatcher.
     - The terrain is the site's initial one; nothing here applies terrain updates.
     - Everything is delivered synchronously from inside the simulation's own

@@ -6,7 +6,7 @@ Incoming messages are handed to a ``deliver`` callable as :class:`RouteIn` /
 :class:`StatusIn`; the link calls it on the transport's thread, so ``deliver``
 must only enqueue (the simulation passes a ``queue.Queue.put``).
 
-Only ``dispatcher.protocol`` and the ``dispatcher.bus`` seam are imported from
+Only ``dispatcher.protocol`` and the ``dispatcher.transport`` seam are imported from
 the dispatcher: the simulation is a client like any other.
 """
 
@@ -20,7 +20,6 @@ from dataclasses import dataclass
 
 from pydantic import ValidationError
 
-from dispatcher.bus import Bus, Closeable
 from dispatcher.protocol import (
     HaulTask,
     Keys,
@@ -31,6 +30,7 @@ from dispatcher.protocol import (
     decode,
     encode,
 )
+from dispatcher.transport import Bus, Closeable
 
 __all__ = ["BusLink", "DispatchLink", "Incoming", "RouteIn", "StatusIn"]
 
@@ -80,7 +80,7 @@ class DispatchLink(ABC):
 
 
 class BusLink(DispatchLink):
-    """A :class:`DispatchLink` over a :class:`dispatcher.bus.Bus` (InMemoryBus or ZenohBus).
+    """A :class:`DispatchLink` over a :class:`dispatcher.transport.Bus` (InMemoryBus or ZenohBus).
 
     Payloads that do not decode are logged (with the key and the reason) and dropped.
     """

@@ -17,8 +17,8 @@ from typing import Any
 
 from tqdm import tqdm
 
-from dispatcher.bus import Bus
 from dispatcher.protocol import Keys
+from dispatcher.transport import Bus
 from fleet_sim.config import ShiftPlan, trucks_from_site
 from fleet_sim.link import BusLink
 from fleet_sim.model import Simulation

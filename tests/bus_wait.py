@@ -6,7 +6,7 @@ import threading
 
 import pytest
 
-from dispatcher.bus import Bus
+from dispatcher.transport import Bus
 
 __all__ = ["settle"]
 

@@ -2,7 +2,7 @@
 
 - ``free_port()``: a TCP port on 127.0.0.1 that was free a moment ago;
 - ``zenoh_router``: the endpoint (``tcp/127.0.0.1:<port>``) of a router-mode
-  :class:`~dispatcher.zenoh_bus.ZenohBus` listening only there, closed after
+  :class:`~dispatcher.transport.zenoh_bus.ZenohBus` listening only there, closed after
   the test;
 - ``zenoh_client()``: a client-mode ZenohBus connected to ``zenoh_router``,
   closed after the test;
@@ -27,7 +27,7 @@ import pytest
 from cli_child import CliProcess
 
 if TYPE_CHECKING:
-    from dispatcher.zenoh_bus import ZenohBus
+    from dispatcher.transport.zenoh_bus import ZenohBus
 
 _ROUTER_ATTEMPTS = 5  # another process may take the picked port before the router listens
 
@@ -47,7 +47,7 @@ def free_port() -> Callable[[], int]:
 @pytest.fixture
 def zenoh_router() -> Iterator[str]:
     """A Python Zenoh router on loopback; yields its endpoint."""
-    from dispatcher.zenoh_bus import ZenohBus, router_config
+    from dispatcher.transport.zenoh_bus import ZenohBus, router_config
 
     error: Exception | None = None
     for _ in range(_ROUTER_ATTEMPTS):
@@ -68,7 +68,7 @@ def zenoh_router() -> Iterator[str]:
 @pytest.fixture
 def zenoh_client(zenoh_router: str) -> Iterator[Callable[[], ZenohBus]]:
     """A factory of client buses connected to ``zenoh_router``; all closed after the test."""
-    from dispatcher.zenoh_bus import ZenohBus, client_config
+    from dispatcher.transport.zenoh_bus import ZenohBus, client_config
 
     buses: list[ZenohBus] = []
 

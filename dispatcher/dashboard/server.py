@@ -50,10 +50,10 @@ from starlette.responses import (
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
-from dispatcher.bus import Bus
 from dispatcher.dashboard.state import DashboardState, TerrainInfo
 from dispatcher.dashboard.terrain_view import TerrainView
 from dispatcher.protocol import Keys
+from dispatcher.transport import Bus
 
 __all__ = ["STATIC_DIR", "Dashboard", "create_app", "run_dashboard"]
 
@@ -214,7 +214,7 @@ class Dashboard:
 
     Notes
     -----
-    Like :class:`dispatcher.app.Service`, the constructor starts everything: it
+    Like :class:`dispatcher.server.Server`, the constructor starts everything: it
     binds the socket, renders the terrain (about 0.1-0.3 s), subscribes, and
     returns once uvicorn serves on its own thread (``dashboard-http``) beside a
     sampler thread (``dashboard-sampler``); both are daemon threads.

@@ -1,6 +1,6 @@
 """What the dashboard knows: bus messages folded into one snapshot, plus a metrics history.
 
-:class:`DashboardState` subscribes to a site's keys on a :class:`dispatcher.bus.Bus`
+:class:`DashboardState` subscribes to a site's keys on a :class:`dispatcher.transport.Bus`
 (truck states, routes, task statuses, dispatcher metrics, and the liveliness
 of dispatchers and trucks) and keeps the latest of each. :meth:`DashboardState.sample`
 appends one point to a bounded history of the fleet-wide numbers; a point
@@ -32,8 +32,8 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from dispatcher.bus import Bus, Closeable
 from dispatcher.protocol import Keys, Metrics, Route, TaskStatus, TruckState, decode
+from dispatcher.transport import Bus, Closeable
 
 __all__ = ["HISTORY_FIELDS", "DashboardState", "TerrainInfo"]
 

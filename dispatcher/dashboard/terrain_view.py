@@ -20,11 +20,11 @@ from collections import OrderedDict
 import numpy as np
 from pydantic import ValidationError
 
-from dispatcher.bus import Bus, Closeable
 from dispatcher.dashboard.state import DashboardState, TerrainInfo
+from dispatcher.errors import DispatchError
 from dispatcher.protocol import Keys, TerrainUpdate, decode
 from dispatcher.terrain_edit import apply_update
-from dispatcher.wire_errors import DispatchError
+from dispatcher.transport import Bus, Closeable
 from planner.errors import PlannerError
 from planner.terrain import Terrain
 

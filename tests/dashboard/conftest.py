@@ -25,10 +25,10 @@ from typing import Any
 import pytest
 from dash_helpers import SIM_S, SPEEDUP, TRUCKS
 
-from dispatcher.bus import Bus
 from dispatcher.dashboard import Dashboard
 from dispatcher.protocol import Keys, Point, RouteRequest, encode
 from dispatcher.site import Site, builtin_site
+from dispatcher.transport import Bus
 
 ROUTE_REQUESTS = 40  # bounded: the client stops after this many
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
@@ -65,7 +65,7 @@ def _ask_routes(bus: Bus, keys: Keys, stop: threading.Event) -> None:
 
 @pytest.fixture
 def live_fleet(dash_site: Site) -> Iterator[LiveFleet]:
-    from dispatcher.app import in_process
+    from dispatcher.server import in_process
     from fleet_sim.config import ShiftPlan, trucks_from_site
     from fleet_sim.link import BusLink
     from fleet_sim.model import Simulation

@@ -15,15 +15,15 @@ import pytest
 from dash_helpers import TRUCKS, wait_until
 from PIL import Image
 
-from dispatcher.bus import InMemoryBus
 from dispatcher.dashboard import Dashboard
 from dispatcher.metrics import DispatcherMetrics
+from dispatcher.pool import ThreadPool
 from dispatcher.protocol import Keys, Region, TerrainOp, TerrainUpdate, encode
 from dispatcher.route_cache import RouteCache
 from dispatcher.service import Dispatcher
 from dispatcher.site import Site
 from dispatcher.terrain_edit import apply_update
-from dispatcher.workers import ThreadPool
+from dispatcher.transport import InMemoryBus
 
 pytestmark = pytest.mark.browser
 

@@ -15,7 +15,6 @@ import pytest
 from dash_helpers import header, wait_until
 from PIL import Image
 
-from dispatcher.bus import InMemoryBus
 from dispatcher.dashboard import Dashboard
 from dispatcher.dashboard.server import STATIC_DIR
 from dispatcher.protocol import (
@@ -29,6 +28,7 @@ from dispatcher.protocol import (
     encode,
 )
 from dispatcher.site import Site
+from dispatcher.transport import InMemoryBus
 
 KEYS = Keys("mine", "demo")
 
@@ -108,7 +108,7 @@ def test_terrain_png_covers_the_extent(served: tuple[Dashboard, InMemoryBus],
 def test_the_map_follows_terrain_updates_to_the_dispatchers_version(dash_site: Site) -> None:
     """A real dispatcher and the dashboard on one bus take the same update: the page is told
     the new version, its picture shows the blocked cells dark, and the old one is kept."""
-    from dispatcher.app import in_process
+    from dispatcher.server import in_process
 
     rect = (20, 150, 60, 170)  # cells, inclusive: open ground outside the pit
     t = dash_site.terrain

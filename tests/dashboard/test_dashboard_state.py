@@ -8,7 +8,6 @@ from typing import Any
 import pytest
 from dash_helpers import FakeClock, header
 
-from dispatcher.bus import InMemoryBus
 from dispatcher.dashboard import DashboardState, TerrainInfo
 from dispatcher.metrics import DispatcherMetrics
 from dispatcher.protocol import (
@@ -23,6 +22,7 @@ from dispatcher.protocol import (
     encode,
 )
 from dispatcher.site import Site
+from dispatcher.transport import InMemoryBus
 
 KEYS = Keys("mine", "demo")
 WAIT_S = 10.0
@@ -257,7 +257,7 @@ def test_terrain_info_matches_the_grid(dash_site: Site) -> None:
 
 def test_with_the_real_dispatcher(dash_site: Site) -> None:
     """A haul task through the real in-process dispatcher shows up as task, routes, metrics."""
-    from dispatcher.app import in_process
+    from dispatcher.server import in_process
 
     with in_process(dash_site) as bus:
         st = DashboardState(KEYS)

@@ -14,7 +14,7 @@ import httpx
 from dash_helpers import header
 
 from dispatcher.protocol import Keys, TruckState, encode
-from dispatcher.zenoh_bus import ZenohBus, client_config
+from dispatcher.transport.zenoh_bus import ZenohBus, client_config
 
 KEYS = Keys("mine", "demo")
 START_S = 60.0  # a child process's start, bounded

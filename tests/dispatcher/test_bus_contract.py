@@ -21,7 +21,7 @@ from typing import Any
 import pytest
 from bus_wait import settle
 
-from dispatcher.bus import TIMEOUT, Bus, BusClosed, InMemoryBus, Query, Reply, key_matches
+from dispatcher.transport import TIMEOUT, Bus, BusClosed, InMemoryBus, Query, Reply, key_matches
 
 WAIT_S = 5.0  # the longest any event is waited for
 

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from dispatcher.protocol import Keys, TaskStatus, TruckState, decode
 from dispatcher.site import builtin_site
-from dispatcher.zenoh_bus import ZenohBus, client_config
+from dispatcher.transport.zenoh_bus import ZenohBus, client_config
 
 START_S = 90.0  # first start compiles or loads the planner kernels
 WAIT_S = 20.0

@@ -223,7 +223,7 @@ def test_thread_safety_under_concurrent_use() -> None:
     assert len(cache) == 0
 
 
-# -- bodies ahead of their results ------------------------------------------------------
+# -- bodies beside their results --------------------------------------------------------
 def test_lookup_returns_the_body_beside_the_result() -> None:
     cache = RouteCache(10)
     r = fake_result([(0, 0), (1, 0)])
@@ -235,37 +235,19 @@ def test_lookup_returns_the_body_beside_the_result() -> None:
     assert (cache.hits, cache.misses) == (2, 1)
 
 
-def test_a_body_put_ahead_of_its_result_is_found_then_completed() -> None:
-    cache = RouteCache(10)
-    cache.put_body(key(1), b"body")
-    assert cache.lookup(key(1)) == (None, b"body")  # found at once: a repeat hits
-    assert cache.get(key(1)) is None  # no result yet: get() misses it
-    r = fake_result([(0, 0), (1, 0)])
-    cache.put(key(1), r, b"body")
-    cache.put_body(key(1), b"other")  # never replaces a complete entry
-    assert cache.lookup(key(1)) == (r, b"body")
-    assert cache.get(key(1)) == r and len(cache) == 1
-
-
-def test_invalidation_drops_bodies_without_a_result() -> None:
+def test_carried_entries_stay_indexed() -> None:
     shape = (10, 10)
     cache = RouteCache(10)
-    cache.put_body(key(1), b"pending")  # its route is unknown: dropped by any invalidation
     cache.put(key(2), fake_result([(0, 0), (1, 0)]), b"a")  # crosses (1, 0)
     cache.put(key(3), fake_result([(5, 5), (6, 6)]), b"b")  # does not
-    changed = np.zeros(shape, bool)
-    changed[0, 1] = True  # row 0, col 1
-    assert cache.drop_crossing(changed) == 1
-    assert key(1) not in cache and key(2) not in cache and key(3) in cache
-    cache.put_body(key(4), b"pending")
     cache.put(key(5), fake_result([(7, 7)]), b"c")
-    kept, dropped = cache.carry_over("v1", "v2", np.zeros(shape, bool))
-    assert (kept, dropped) == (2, 0)  # key 3 and key 5; the pending body is gone
-    assert cache.lookup(key(3, "v2")) is not None and cache.lookup(key(5, "v2")) is not None
-    assert key(4) not in cache and key(4, "v2") not in cache
+    touched = np.zeros(shape, bool)
+    touched[0, 1] = True  # row 0, col 1
+    kept, dropped = cache.carry_over("v1", "v2", touched)
+    assert (kept, dropped) == (2, 1)  # keys 3 and 5 moved, key 2 dropped
+    assert cache.lookup(key(3, "v2")) == (cache.get(key(3, "v2")), b"b")
+    assert key(2) not in cache and key(2, "v2") not in cache and key(3) not in cache
     changed = np.zeros(shape, bool)
     changed[7, 7] = True
     assert cache.drop_crossing(changed, version="v2") == 1  # the carried entry is indexed
     assert key(5, "v2") not in cache
-
-

@@ -28,6 +28,7 @@ import itertools
 import json
 import queue
 import threading
+import time
 import zlib
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -39,8 +40,9 @@ import numpy as np
 import pytest
 from pydantic import BaseModel
 
-from dispatcher.bus import Closeable, InMemoryBus, key_matches
 from dispatcher.metrics import DispatcherMetrics
+from dispatcher.pool import PlanJob, PlannerPool, PlanOutcome, ThreadPool
+from dispatcher.pool.base import outcome_of, plan_job
 from dispatcher.protocol import (
     Error,
     ErrorCode,
@@ -59,8 +61,7 @@ from dispatcher.route_cache import RouteCache
 from dispatcher.service import Dispatcher
 from dispatcher.site import MIN_EXPANSION_BUDGET, PlannerDefaults, Site, builtin_site
 from dispatcher.terrain_edit import apply_update
-from dispatcher.wire_errors import to_error
-from dispatcher.workers import PlanJob, PlannerPool, PlanOutcome, ThreadPool
+from dispatcher.transport import Closeable, InMemoryBus, key_matches
 from planner import Cell, PlanResult, Terrain, plan
 from planner.errors import PlannerError
 
@@ -156,9 +157,7 @@ class HeldPool(PlannerPool):
         self.holding = True
         self._executor = ThreadPoolExecutor(workers, thread_name_prefix="held-plan")
 
-    def submit(self, job: PlanJob, done: Done,
-               early: Callable[[bytes, str], None] | None = None) -> None:
-        # ``early`` is optional in the pool contract: this pool never calls it
+    def submit(self, job: PlanJob, done: Done) -> None:
         with self._cv:
             terrain = self._terrain if job.terrain_version == self._terrain.version else None
             self.submitted.append(job)
@@ -191,18 +190,11 @@ class HeldPool(PlannerPool):
         return len(go)
 
     def _run(self, job: PlanJob, terrain: Terrain | None, done: Done) -> None:
-        result: PlanResult | None = None
-        error: Error | None = None
-        if terrain is None:
-            error = Error(code=ErrorCode.CONFLICT,
-                          message=f"terrain version {job.terrain_version} is no longer current")
-        else:
-            try:
-                result = plan(terrain, job.start, job.goal, job.profile, job.options)
-            except Exception as exc:
-                error = to_error(exc)
+        result, error = plan_job(terrain, job)  # the pools' own planning call and encoder
+        now = time.monotonic()
         try:
-            done(PlanOutcome(job.job_id, result, error, 0.0, 0.0, "held"))
+            done(outcome_of(job, result, error, submitted=now, started=now, worker_ms=0.0,
+                            worker="held"))
         finally:
             with self._cv:
                 self._in_flight -= 1

@@ -16,7 +16,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from dispatcher.shared_terrain import (
+from dispatcher.pool.shared_terrain import (
     GRAPH_ARRAYS,
     SHM_DIR,
     SharedTerrain,

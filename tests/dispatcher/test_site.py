@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dispatcher.protocol import ErrorCode, Point
+from dispatcher.errors import BadRequest, to_error
+from dispatcher.protocol import ErrorCode
 from dispatcher.site import (
     PlannerDefaults,
     Site,
@@ -16,11 +17,9 @@ from dispatcher.site import (
     TruckSpec,
     builtin_site,
     load_site,
-    resolve_point,
 )
-from dispatcher.wire_errors import BadRequest, to_error
 from planner import PlanOptions, Terrain, VehicleProfile, plan
-from planner.errors import InvalidOptions, OutOfBounds, TerrainError, UnknownLocation
+from planner.errors import InvalidOptions, TerrainError
 from planner.loaders import save_npz
 from planner.synthetic import builtin_terrain
 
@@ -99,26 +98,6 @@ def test_truck_lookup(demo: Site) -> None:
         demo.truck("truck-99")
     assert info.value.field == "truck_id"
     assert "truck-1" in info.value.message
-
-
-def test_resolve_points(demo: Site) -> None:
-    t = demo.terrain
-    assert demo.resolve(Point(location="crusher"), "goal") == t.locations["crusher"]
-    assert demo.resolve(Point(cell=(3, 4)), "start") == (3, 4)
-    x, y, _ = t.world(10, 20)
-    assert demo.resolve(Point(x=x + 0.4 * t.cell_x, y=y - 0.4 * t.cell_y), "start") == (10, 20)
-    with pytest.raises(UnknownLocation) as unknown:
-        demo.resolve(Point(location="nowhere"), "goal")
-    assert unknown.value.field == "goal"
-    with pytest.raises(OutOfBounds) as off:
-        demo.resolve(Point(cell=(t.cols, 0)), "start")
-    assert off.value.field == "start"
-    with pytest.raises(OutOfBounds):
-        demo.resolve(Point(x=-1e4, y=0.0), "start")
-    # against another terrain (e.g. after an update)
-    other = Terrain(np.zeros((2, 2)), locations={"crusher": (1, 1)})
-    assert demo.resolve(Point(location="crusher"), "goal", terrain=other) == (1, 1)
-    assert resolve_point(other, Point(cell=(0, 1)), field="start") == (0, 1)
 
 
 def test_planner_defaults_options() -> None:

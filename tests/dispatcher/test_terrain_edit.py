@@ -10,9 +10,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from dispatcher.errors import BadRequest, to_error
 from dispatcher.protocol import ErrorCode, Region, TerrainUpdate
 from dispatcher.terrain_edit import TerrainEdit, apply_update, region_mask
-from dispatcher.wire_errors import BadRequest, to_error
 from planner import PlanOptions, Terrain, plan
 from planner.errors import GoalBlocked, OutOfBounds, Unreachable
 from planner.synthetic import builtin_terrain

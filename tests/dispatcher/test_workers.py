@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import os
 import select
 import signal
@@ -21,9 +22,9 @@ from collections.abc import Callable, Iterator
 import numpy as np
 import pytest
 
+from dispatcher.pool import PlanJob, PlannerPool, PlanOutcome, ProcessPool, ThreadPool
 from dispatcher.protocol import ErrorCode
 from dispatcher.protocol.route_body import route_tail
-from dispatcher.workers import PlanJob, PlannerPool, PlanOutcome, ProcessPool, ThreadPool
 from planner import PlanOptions, Terrain, VehicleProfile, plan
 from planner.search import ALGORITHMS
 from planner.synthetic import builtin_terrain
@@ -140,42 +141,26 @@ def test_results_equal_direct_plan(make_pool: PoolFactory, demo: Terrain):
     assert pool.in_flight() == 0
 
 
-def test_early_brings_the_encoded_route_once_before_done(make_pool: PoolFactory,
-                                                         demo: Terrain, walled: Terrain):
+def test_every_route_comes_encoded_with_its_result(make_pool: PoolFactory,
+                                                   demo: Terrain, walled: Terrain):
     pool = make_pool(demo, workers=2)
-    events: list[tuple[str, int, object]] = []
-    lock = threading.Lock()
     got = Collector()
-
-    def early_for(job_id: int):
-        def early(tail: bytes, version: str) -> None:
-            with lock:
-                events.append(("early", job_id, (tail, version)))
-        return early
-
-    def done(outcome: PlanOutcome) -> None:
-        with lock:
-            events.append(("done", outcome.job_id, outcome))
-        got(outcome)
-
     jobs = [job(demo, i, *PAIRS[i % 3], algorithm=ALGORITHMS[i % 4]) for i in range(8)]
     for j in jobs:
-        pool.submit(j, done, early_for(j.job_id))
-    got.wait(len(jobs))
-    for j in jobs:
-        mine = [(kind, arg) for kind, i, arg in events if i == j.job_id]
-        assert [kind for kind, _ in mine] == ["early", "done"], mine
-        (tail, version), outcome = mine[0][1], mine[1][1]
-        assert isinstance(outcome, PlanOutcome) and outcome.result is not None
-        assert tail == route_tail(outcome.result) == outcome.route_tail  # independent encode
-        assert version == demo.version
-    # no route, no early
+        pool.submit(j, got)
+    for outcome in got.wait(len(jobs)):
+        assert outcome.result is not None and outcome.route_tail is not None
+        # an independent encode of the same route: pydantic's Route, its planned part
+        route = json.loads(b"{" + outcome.route_tail + b"}")
+        assert route["waypoints"] == [list(w) for w in outcome.result.waypoints]
+        assert route["eta_s"] == outcome.result.eta_s
+        assert outcome.route_tail == route_tail(outcome.result)
+    # no route, no encoding
     other = make_pool(walled, workers=1)
     failed = Collector()
-    calls: list[bytes] = []
-    other.submit(job(walled, 99, "west", "east"), failed, lambda t, v: calls.append(t))
+    other.submit(job(walled, 99, "west", "east"), failed)
     (o,) = failed.wait(1)
-    assert o.error is not None and o.route_tail is None and calls == []
+    assert o.error is not None and o.result is None and o.route_tail is None
 
 
 def test_errors_map_to_protocol_codes(make_pool: PoolFactory, walled: Terrain):
@@ -363,7 +348,7 @@ def test_killed_worker_is_replaced_and_its_jobs_rerun(process_pool: ProcessPool,
 
 def test_close_without_a_timeout_is_bounded_and_kills_a_hung_worker(
         demo: Terrain, monkeypatch: pytest.MonkeyPatch):
-    import dispatcher.workers as workers
+    import dispatcher.pool.processes as workers
 
     monkeypatch.setattr(workers, "CLOSE_TIMEOUT_S", 0.5)  # the default bound, shortened
     pool = ProcessPool(demo, workers=1)
@@ -408,7 +393,7 @@ def test_a_job_that_crashes_workers_twice_gets_internal(process_pool: ProcessPoo
 
 _ORPHAN_PARENT = """
 import sys
-from dispatcher.workers import ProcessPool
+from dispatcher.pool import ProcessPool
 from planner.synthetic import builtin_terrain
 pool = ProcessPool(builtin_terrain("demo"), workers=2)
 print(*pool.worker_pids(), flush=True)

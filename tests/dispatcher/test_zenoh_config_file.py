@@ -17,7 +17,7 @@ from cli_child import PITDISPATCH
 from pydantic import ValidationError
 
 from dispatcher.settings import ServiceSettings
-from dispatcher.zenoh_bus import ZenohBus, client_config, router_config
+from dispatcher.transport.zenoh_bus import ZenohBus, client_config, router_config
 
 
 def write(path: Path, text: str) -> Path:

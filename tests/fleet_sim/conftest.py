@@ -6,13 +6,13 @@ from collections.abc import Callable, Iterator
 
 import pytest
 
-from dispatcher.bus import InMemoryBus
 from dispatcher.metrics import DispatcherMetrics
+from dispatcher.pool import ThreadPool
 from dispatcher.protocol import Keys
 from dispatcher.route_cache import RouteCache
 from dispatcher.service import Dispatcher
 from dispatcher.site import Site, builtin_site
-from dispatcher.workers import ThreadPool
+from dispatcher.transport import InMemoryBus
 
 
 @pytest.fixture(scope="session")

@@ -13,10 +13,10 @@ from typing import Any
 import matplotlib.image
 import pytest
 
-from dispatcher.bus import InMemoryBus
 from dispatcher.protocol import HaulTask, Header, Keys, Point, TruckState
 from dispatcher.site import Site
 from dispatcher.site import TruckSpec as SiteTruck
+from dispatcher.transport import InMemoryBus
 from fleet_sim.config import Feed, ShiftPlan, StationSpec, trucks_from_site
 from fleet_sim.direct_link import PlannerLink
 from fleet_sim.link import BusLink, RouteIn, StatusIn

@@ -10,7 +10,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from dispatcher.bus import InMemoryBus
 from dispatcher.protocol import (
     HaulTask,
     Header,
@@ -21,6 +20,7 @@ from dispatcher.protocol import (
     TruckState,
     encode,
 )
+from dispatcher.transport import InMemoryBus
 from fleet_sim import kpi
 from fleet_sim.config import Feed, ShiftPlan, StationSpec, TruckSpec
 from fleet_sim.kinematics import leg_times

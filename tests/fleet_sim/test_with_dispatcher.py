@@ -7,9 +7,9 @@ from typing import Any
 
 import pytest
 
-from dispatcher.bus import InMemoryBus
 from dispatcher.protocol import Keys, TripReport, decode
 from dispatcher.site import Site
+from dispatcher.transport import InMemoryBus
 from fleet_sim.config import ShiftPlan, StationSpec, trucks_from_site
 from fleet_sim.link import BusLink
 from fleet_sim.model import SimResult, Simulation
@@ -99,7 +99,7 @@ def test_fleet_sim_does_not_import_the_dispatcher_service() -> None:
     import sys
 
     code = ("import sys, fleet_sim, fleet_sim.run; "
-            "bad = [m for m in ('dispatcher.service', 'dispatcher.site', 'dispatcher.workers') "
+            "bad = [m for m in ('dispatcher.service', 'dispatcher.site', 'dispatcher.pool') "
             "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=60)

@@ -7,12 +7,12 @@ from collections.abc import Callable, Iterator
 import pytest
 
 from dispatcher.metrics import DispatcherMetrics
+from dispatcher.pool import ThreadPool
 from dispatcher.protocol import Keys
 from dispatcher.route_cache import RouteCache
 from dispatcher.service import Dispatcher
 from dispatcher.site import Site
-from dispatcher.workers import ThreadPool
-from dispatcher.zenoh_bus import ZenohBus
+from dispatcher.transport.zenoh_bus import ZenohBus
 from fleet_sim.config import ShiftPlan, trucks_from_site
 from fleet_sim.link import BusLink
 from fleet_sim.model import Simulation

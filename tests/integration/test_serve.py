@@ -1,4 +1,4 @@
-"""End to end over real Zenoh sessions on loopback: ``pitdispatch serve`` and ``Service``.
+"""End to end over real Zenoh sessions on loopback: ``pitdispatch serve`` and ``Server``.
 
 Every session listens or connects on 127.0.0.1 with explicit ports and has
 multicast scouting off (``ZenohBus`` forces it; ``client_config`` and the
@@ -16,7 +16,7 @@ defaults.
   flight at that moment is still answered, the process exits 0. The request
   is held in flight deterministically by SIGSTOP-ing the planning worker
   process until the token has gone;
-- an in-process :class:`~dispatcher.app.Service` with ``queue_bound=1``
+- an in-process :class:`~dispatcher.server.Server` with ``queue_bound=1``
   refuses concurrent requests with ``overloaded``, each exactly once;
 - a terrain update re-routes a truck's haul leg around the blocked cells;
 - two serve processes in client mode on one test router split 12 haul tasks
@@ -46,8 +46,6 @@ import pytest
 from bus_wait import settle
 from cli_child import PITDISPATCH, CliProcess
 
-from dispatcher.app import Service
-from dispatcher.bus import Reply
 from dispatcher.protocol import (
     Error,
     ErrorCode,
@@ -67,9 +65,11 @@ from dispatcher.protocol import (
     decode,
     encode,
 )
+from dispatcher.server import Server
 from dispatcher.settings import ServiceSettings
 from dispatcher.site import Site, builtin_site
-from dispatcher.zenoh_bus import ZenohBus, client_config
+from dispatcher.transport import Reply
+from dispatcher.transport.zenoh_bus import ZenohBus, client_config
 from planner import PlanResult, plan
 from planner.terrain import Terrain
 
@@ -452,16 +452,16 @@ def clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
             monkeypatch.delenv(name)
 
 
-def open_service(settings_kw: dict[str, Any]) -> tuple[Service, str]:
-    """A router-mode Service on a fresh loopback port (retried if the port was taken)."""
+def open_service(settings_kw: dict[str, Any]) -> tuple[Server, str]:
+    """A router-mode Server on a fresh loopback port (retried if the port was taken)."""
     error: Exception | None = None
     for _ in range(3):
         endpoint = f"tcp/127.0.0.1:{pick_port()}"
         try:
-            return Service(ServiceSettings(listen=[endpoint], **settings_kw)), endpoint
+            return Server(ServiceSettings(listen=[endpoint], **settings_kw)), endpoint
         except ConnectionError as exc:
             error = exc
-    raise RuntimeError("no in-process Service after 3 ports") from error
+    raise RuntimeError("no in-process Server after 3 ports") from error
 
 
 def free_cell_pairs(site: Site, n: int) -> list[tuple[tuple[int, int], tuple[int, int],

@@ -43,7 +43,7 @@ from dispatcher.protocol import (
     encode,
 )
 from dispatcher.site import builtin_site
-from dispatcher.zenoh_bus import ZenohBus, client_config
+from dispatcher.transport.zenoh_bus import ZenohBus, client_config
 from planner import plan
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"

@@ -34,8 +34,9 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import ValidationError
 
-from dispatcher.bus import Bus, Closeable, Query
+from dispatcher.errors import BadRequest, Conflict, Overloaded, to_error
 from dispatcher.metrics import DispatcherMetrics
+from dispatcher.pool import PlanJob, PlannerPool, PlanOutcome
 from dispatcher.protocol import (
     Error,
     ErrorCode,
@@ -55,10 +56,10 @@ from dispatcher.protocol import (
 )
 from dispatcher.protocol.route_body import route_reply, route_tail
 from dispatcher.route_cache import RouteCache
-from dispatcher.site import Site, resolve_point
+from dispatcher.service.points import cell_of_point
+from dispatcher.site import Site
 from dispatcher.terrain_edit import apply_update
-from dispatcher.wire_errors import BadRequest, Conflict, Overloaded, to_error
-from dispatcher.workers import PlanJob, PlannerPool, PlanOutcome
+from dispatcher.transport import Bus, Closeable, Query
 from planner import Cell, PlanOptions, PlanResult, Terrain, VehicleProfile
 from planner.errors import PlannerError
 
@@ -119,7 +120,7 @@ class _Truck:
 
 
 class Dispatcher:
-    """The dispatch service over a :class:`~dispatcher.bus.Bus` and a planner pool.
+    """The dispatch service over a :class:`~dispatcher.transport.Bus` and a planner pool.
 
     Parameters
     ----------
@@ -261,14 +262,9 @@ class Dispatcher:
                              f"{self.queue_bound}); retry shortly")
 
     def _submit(self, terrain: Terrain, start: Cell, goal: Cell, profile: VehicleProfile,
-                options: PlanOptions, done: Callable[[PlanOutcome], None],
-                early: Callable[[bytes, str], None] | None = None) -> None:
-        job = PlanJob(job_id=next(self._job_ids), terrain_version=terrain.version, start=start,
-                      goal=goal, profile=profile, options=options)
-        if early is None:
-            self.pool.submit(job, done)
-        else:
-            self.pool.submit(job, done, early)
+                options: PlanOptions, done: Callable[[PlanOutcome], None]) -> None:
+        self.pool.submit(PlanJob(job_id=next(self._job_ids), terrain_version=terrain.version,
+                                 start=start, goal=goal, profile=profile, options=options), done)
 
     def _route(self, result: PlanResult, *, route_id: str, revision: int, cache_hit: bool,
                request_id: str | None = None, task_id: str | None = None,
@@ -298,8 +294,8 @@ class Dispatcher:
         try:
             req = decode(RouteRequest, query.payload)
             terrain = self.terrain
-            start = resolve_point(terrain, req.start, field="start")
-            goal = resolve_point(terrain, req.goal, field="goal")
+            start = cell_of_point(terrain, req.start, field="start")
+            goal = cell_of_point(terrain, req.goal, field="goal")
             profile = self.site.profile(req.profile)
             options = self._options(req.algorithm, req.alpha, req.heuristic, req.max_expansions)
             key = RouteCache.key(terrain.version, start, goal, req.profile, options)
@@ -314,27 +310,14 @@ class Dispatcher:
                 # names the current one, on which the route is still legal and optimal
                 self._answer(query, req.request_id, terrain.version, tail, True, t0)
                 return
-            answered = False
-
-            def early(tail: bytes, version: str) -> None:
-                # the worker's encoded route, ahead of the full result: store it (so a
-                # repeat sent on receipt hits) and answer now; done() completes the entry
-                nonlocal answered
-                self.cache.put_body(key, tail)
-                answered = True
-                self._answer(query, req.request_id, version, tail, False, t0)
 
             def done(outcome: PlanOutcome) -> None:
-                if outcome.result is not None:
-                    tail = outcome.route_tail or route_tail(outcome.result)
+                if outcome.result is not None and outcome.route_tail is not None:
+                    tail = outcome.route_tail
                     self.cache.put(key, outcome.result, tail)  # before any reply: repeats hit
-                    if not answered:
-                        self._answer(query, req.request_id, outcome.result.terrain_version,
-                                     tail, False, t0)
+                    self._answer(query, req.request_id, outcome.result.terrain_version,
+                                 tail, False, t0)
                     self.metrics.plan_done(outcome.result.plan_ms, outcome.result.nodes_expanded)
-                elif answered:  # e.g. the pool closed after the route was sent: nothing to add
-                    log.info("route request %s: %s after its route was sent", req.request_id,
-                             outcome.error.code.value if outcome.error else "no result")
                 elif outcome.error is not None and outcome.error.code == ErrorCode.CONFLICT \
                         and not retried:
                     # the pool took a new terrain version while this request was resolved
@@ -345,7 +328,7 @@ class Dispatcher:
                     self._refuse(query, outcome.error, t0)
 
             self._admit()
-            self._submit(terrain, start, goal, profile, options, done, early)
+            self._submit(terrain, start, goal, profile, options, done)
         except Exception as exc:  # every failure becomes one Error reply
             self._refuse(query, to_error(exc, context="route request"), t0)
 
@@ -496,8 +479,8 @@ class Dispatcher:
         self.metrics.request("task", "accepted")
         self._publish_status(rec)
         try:
-            resolve_point(self.terrain, task.origin, field="origin")
-            resolve_point(self.terrain, task.destination, field="destination")
+            cell_of_point(self.terrain, task.origin, field="origin")
+            cell_of_point(self.terrain, task.destination, field="destination")
             if task.truck_id is not None:
                 truck = self._trucks.get(task.truck_id)
                 if truck is None:
@@ -539,7 +522,7 @@ class Dispatcher:
             self._fail(self._tasks[task_id], to_error(exc))
             return
         rec = self._tasks[task_id]
-        origin = resolve_point(self.terrain, rec.task.origin, field="origin")
+        origin = cell_of_point(self.terrain, rec.task.origin, field="origin")
         options = self._options()
         answers: dict[str, PlanOutcome] = {}
         lock = threading.Lock()
@@ -593,8 +576,8 @@ class Dispatcher:
         task = rec.task
         truck.task_id = task.task_id
         rec.truck_id = truck.truck_id
-        origin = resolve_point(self.terrain, task.origin, field="origin")
-        destination = resolve_point(self.terrain, task.destination, field="destination")
+        origin = cell_of_point(self.terrain, task.origin, field="origin")
+        destination = cell_of_point(self.terrain, task.destination, field="destination")
         rec.legs = [
             _Leg(f"{task.task_id}.to_origin", task.task_id, truck.truck_id, "to_origin", origin,
                  self.site.profile_for(truck.truck_id, loaded=False)),

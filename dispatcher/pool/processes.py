@@ -1,37 +1,19 @@
-"""Planner pools: run :func:`planner.plan` for :class:`PlanJob`\\ s off the caller's thread.
+"""Planner worker processes over one shared-memory terrain (``pitdispatch serve --workers N``).
 
-::
+For crash isolation: a worker that dies takes only its jobs with it. The
+default pool is :class:`~dispatcher.pool.threads.ThreadPool`.
 
-    PlannerPool             submit(job, done) / set_terrain / in_flight / close
-    ├── ProcessPool         persistent worker processes over one shared-memory terrain
-    └── ThreadPool          threads of this process (tests, ``--workers 0``)
+A :class:`ProcessPool` keeps a version's block while it is current or some
+accepted job names it; then it tells the workers to unmap it and unlinks it
+(the name goes at once, the pages with the last unmap). So a worker maps the
+current version plus the few that unanswered jobs still use (one, in steady
+state).
 
-Every submitted job gets exactly one :class:`PlanOutcome`, passed to its
-``done`` callback: a :class:`~planner.search.PlanResult`, or a protocol
-:class:`~dispatcher.protocol.Error` mapped in the worker by
-:func:`dispatcher.wire_errors.to_error` (``unreachable``, ``start_blocked``,
-``timeout`` for a spent budget, ...). Callbacks run on a pool thread: the
-results thread of a :class:`ProcessPool`, a worker thread of a
-:class:`ThreadPool`. They must be quick (answer a query, post to an inbox),
-may call :meth:`~PlannerPool.submit`, and must not call
-:meth:`~PlannerPool.close`.
-
-Terrain versions. A job names the version it was resolved against
-(``PlanJob.terrain_version``). :meth:`~PlannerPool.submit` accepts only the
-current version; any other gets ``conflict`` ("terrain version X is no longer
-current"). Jobs accepted before a :meth:`~PlannerPool.set_terrain` still run
-on the version they name. A :class:`ProcessPool` keeps a version's block while
-it is current or some accepted job names it; then it tells the workers to
-unmap it and unlinks it (the name goes at once, the pages with the last
-unmap). So a worker maps the current version plus the few that unanswered
-jobs still use (one, in steady state).
-
-Crashes (:class:`ProcessPool`). When a worker dies, it is respawned and its
-unanswered jobs go back to the front of the queue. The job it was running
-(the oldest one sent to it) is charged with the crash; a job charged twice
-gets ``internal`` "planning worker crashed". A slot whose worker dies three
-times in a row before it is ready is given up; with no worker left, jobs get
-``internal``.
+Crashes. When a worker dies, it is respawned and its unanswered jobs go back
+to the front of the queue. The job it was running (the oldest one sent to it)
+is charged with the crash; a job charged twice gets ``internal`` "planning
+worker crashed". A slot whose worker dies three times in a row before it is
+ready is given up; with no worker left, jobs get ``internal``.
 """
 
 from __future__ import annotations
@@ -44,48 +26,38 @@ import pickle
 import signal
 import threading
 import time
-from abc import ABC, abstractmethod
 from collections import deque
-from collections.abc import Callable, Iterable
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
 from multiprocessing.process import BaseProcess
-from types import TracebackType
 from typing import Any
 
-import numpy as np
-
-from dispatcher.protocol import Error, ErrorCode
-from dispatcher.protocol.route_body import route_tail
-from dispatcher.shared_terrain import (
+from dispatcher.errors import to_error
+from dispatcher.pool.base import (
+    Done,
+    PlanJob,
+    PlannerPool,
+    call_done,
+    conflict,
+    outcome_of,
+    plan_job,
+    warm_kernels,
+)
+from dispatcher.pool.shared_terrain import (
     AttachedTerrain,
     SharedTerrain,
     TerrainSpec,
     attach,
     sweep_stale,
 )
-from dispatcher.wire_errors import to_error
-from planner.graph import move_graph
-from planner.search import PlanOptions, PlanResult, plan
-from planner.terrain import Cell, Terrain
-from planner.vehicle import VehicleProfile
+from dispatcher.protocol import Error, ErrorCode
+from planner.search import PlanResult
+from planner.terrain import Terrain
 
-__all__ = [
-    "PlanJob",
-    "PlanOutcome",
-    "PlannerPool",
-    "ProcessPool",
-    "ThreadPool",
-    "warm_kernels",
-]
+__all__ = ["CLOSE_TIMEOUT_S", "WINDOW", "ProcessPool"]
 
 log = logging.getLogger(__name__)
-
-Done = Callable[["PlanOutcome"], None]
-Early = Callable[[bytes, str], None]
-"""``early(route_tail, terrain_version)``: the planned route's encoded part, as soon as
-the worker has it (before the full result); see :meth:`PlannerPool.submit`."""
 
 WINDOW = 4
 """Jobs sent ahead to one worker process; the rest wait in the parent, so a
@@ -97,220 +69,6 @@ CLOSE_TIMEOUT_S = 10.0
 the service's per-search time budget (2 s), so only a hung worker reaches it."""
 
 
-@dataclass(frozen=True)
-class PlanJob:
-    """One route to plan on the terrain version the caller resolved it against."""
-
-    job_id: int
-    terrain_version: str
-    start: Cell  # (col, row)
-    goal: Cell
-    profile: VehicleProfile
-    options: PlanOptions
-
-
-@dataclass(frozen=True)
-class PlanOutcome:
-    """The answer to one :class:`PlanJob`: ``result`` on success, else ``error``.
-
-    ``queued_ms`` runs from submit to the start of planning (in the worker),
-    ``worker_ms`` from there to the result; ``worker`` names who planned it
-    (``"pid 4242"`` for a worker process, the thread name in a
-    :class:`ThreadPool`; empty when the pool answered without planning).
-    ``route_tail`` is the result's part of a Route's JSON, encoded by the
-    worker (:func:`dispatcher.protocol.route_body.route_tail`), so the
-    service's threads do not encode the waypoints; None without a result.
-    """
-
-    job_id: int
-    result: PlanResult | None
-    error: Error | None
-    queued_ms: float
-    worker_ms: float
-    worker: str = ""
-    route_tail: bytes | None = None  # the result's encoded Route part (route_body.route_tail)
-
-    @property
-    def ok(self) -> bool:
-        return self.error is None
-
-
-def _conflict(job: PlanJob) -> Error:
-    return Error(code=ErrorCode.CONFLICT,
-                 message=f"terrain version {job.terrain_version} is no longer current")
-
-
-class PlannerPool(ABC):
-    """Where the service sends planning jobs; see the module docstring for the rules."""
-
-    workers: int
-
-    @abstractmethod
-    def submit(self, job: PlanJob, done: Done, early: Early | None = None) -> None:
-        """Queue ``job``; ``done(outcome)`` is called once, on a pool thread.
-
-        ``early``, if given, is called at most once before ``done``, on the
-        same thread, with the route's encoded part and terrain version, when
-        the job found a route: a :class:`ProcessPool` worker sends it ahead of
-        the full result, so a caller can answer before the result is unpickled.
-
-        Raises ``RuntimeError`` once :meth:`close` has begun.
-        """
-
-    @abstractmethod
-    def set_terrain(self, terrain: Terrain) -> None:
-        """Make ``terrain`` the current version; the old one is released when unused."""
-
-    @abstractmethod
-    def in_flight(self) -> int:
-        """Jobs accepted and not yet answered."""
-
-    @abstractmethod
-    def close(self) -> None:
-        """Refuse new jobs, answer the accepted ones, stop (idempotent)."""
-
-    def __enter__(self) -> PlannerPool:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.close()
-
-
-def _call(done: Done, outcome: PlanOutcome) -> None:
-    try:
-        done(outcome)
-    except Exception:
-        log.exception("done callback of job %s raised", outcome.job_id)
-
-
-def _call_early(early: Early, job_id: int, tail: bytes, version: str) -> None:
-    try:
-        early(tail, version)
-    except Exception:
-        log.exception("early callback of job %s raised", job_id)
-
-
-def _plan(terrain: Terrain | None, job: PlanJob) -> tuple[PlanResult | None, Error | None]:
-    """Plan ``job`` (``terrain`` None: its version is not available); never raises."""
-    if terrain is None:
-        return None, _conflict(job)
-    try:
-        return plan(terrain, job.start, job.goal, job.profile, job.options), None
-    except Exception as exc:
-        return None, to_error(exc, context=f"job {job.job_id}, terrain {job.terrain_version}")
-
-
-def _tail(result: PlanResult | None) -> bytes | None:
-    """The result's encoded Route part, or None (the service then encodes it itself)."""
-    if result is None:
-        return None
-    try:
-        return route_tail(result)
-    except Exception:
-        log.exception("encoding a planned route failed")
-        return None
-
-
-def warm_kernels() -> None:
-    """Load every planner kernel variant (compiling each once into numba's cache).
-
-    Runs one tiny search per heuristic variant of each kernel. Call it in the
-    parent before starting worker processes, so they load a warm cache
-    instead of all compiling at once (a few seconds each).
-    """
-    z = np.zeros((5, 5))
-    blocked = np.zeros((5, 5), dtype=bool)
-    blocked[2, 2] = True
-    t = Terrain(z, blocked)
-    variants: list[dict[str, Any]] = [
-        {"algorithm": "astar"},                        # fixed alpha
-        {"algorithm": "astar", "alpha": "dynamic"},    # obstacle mask
-        {"algorithm": "exact"},                        # admissible heuristic
-        {"algorithm": "bidirectional"},
-        {"algorithm": "improved"},
-        {"algorithm": "bidirectional", "heuristic": "elevation"}]
-    for variant in variants:
-        plan(t, (0, 0), (4, 4), options=PlanOptions(**variant))
-
-
-# --------------------------------------------------------------------------- threads
-class ThreadPool(PlannerPool):
-    """Plan in ``workers`` threads of this process (the kernels release the GIL).
-
-    Same outcome semantics as :class:`ProcessPool`; callbacks run on the
-    worker thread that planned. The move graphs of ``grade_limits`` (and
-    ``connectivities``) are built when a terrain is set; others on first use.
-    """
-
-    def __init__(self, terrain: Terrain, workers: int = 2,
-                 grade_limits: Iterable[float] = (0.15,), *,
-                 connectivities: Iterable[int] = (8,)) -> None:
-        if workers < 1:
-            raise ValueError(f"a ThreadPool needs at least one worker, got {workers}")
-        self.workers = workers
-        self._graphs = [(float(g), int(c)) for g in grade_limits for c in connectivities]
-        self._prepare(terrain)
-        self._terrain = terrain
-        self._lock = threading.Lock()
-        self._in_flight = 0
-        self._closed = False
-        self._local = threading.local()
-        self._executor = ThreadPoolExecutor(max_workers=workers,
-                                            thread_name_prefix="pitdispatch-plan")
-
-    def _prepare(self, terrain: Terrain) -> None:
-        for g, c in self._graphs:
-            move_graph(terrain, g, c)
-
-    def submit(self, job: PlanJob, done: Done, early: Early | None = None) -> None:
-        submitted = time.monotonic()
-        with self._lock:
-            if self._closed:
-                raise RuntimeError("the planner pool is closed")
-            terrain = self._terrain if job.terrain_version == self._terrain.version else None
-            self._in_flight += 1
-            self._executor.submit(self._run, job, terrain, done, submitted, early)
-
-    def _run(self, job: PlanJob, terrain: Terrain | None, done: Done, submitted: float,
-             early: Early | None = None) -> None:
-        started = time.monotonic()
-        result, error = _plan(terrain, job)
-        worker_ms = (time.monotonic() - started) * 1e3
-        outcome = PlanOutcome(job.job_id, result, error, (started - submitted) * 1e3,
-                              worker_ms,
-                              threading.current_thread().name if terrain is not None else "",
-                              _tail(result))
-        with self._lock:
-            self._in_flight -= 1
-        self._local.in_callback = True
-        try:
-            if early is not None and result is not None and outcome.route_tail is not None:
-                _call_early(early, job.job_id, outcome.route_tail, result.terrain_version)
-            _call(done, outcome)
-        finally:
-            self._local.in_callback = False
-
-    def set_terrain(self, terrain: Terrain) -> None:
-        self._prepare(terrain)
-        with self._lock:
-            if self._closed:
-                raise RuntimeError("the planner pool is closed")
-            self._terrain = terrain
-
-    def in_flight(self) -> int:
-        with self._lock:
-            return self._in_flight
-
-    def close(self) -> None:
-        if getattr(self._local, "in_callback", False):
-            raise RuntimeError("close() from a done callback would wait for itself")
-        with self._lock:
-            self._closed = True
-        self._executor.shutdown(wait=True)
-
-
-# --------------------------------------------------------------------------- processes
 @dataclass(eq=False)
 class _Entry:
     job: PlanJob
@@ -318,8 +76,18 @@ class _Entry:
     submitted: float  # time.monotonic(): one clock for every process on the host
     crashes: int = 0
     counted: bool = False  # in its version's ``pending``
-    early: Early | None = None
-    tail: bytes | None = None  # from the worker's "early" message (then early was called)
+
+
+@dataclass(frozen=True, eq=False)
+class _Answer:
+    """An accepted job's result, waiting for the results thread to deliver it."""
+
+    entry: _Entry
+    result: PlanResult | None
+    error: Error | None
+    started: float
+    worker_ms: float
+    worker: str
 
 
 @dataclass(eq=False)
@@ -396,9 +164,8 @@ class ProcessPool(PlannerPool):
         self._versions: dict[str, _Version] = {}
         self._current = terrain.version
         self._backlog: deque[_Entry] = deque()
-        # callbacks to run on the results thread, in order: ("done", done, outcome) or
-        # ("early", early, (job_id, tail, version))
-        self._local: list[tuple[str, Any, Any]] = []
+        # answers to deliver on the results thread, in order (outside the lock)
+        self._local: list[_Answer] = []
         self._in_flight = 0
         self._delivering = 0
         self._closing = False
@@ -439,15 +206,15 @@ class ProcessPool(PlannerPool):
         with self._lock:
             return [s.proc.pid for s in self._slots if s.proc is not None and s.proc.pid]
 
-    def submit(self, job: PlanJob, done: Done, early: Early | None = None) -> None:
+    def submit(self, job: PlanJob, done: Done) -> None:
         submitted = time.monotonic()
         with self._lock:
             if self._closing:
                 raise RuntimeError("the planner pool is closed")
             self._in_flight += 1
-            entry = _Entry(job, done, submitted, early=early)
+            entry = _Entry(job, done, submitted)
             if job.terrain_version != self._current:
-                self._answer(entry, None, _conflict(job))
+                self._answer(entry, None, conflict(job))
                 self._wake()
                 return
             self._versions[self._current].pending += 1
@@ -576,20 +343,17 @@ class ProcessPool(PlannerPool):
                 slot.conn.send_bytes(data)
 
     def _answer(self, entry: _Entry, result: PlanResult | None, error: Error | None,
-                started: float | None = None, worker_ms: float = 0.0, worker: str = "",
-                tail: bytes | None = None) -> None:
+                started: float | None = None, worker_ms: float = 0.0, worker: str = "") -> None:
         """Record the outcome of an accepted job; the results thread delivers it."""
-        now = time.monotonic()
-        queued = ((started if started is not None else now) - entry.submitted) * 1e3
-        outcome = PlanOutcome(entry.job.job_id, result, error, max(0.0, queued), worker_ms,
-                              worker, tail if tail is not None else entry.tail)
         self._in_flight -= 1
         self._delivering += 1
         if entry.counted:
             entry.counted = False
             self._versions[entry.job.terrain_version].pending -= 1
             self._retire(entry.job.terrain_version)
-        self._local.append(("done", entry.done, outcome))
+        self._local.append(_Answer(entry, result, error,
+                                   time.monotonic() if started is None else started,
+                                   worker_ms, worker))
 
     def _retire(self, version: str) -> None:
         v = self._versions.get(version)
@@ -638,11 +402,10 @@ class ProcessPool(PlannerPool):
                         self._on_exit(slot)
                 batch, self._local = self._local, []
                 stopping = self._stopping
-            for kind, fn, arg in batch:
-                if kind == "done":
-                    _call(fn, arg)
-                else:
-                    _call_early(fn, *arg)
+            for a in batch:  # the route is encoded here, on this thread, out of the lock
+                call_done(a.entry.done, outcome_of(
+                    a.entry.job, a.result, a.error, submitted=a.entry.submitted,
+                    started=a.started, worker_ms=a.worker_ms, worker=a.worker))
             with self._lock:
                 self._delivering -= len(batch)
                 if not self._in_flight and not self._delivering:
@@ -659,26 +422,15 @@ class ProcessPool(PlannerPool):
                 count += 1
                 message = pickle.loads(slot.conn.recv_bytes())
                 kind = message[0]
-                if kind == "early":  # the route's encoded part, ahead of the full result
-                    _, job_id, tail, version = message
-                    head = slot.sent[0] if slot.sent else None
-                    if head is None or head.job.job_id != job_id:
-                        continue  # the "done" check below reports the mismatch
-                    if head.tail is None:  # not for a re-run after a crash
-                        head.tail = tail
-                        if head.early is not None:
-                            self._delivering += 1
-                            self._local.append(("early", head.early, (job_id, tail, version)))
-                            return True  # deliver it now, before unpickling the full result
-                elif kind == "done":
-                    _, job_id, result, error, started, worker_ms, tail = message
+                if kind == "done":
+                    _, job_id, result, error, started, worker_ms = message
                     if not slot.sent or slot.sent[0].job.job_id != job_id:
                         (log.debug if self._closing else log.error)(
                             "worker %s answered job %s out of order; dropped",
                             slot.proc.pid, job_id)
                         continue
                     self._answer(slot.sent.popleft(), result, error, started, worker_ms,
-                                 f"pid {slot.proc.pid}", tail)
+                                 f"pid {slot.proc.pid}")
                     self._pump()
                 elif kind == "ready":
                     slot.ready, slot.startup_failures = True, 0
@@ -749,7 +501,7 @@ class ProcessPool(PlannerPool):
                 f"in_flight={self._in_flight})")
 
 
-# --------------------------------------------------------------------------- worker side
+# -- worker side ----------------------------------------------------------------
 def _watchdog(ppid0: int) -> None:
     """Exit when the parent dies: its sentinel (spawn, forkserver) or a ppid change (fork)."""
     parent = mp.parent_process()
@@ -775,23 +527,16 @@ def _attach(maps: dict[str, AttachedTerrain], spec: TerrainSpec) -> None:
 
 
 def _run_job(conn: Connection, maps: dict[str, AttachedTerrain], job: PlanJob) -> None:
-    """Plan ``job``; send its route's encoded part at once ("early"), then the result.
-
-    The parent can answer from the first message while this one pickles the
-    full result (the waypoints twice over: the slow part of the hand-off).
-    """
+    """Plan ``job`` and send the result (the parent encodes the route: waypoints cross once)."""
     started = time.monotonic()
     at = maps.get(job.terrain_version)
-    result, error = _plan(at.terrain if at is not None else None, job)
+    result, error = plan_job(at.terrain if at is not None else None, job)
     worker_ms = (time.monotonic() - started) * 1e3
-    tail = _tail(result)
-    if result is not None and tail is not None:
-        _send(conn, ("early", job.job_id, tail, result.terrain_version))
-    message = ("done", job.job_id, result, error, started, worker_ms, None)
     try:
-        data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+        data = pickle.dumps(("done", job.job_id, result, error, started, worker_ms),
+                            protocol=pickle.HIGHEST_PROTOCOL)
     except Exception as exc:
-        data = pickle.dumps(("done", job.job_id, None, to_error(exc), started, worker_ms, None),
+        data = pickle.dumps(("done", job.job_id, None, to_error(exc), started, worker_ms),
                             protocol=pickle.HIGHEST_PROTOCOL)
     conn.send_bytes(data)
 

@@ -1,6 +1,6 @@
 """Assemble and run the dispatcher: settings in, a running service out.
 
-``Service`` owns the Zenoh session, the planner pool, the metrics server and
+``Server`` owns the Zenoh session, the planner pool, the metrics server and
 the :class:`~dispatcher.service.Dispatcher`, and shuts them down in order:
 the token and intake first, then the pool (in-flight requests are still
 answered), the dispatcher's threads, the metrics server and the session. ``pitdispatch serve`` and
@@ -16,21 +16,21 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from types import TracebackType
 
-from dispatcher.bus import Bus, InMemoryBus
 from dispatcher.metrics import DispatcherMetrics, MetricsServer
+from dispatcher.pool import PlannerPool, ProcessPool, ThreadPool, warm_kernels
 from dispatcher.protocol import Keys
 from dispatcher.route_cache import RouteCache
 from dispatcher.service import Dispatcher
 from dispatcher.settings import ServiceSettings, zenoh_config_json
 from dispatcher.site import Site, load_site
-from dispatcher.workers import PlannerPool, ProcessPool, ThreadPool, warm_kernels
+from dispatcher.transport import Bus, InMemoryBus
 
-__all__ = ["Service", "in_process"]
+__all__ = ["Server", "in_process"]
 
 log = logging.getLogger(__name__)
 
 
-class Service:
+class Server:
     """A running dispatcher built from :class:`ServiceSettings`.
 
     ``workers == 0`` plans in threads of this process (two of them); any
@@ -38,7 +38,7 @@ class Service:
     """
 
     def __init__(self, settings: ServiceSettings, site: Site | None = None) -> None:
-        from dispatcher.zenoh_bus import ZenohBus  # the transport, imported at the edge
+        from dispatcher.transport.zenoh_bus import ZenohBus  # the transport, imported at the edge
 
         self.settings = settings
         self.site = site or load_site(settings.site)
@@ -96,7 +96,7 @@ class Service:
             self.metrics_server = None
         self.bus.close()
 
-    def __enter__(self) -> Service:
+    def __enter__(self) -> Server:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,

@@ -1,4 +1,4 @@
-"""The Zenoh implementation of :class:`dispatcher.bus.Bus`.
+"""The Zenoh implementation of :class:`dispatcher.transport.Bus`.
 
 One :class:`ZenohBus` is one Zenoh session, opened from a JSON-able config
 dict (:func:`router_config` and :func:`client_config` build the small ones
@@ -53,7 +53,7 @@ Notes
   as LATEST here): ok replies on the same key collapse into one, so two
   dispatchers answering the same plan query give the querier one reply.
   Error replies are never merged, except timeouts: when some queryable does
-  not finalize in time, the get ends with one :data:`~dispatcher.bus.TIMEOUT`.
+  not finalize in time, the get ends with one :data:`~dispatcher.transport.TIMEOUT`.
   Zenoh can give two (the router times the routed query out with the same
   deadline as the session, and both may arrive): the bus keeps one, last, as
   :class:`InMemoryBus` does. A queryable's own ``reply_err(b"Timeout")``
@@ -89,7 +89,7 @@ from typing import Any
 
 import zenoh
 
-from dispatcher.bus import TIMEOUT, Bus, BusClosed, Closeable, Query, Reply
+from dispatcher.transport.bus import TIMEOUT, Bus, BusClosed, Closeable, Query, Reply
 
 __all__ = ["ZenohBus", "client_config", "router_config"]
 
@@ -295,7 +295,7 @@ def _finalize(query: zenoh.Query, key: str) -> None:
 
 # -- the bus -----------------------------------------------------------------------------
 class ZenohBus(Bus):
-    """A :class:`~dispatcher.bus.Bus` over one Zenoh session.
+    """A :class:`~dispatcher.transport.Bus` over one Zenoh session.
 
     Parameters
     ----------
