@@ -138,7 +138,7 @@ class RouteCache:
         """Store ``result`` under ``key`` (replacing any), evicting the least recently used.
 
         ``body`` is kept beside it for :meth:`lookup`: the service stores the
-        result's encoded Route part (:func:`dispatcher.protocol.route_body.route_tail`),
+        result's encoded Route part (:func:`dispatcher.protocol.route_body.planned_part`),
         so a hit is answered without encoding the waypoints again.
         """
         if self.max_entries == 0:

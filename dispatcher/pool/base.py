@@ -2,7 +2,7 @@
 
 Every submitted job gets exactly one :class:`PlanOutcome`, passed to its
 ``done`` callback: a :class:`~planner.search.PlanResult` with the route's
-encoded part (:func:`dispatcher.protocol.route_body.route_tail`, the only
+encoded part (:func:`dispatcher.protocol.route_body.planned_part`, the only
 encoder of a route's planned fields), or a protocol
 :class:`~dispatcher.protocol.Error` mapped by :func:`dispatcher.errors.to_error`
 (``unreachable``, ``start_blocked``, ``timeout`` for a spent budget, ...).
@@ -30,7 +30,7 @@ import numpy as np
 
 from dispatcher.errors import to_error
 from dispatcher.protocol import Error, ErrorCode
-from dispatcher.protocol.route_body import route_tail
+from dispatcher.protocol.route_body import planned_part
 from planner.search import PlanOptions, PlanResult, plan
 from planner.terrain import Cell, Terrain
 from planner.vehicle import VehicleProfile
@@ -56,12 +56,12 @@ class PlanJob:
 
 @dataclass(frozen=True)
 class PlanOutcome:
-    """The answer to one :class:`PlanJob`: ``result`` and ``route_tail`` on success, else ``error``.
+    """The answer to one :class:`PlanJob`: ``result`` and ``planned_json``, or ``error``.
 
     ``queued_ms`` runs from submit to the start of planning, ``worker_ms``
     from there to the result; ``worker`` names who planned it (``"pid 4242"``
     for a worker process, the thread name in a thread pool; empty when the
-    pool answered without planning). ``route_tail`` is the result's part of a
+    pool answered without planning). ``planned_json`` is the result's part of a
     Route's JSON, encoded on the pool's thread so the service's threads
     encode no waypoints.
     """
@@ -72,7 +72,7 @@ class PlanOutcome:
     queued_ms: float
     worker_ms: float
     worker: str = ""
-    route_tail: bytes | None = None
+    planned_json: bytes | None = None
 
     @property
     def ok(self) -> bool:
@@ -143,14 +143,14 @@ def outcome_of(job: PlanJob, result: PlanResult | None, error: Error | None, *,
     ``submitted`` and ``started`` are ``time.monotonic()`` readings (one clock
     for every process on the host).
     """
-    tail = None
+    planned = None
     if result is not None:
         try:
-            tail = route_tail(result)
+            planned = planned_part(result)
         except Exception as exc:
             result, error = None, to_error(exc, context=f"encoding the route of job {job.job_id}")
     return PlanOutcome(job.job_id, result, error, max(0.0, (started - submitted) * 1e3),
-                       worker_ms, worker, tail)
+                       worker_ms, worker, planned)
 
 
 def warm_kernels() -> None:

@@ -1,16 +1,16 @@
-"""A route reply's JSON built from parts, without a pydantic model per reply.
+"""The one encoder of a :class:`~dispatcher.protocol.Route`: its JSON built from two parts.
 
-A :class:`~dispatcher.protocol.Route` answering a route request is mostly its
-planned part (``algorithm`` ... ``plan_ms``, the waypoints above all), which
-is the same for every reply that a cached plan answers. :func:`route_tail`
-encodes that part once (byte for byte as ``encode(Route(...))`` would);
-:func:`route_reply` puts the per-reply fields (header, ids, terrain version,
-``cache_hit``) around it. The result is exactly ``encode(route)`` for the
-Route with those fields (tested against pydantic).
+A Route is mostly its planned part (``algorithm`` ... ``plan_ms``, the
+waypoints above all), which is the same for every message that one plan
+answers: each reply a cached plan serves, each revision of a task leg that
+did not change. :func:`planned_part` encodes that part once, on the planning
+thread; :func:`route_json` puts the per-message fields (header, ids, terrain
+version, ``cache_hit``) around it. The result is exactly ``encode(route)``
+for the Route with those fields (tested against pydantic).
 
-Ids are not escaped: :func:`route_reply` takes only ids that passed the
-protocol's id pattern (letters, digits, ``_ . : -``) and a terrain version
-(hex digits), which JSON needs no escaping for.
+Ids are not escaped: :func:`route_json` takes only ids that passed the
+protocol's id pattern (letters, digits, ``_ . : -``), a leg name and a
+terrain version (hex digits), which JSON needs no escaping for.
 """
 
 from __future__ import annotations
@@ -20,11 +20,11 @@ from typing import Any, Protocol
 
 import pydantic_core
 
-__all__ = ["PlannedRoute", "route_reply", "route_tail", "stamp_json"]
+__all__ = ["PlannedRoute", "planned_part", "route_json", "stamp_json"]
 
 
 class PlannedRoute(Protocol):
-    """What :func:`route_tail` reads (a :class:`planner.search.PlanResult` has it)."""
+    """What :func:`planned_part` reads (a :class:`planner.search.PlanResult` has it)."""
 
     @property
     def algorithm(self) -> str: ...
@@ -48,7 +48,7 @@ class PlannedRoute(Protocol):
     def plan_ms(self) -> float: ...
 
 
-def route_tail(result: PlannedRoute) -> bytes:
+def planned_part(result: PlannedRoute) -> bytes:
     """The JSON members ``"algorithm": ... "plan_ms": ...`` of a Route, without braces.
 
     Raises
@@ -81,22 +81,30 @@ def stamp_json(stamp: datetime) -> str:
     return text[:-6] + "Z" if text.endswith("+00:00") else text
 
 
-def route_reply(*, sender: str, seq: int, stamp: datetime, request_id: str,
-                terrain_version: str, tail: bytes, cache_hit: bool) -> bytes:
-    """The JSON of the Route answering request ``request_id`` (route id ``rq-<id>``).
+def route_json(*, sender: str, seq: int, stamp: datetime, route_id: str, revision: int,
+               terrain_version: str, planned: bytes, cache_hit: bool,
+               request_id: str | None = None, task_id: str | None = None,
+               truck_id: str | None = None, leg: str | None = None) -> bytes:
+    """The JSON of a Route: these fields around its :func:`planned_part`.
+
+    A route request's reply has ``route_id = "rq-<request_id>"`` and revision 1;
+    a task leg's names the task, truck and leg.
 
     >>> from types import SimpleNamespace as NS
     >>> r = NS(algorithm="astar", profile="loaded", optimal=True, waypoints=((0.0, 0.0, 1.0),),
     ...        length_m=0.0, cost=0.0, eta_s=0.0, max_grade_pct=0.0, nodes_expanded=1,
     ...        plan_ms=0.1)
-    >>> body = route_reply(sender="d1", seq=7, stamp=datetime(2026, 1, 2, tzinfo=UTC),
-    ...                    request_id="r1", terrain_version="ab12", tail=route_tail(r),
-    ...                    cache_hit=True)
+    >>> body = route_json(sender="d1", seq=7, stamp=datetime(2026, 1, 2, tzinfo=UTC),
+    ...                   route_id="rq-r1", revision=1, request_id="r1",
+    ...                   terrain_version="ab12", planned=planned_part(r), cache_hit=True)
     >>> body[:83]
     b'{"schema_version":1,"header":{"sender":"d1","seq":7,"stamp":"2026-01-02T00:00:00Z"}'
     """
+    ids = "".join(f'"{name}":"{value}",' for name, value in (
+        ("request_id", request_id), ("task_id", task_id), ("truck_id", truck_id), ("leg", leg))
+        if value is not None)
     head = (f'{{"schema_version":1,"header":{{"sender":"{sender}","seq":{seq},'
-            f'"stamp":"{stamp_json(stamp)}"}},"route_id":"rq-{request_id}","revision":1,'
-            f'"request_id":"{request_id}","terrain_version":"{terrain_version}",')
-    return b"".join((head.encode(), tail,
+            f'"stamp":"{stamp_json(stamp)}"}},"route_id":"{route_id}","revision":{revision},'
+            f'{ids}"terrain_version":"{terrain_version}",')
+    return b"".join((head.encode(), planned,
                      b',"cache_hit":true}' if cache_hit else b',"cache_hit":false}'))

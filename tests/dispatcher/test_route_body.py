@@ -12,7 +12,7 @@ from datetime import UTC, datetime, timedelta, timezone
 import pytest
 
 from dispatcher.protocol import Header, Route, decode, encode
-from dispatcher.protocol.route_body import route_reply, route_tail, stamp_json
+from dispatcher.protocol.route_body import planned_part, route_json, stamp_json
 from dispatcher.site import builtin_site
 from planner import PlanResult, plan
 
@@ -40,10 +40,31 @@ def test_route_reply_is_the_pydantic_encoding(pair: tuple[str, str], hit: bool,
     t = SITE.terrain
     r = plan(t, t.locations[pair[0]], t.locations[pair[1]], SITE.profile("loaded"),
              SITE.planner.options())
-    body = route_reply(sender="d-1.a", seq=42, stamp=stamp, request_id="req_7:x",
-                       terrain_version=t.version, tail=route_tail(r), cache_hit=hit)
+    body = route_json(sender="d-1.a", seq=42, stamp=stamp, route_id="rq-req_7:x", revision=1,
+                      request_id="req_7:x", terrain_version=t.version, planned=planned_part(r),
+                      cache_hit=hit)
     want = pydantic_route(r, sender="d-1.a", seq=42, stamp=stamp, request_id="req_7:x",
                           version=t.version, hit=hit)
+    assert body == encode(want)
+    assert decode(Route, body) == want
+
+
+@pytest.mark.parametrize("leg", ["to_origin", "haul"])
+@pytest.mark.parametrize("revision", [1, 3])
+def test_a_task_leg_is_the_pydantic_encoding(leg: str, revision: int) -> None:
+    t = SITE.terrain
+    r = plan(t, t.locations["shovel-1"], t.locations["crusher"], SITE.profile("loaded"),
+             SITE.planner.options())
+    stamp = datetime(2026, 12, 14, 19, 1, 6, 5, tzinfo=UTC)
+    body = route_json(sender="d1", seq=3, stamp=stamp, route_id=f"t-9.{leg}", revision=revision,
+                      task_id="t-9", truck_id="truck-2", leg=leg, terrain_version=t.version,
+                      planned=planned_part(r), cache_hit=False)
+    want = Route(header=Header(sender="d1", seq=3, stamp=stamp), route_id=f"t-9.{leg}",
+                 revision=revision, task_id="t-9", truck_id="truck-2", leg=leg,  # type: ignore[arg-type]
+                 terrain_version=t.version, algorithm=r.algorithm, profile=r.profile,
+                 optimal=r.optimal, waypoints=r.waypoints, length_m=r.length_m, cost=r.cost,
+                 eta_s=r.eta_s, max_grade_pct=r.max_grade_pct, nodes_expanded=r.nodes_expanded,
+                 plan_ms=r.plan_ms)
     assert body == encode(want)
     assert decode(Route, body) == want
 
@@ -54,13 +75,13 @@ def test_stamp_json_is_utc_with_z() -> None:
     assert f'"{stamp_json(stamp)}"'.encode() in encode(Header(sender="s", seq=0, stamp=stamp))
 
 
-def test_route_tail_refuses_what_json_cannot_carry() -> None:
+def test_planned_part_refuses_what_json_cannot_carry() -> None:
     t = SITE.terrain
     r = plan(t, t.locations["park"], t.locations["crusher"], SITE.profile("loaded"),
              SITE.planner.options())
     with pytest.raises(ValueError, match="waypoint"):
-        route_tail(replace(r, waypoints=((0.0, float("nan"), 1.0),)))
+        planned_part(replace(r, waypoints=((0.0, float("nan"), 1.0),)))
     with pytest.raises(ValueError, match="eta_s"):
-        route_tail(replace(r, eta_s=float("inf")))
+        planned_part(replace(r, eta_s=float("inf")))
     with pytest.raises(ValueError, match="at least one waypoint"):
-        route_tail(replace(r, waypoints=()))
+        planned_part(replace(r, waypoints=()))

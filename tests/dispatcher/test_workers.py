@@ -24,7 +24,7 @@ import pytest
 
 from dispatcher.pool import PlanJob, PlannerPool, PlanOutcome, ProcessPool, ThreadPool
 from dispatcher.protocol import ErrorCode
-from dispatcher.protocol.route_body import route_tail
+from dispatcher.protocol.route_body import planned_part
 from planner import PlanOptions, Terrain, VehicleProfile, plan
 from planner.search import ALGORITHMS
 from planner.synthetic import builtin_terrain
@@ -149,18 +149,18 @@ def test_every_route_comes_encoded_with_its_result(make_pool: PoolFactory,
     for j in jobs:
         pool.submit(j, got)
     for outcome in got.wait(len(jobs)):
-        assert outcome.result is not None and outcome.route_tail is not None
+        assert outcome.result is not None and outcome.planned_json is not None
         # an independent encode of the same route: pydantic's Route, its planned part
-        route = json.loads(b"{" + outcome.route_tail + b"}")
+        route = json.loads(b"{" + outcome.planned_json + b"}")
         assert route["waypoints"] == [list(w) for w in outcome.result.waypoints]
         assert route["eta_s"] == outcome.result.eta_s
-        assert outcome.route_tail == route_tail(outcome.result)
+        assert outcome.planned_json == planned_part(outcome.result)
     # no route, no encoding
     other = make_pool(walled, workers=1)
     failed = Collector()
     other.submit(job(walled, 99, "west", "east"), failed)
     (o,) = failed.wait(1)
-    assert o.error is not None and o.result is None and o.route_tail is None
+    assert o.error is not None and o.result is None and o.planned_json is None
 
 
 def test_errors_map_to_protocol_codes(make_pool: PoolFactory, walled: Terrain):

@@ -1,0 +1,514 @@
+"""The task book: haul tasks, their legs and the trucks, on the control thread only.
+
+A task goes ``accepted`` -> ``planned`` -> ``assigned`` -> ``in_progress`` ->
+``done`` (its load dumped: the truck's first idle state after the haul leg's
+TripReport), or ``failed`` with an :class:`~dispatcher.protocol.Error`. Both
+legs (the truck's position to the origin, empty; the haul, loaded) are
+planned before either is published. A terrain update re-plans the legs it
+touches (:meth:`TaskBook.replan_crossing`); a re-planned leg keeps its
+``route_id`` with the next ``revision``.
+
+Who handles what with several dispatchers is :mod:`dispatcher.service.ownership`;
+which truck gets an unnamed task is :mod:`dispatcher.service.assign`. Both
+are pure; this module carries their decisions out.
+
+Task legs are looked up in the route cache before they are planned (a shift
+repeats the same few legs), so a leg can be published without a search.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import ValidationError
+
+from dispatcher.errors import BadRequest, Conflict, Overloaded, to_error
+from dispatcher.metrics import DispatcherMetrics
+from dispatcher.pool import PlanOutcome
+from dispatcher.protocol import (
+    Error,
+    ErrorCode,
+    HaulTask,
+    Keys,
+    TaskState,
+    TaskStatus,
+    TripReport,
+    TruckState,
+    check_id,
+    decode,
+    encode,
+)
+from dispatcher.protocol.route_body import planned_part, route_json
+from dispatcher.route_cache import RouteCache
+from dispatcher.service import assign
+from dispatcher.service.ownership import task_owner, truck_owner
+from dispatcher.service.planning import Headers, Planning
+from dispatcher.service.points import cell_of_point
+from dispatcher.service.terrain import TerrainVersions, crosses
+from dispatcher.transport import Bus
+from planner import Cell, Terrain, VehicleProfile
+
+__all__ = ["TaskBook"]
+
+log = logging.getLogger(__name__)
+
+Post = Callable[[str, tuple[Any, ...]], None]
+"""``post(kind, args)``: hand work to the control thread (from a pool thread)."""
+
+_LIVE: tuple[TaskState, ...] = ("planned", "assigned", "in_progress")
+
+
+@dataclass(eq=False)
+class _Leg:
+    """One route of a task, kept to re-plan it when the terrain changes."""
+
+    route_id: str
+    task_id: str
+    truck_id: str
+    leg: str
+    goal: Cell
+    profile: VehicleProfile
+    revision: int = 0  # of the latest published (or ready) route; 0: none yet
+    eta_s: float = 0.0
+    terrain_version: str = ""
+    cells: NDArray[np.int64] | None = None
+    done: bool = False
+    start: Cell | None = None  # where its latest plan started
+    message: bytes = b""  # the latest Route, encoded
+
+
+@dataclass(eq=False)
+class _Task:
+    task: HaulTask
+    content: str
+    status: TaskState = "accepted"
+    truck_id: str | None = None
+    legs: list[_Leg] = field(default_factory=list)
+    error: Error | None = None
+    eta_s: float | None = None
+    hauled: bool = False  # the haul leg's TripReport came: done once the truck is idle again
+
+
+@dataclass(eq=False)
+class _Truck:
+    truck_id: str
+    start: str
+    alive: bool = False
+    was_alive: bool = False
+    state: TruckState | None = None
+    task_id: str | None = None  # a task of this dispatcher (or a candidate reservation)
+    # a task another dispatcher gave it (seen in its statuses or in the truck's own state);
+    # ``foreign_started``: the truck has reported working on it, so an idle report ends it
+    foreign_task: str | None = None
+    foreign_started: bool = False
+
+    @property
+    def offline(self) -> bool:
+        """Seen alive once, and its token has gone since."""
+        return self.was_alive and not self.alive
+
+
+class TaskBook:
+    """Tasks, legs and trucks of one dispatcher; every method runs on the control thread."""
+
+    def __init__(self, *, dispatcher_id: str, bus: Bus, keys: Keys, planning: Planning,
+                 terrains: TerrainVersions, cache: RouteCache, metrics: DispatcherMetrics,
+                 headers: Headers, post: Post) -> None:
+        self.me = dispatcher_id
+        self.bus = bus
+        self.keys = keys
+        self.planning = planning
+        self.site = planning.site
+        self.terrains = terrains
+        self.cache = cache
+        self.metrics = metrics
+        self.headers = headers
+        self.post = post
+        self._tasks: dict[str, _Task] = {}
+        self._pending: list[str] = []  # tasks waiting for a free truck, oldest first
+        self._trucks = {t.truck_id: _Truck(t.truck_id, t.start) for t in self.site.fleet}
+        self._dispatchers: set[str] = {dispatcher_id}
+        self._foreign_tasks: dict[str, str] = {}  # task id -> the other dispatcher holding it
+
+    # -- what the metrics read --------------------------------------------------------------
+    def trucks_alive(self) -> int:
+        return sum(t.alive for t in list(self._trucks.values()))
+
+    def tasks_active(self) -> int:
+        return sum(r.status in ("accepted", *_LIVE) for r in list(self._tasks.values()))
+
+    def used_versions(self) -> set[str]:
+        """Terrain versions that the routes of live tasks name."""
+        return {leg.terrain_version for rec in self._tasks.values() if rec.status in _LIVE
+                for leg in rec.legs if leg.revision}
+
+    # -- ownership ------------------------------------------------------------------------
+    def _owns_truck(self, truck_id: str) -> bool:
+        return truck_owner(truck_id, self._dispatchers) == self.me
+
+    # -- haul tasks -----------------------------------------------------------------------
+    def on_task(self, key: str, payload: bytes) -> None:
+        key_id = key.rsplit("/", 1)[-1]
+        task: HaulTask | None = None
+        problem: Exception | None = None
+        try:
+            task = decode(HaulTask, payload)
+            if task.task_id != key_id:
+                raise BadRequest(f"task_id {task.task_id!r} differs from the key's {key_id!r}",
+                                 field="task_id")
+        except (ValidationError, BadRequest, ValueError) as exc:
+            task, problem = None, exc
+        if key_id not in self._tasks:  # the dispatcher holding a task answers its repeats
+            owner = task_owner(key_id, task.truck_id if task else None, self._trucks,
+                               self._dispatchers)
+            if owner != self.me:
+                return
+            if self._foreign_tasks.get(key_id) in self._dispatchers:
+                return  # another alive dispatcher holds it (taken before a membership change)
+        try:
+            check_id(key_id, "task_id")
+        except ValueError as exc:  # no status key can be built for it: count and drop
+            self._count_error(to_error(BadRequest(str(exc), field="task_id")))
+            log.info("task on key %s dropped: %s", key, exc)
+            return
+        if task is None:
+            assert problem is not None
+            self._refuse(key_id, to_error(problem))
+            return
+        known = self._tasks.get(task.task_id)
+        if known is not None:
+            if known.content == task.content_key():
+                self.metrics.request("task", "repeat")
+            else:
+                self._refuse(task.task_id, to_error(Conflict(
+                    f"task {task.task_id!r} exists with different content; the original "
+                    f"stands (status {known.status})", field="task_id")))
+            self._publish_status(known)
+            return
+        rec = _Task(task=task, content=task.content_key())
+        self._tasks[task.task_id] = rec
+        self.metrics.request("task", "accepted")
+        self._publish_status(rec)
+        try:
+            terrain = self.terrains.current
+            cell_of_point(terrain, task.origin, field="origin")
+            cell_of_point(terrain, task.destination, field="destination")
+            if task.truck_id is None:
+                self._pending.append(task.task_id)
+                self.dispatch_pending()
+                return
+            truck = self._trucks.get(task.truck_id)
+            if truck is None:
+                raise BadRequest(f"unknown truck {task.truck_id!r}; the fleet is "
+                                 f"{', '.join(sorted(self._trucks))}", field="truck_id")
+            busy = truck.task_id or truck.foreign_task
+            if busy is not None or truck.offline:
+                why = f"busy with task {busy}" if busy else "offline"
+                raise Conflict(f"truck {truck.truck_id} is {why}", field="truck_id")
+            self._assign(rec, truck)
+        except Exception as exc:
+            self._fail(rec, to_error(exc, context=f"task {task.task_id}"))
+
+    def dispatch_pending(self) -> None:
+        """Offer the next waiting task to every free truck: plan each one's way to the origin."""
+        if not self._pending:
+            return
+        free = [t for t in self._trucks.values() if assign.is_free(t, self._owns_truck)]
+        if not free:
+            return
+        task_id = assign.next_task(self._pending, {tid: self._tasks[tid].task.priority
+                                                   for tid in self._pending})
+        assert task_id is not None
+        rec = self._tasks[task_id]
+        try:
+            self.planning.admit(len(free))
+        except Overloaded as exc:
+            self._fail(rec, to_error(exc))
+            return
+        terrain = self.terrains.current
+        origin = cell_of_point(terrain, rec.task.origin, field="origin")
+        options = self.planning.options()
+        answers: dict[str, PlanOutcome] = {}
+        lock = threading.Lock()
+
+        def collect(truck_id: str) -> Callable[[PlanOutcome], None]:
+            def done(outcome: PlanOutcome) -> None:  # on a pool thread
+                with lock:
+                    answers[truck_id] = outcome
+                    complete = len(answers) == len(free)
+                if complete:
+                    self.post("candidates", (task_id, dict(answers)))
+            return done
+
+        rec.status = "accepted"
+        for truck in free:
+            truck.task_id = task_id  # reserved while candidates are planned
+            self.planning.submit(terrain, self._truck_cell(truck), origin,
+                                 self.site.profile_for(truck.truck_id, loaded=False), options,
+                                 collect(truck.truck_id))
+
+    def on_candidates(self, task_id: str, answers: dict[str, PlanOutcome]) -> None:
+        rec = self._tasks[task_id]
+        for truck_id in answers:
+            if self._trucks[truck_id].task_id == task_id:
+                self._trucks[truck_id].task_id = None
+        etas: dict[str, float | Error] = {
+            t: (o.result.eta_s if o.result is not None else
+                o.error or Error(code=ErrorCode.INTERNAL, message="no result"))
+            for t, o in answers.items()}
+        decision = assign.choose(
+            etas, lambda t: assign.is_free(self._trucks[t], self._owns_truck))
+        if isinstance(decision, assign.Retry):
+            self._pending.insert(0, task_id)
+        elif isinstance(decision, assign.Fail):
+            self._fail(rec, decision.error)
+        else:
+            try:
+                self._assign(rec, self._trucks[decision.truck_id])
+            except Exception as exc:  # e.g. overloaded: fail it, as the named-truck path does
+                self._fail(rec, to_error(exc, context=f"task {task_id}"))
+        self.dispatch_pending()
+
+    def _assign(self, rec: _Task, truck: _Truck) -> None:
+        """Plan both legs for ``truck``: its position to the origin (empty), then the haul."""
+        self.planning.admit(2)
+        task = rec.task
+        truck.task_id = task.task_id
+        rec.truck_id = truck.truck_id
+        terrain = self.terrains.current
+        origin = cell_of_point(terrain, task.origin, field="origin")
+        destination = cell_of_point(terrain, task.destination, field="destination")
+        rec.legs = [
+            _Leg(f"{task.task_id}.to_origin", task.task_id, truck.truck_id, "to_origin", origin,
+                 self.site.profile_for(truck.truck_id, loaded=False)),
+            _Leg(f"{task.task_id}.haul", task.task_id, truck.truck_id, "haul", destination,
+                 self.site.profile_for(truck.truck_id, loaded=True)),
+        ]
+        for leg, start in zip(rec.legs, [self._truck_cell(truck), origin], strict=True):
+            self._plan_leg(leg, start)
+
+    # -- legs -----------------------------------------------------------------------------
+    def _plan_leg(self, leg: _Leg, start: Cell) -> None:
+        """Plan ``leg`` from ``start`` on the current terrain: from the cache, or by the pool."""
+        terrain = self.terrains.current
+        leg.start = start
+        options = self.planning.options()
+        key = RouteCache.key(terrain.version, start, leg.goal, leg.profile, options)
+        cached = self.cache.lookup(key)
+        if cached is not None:
+            result, planned = cached
+            self.on_planned(leg, terrain, PlanOutcome(
+                0, result, None, 0.0, 0.0, "cache",
+                planned if planned is not None else planned_part(result)), cached=True)
+            return
+        self.planning.submit(terrain, start, leg.goal, leg.profile, options,
+                             lambda outcome: self.post("planned", (leg, terrain, outcome)))
+
+    def on_planned(self, leg: _Leg, terrain: Terrain, outcome: PlanOutcome,
+                   cached: bool = False) -> None:
+        rec = self._tasks.get(leg.task_id)
+        if rec is None or rec.status in ("failed", "done") or rec.truck_id != leg.truck_id:
+            return
+        if terrain.version != self.terrains.current.version and leg.start is not None:
+            self._plan_leg(leg, leg.start)  # planned on a version replaced meanwhile: again
+            return
+        result = outcome.result
+        if outcome.error is not None or result is None or outcome.planned_json is None:
+            self._fail(rec, outcome.error or Error(code=ErrorCode.INTERNAL, message="no result"))
+            return
+        if not cached:
+            self.metrics.plan_done(result.plan_ms, result.nodes_expanded)
+            assert leg.start is not None
+            self.cache.put(RouteCache.key(terrain.version, leg.start, leg.goal, leg.profile,
+                                          self.planning.options()),
+                           result, outcome.planned_json)
+        leg.revision += 1
+        leg.eta_s, leg.terrain_version = result.eta_s, terrain.version
+        leg.cells = np.asarray(result.cells, dtype=np.int64)
+        sender, seq, stamp = self.headers.next_fields()
+        leg.message = route_json(
+            sender=sender, seq=seq, stamp=stamp, route_id=leg.route_id, revision=leg.revision,
+            task_id=leg.task_id, truck_id=leg.truck_id, leg=leg.leg,
+            terrain_version=terrain.version, planned=outcome.planned_json, cache_hit=cached)
+        self.terrains.hold(terrain)
+        if leg.revision > 1:
+            self._publish_route(leg)
+        elif all(each.revision for each in rec.legs):  # both first plans: publish the task
+            rec.status = "planned"
+            rec.eta_s = sum(each.eta_s for each in rec.legs)
+            self._publish_status(rec)
+            for each in rec.legs:
+                self._publish_route(each)
+            rec.status = "assigned"
+            self._publish_status(rec)
+        self.terrains.release(self.used_versions())
+
+    def replan_crossing(self, touched: NDArray[np.bool_]) -> None:
+        """Plan again every unfinished leg whose route passes a ``touched`` cell."""
+        for rec in self._tasks.values():
+            if rec.status not in _LIVE or rec.truck_id is None:
+                continue
+            truck = self._trucks[rec.truck_id]
+            for i, leg in enumerate(rec.legs):
+                if leg.done or leg.cells is None or not crosses(leg.cells, touched):
+                    continue
+                on_it = truck.state is not None and truck.state.route_id == leg.route_id
+                start = self._truck_cell(truck) if on_it or i == 0 else rec.legs[i - 1].goal
+                self._plan_leg(leg, start)
+
+    # -- what trucks report ----------------------------------------------------------------
+    def on_state(self, key: str, payload: bytes) -> None:
+        state = decode(TruckState, payload)
+        truck = self._trucks.get(state.truck_id)
+        if truck is None:
+            self.metrics.request("state", "unknown_truck")
+            return
+        # a position off the map would make every plan from this truck fail: refuse it here
+        self.terrains.current.cell_of_world(state.x, state.y, field="truck_state")
+        was_new = truck.state is None
+        truck.state = state
+        freed = self._note_foreign_state(truck, state)
+        rec = self._tasks.get(state.task_id) if state.task_id else None
+        if (rec is not None and rec.status == "assigned" and rec.truck_id == state.truck_id
+                and state.status != "idle"):
+            rec.status = "in_progress"
+            self._publish_status(rec)
+        mine = self._tasks.get(truck.task_id) if truck.task_id else None
+        if mine is not None and mine.hauled and state.done_with(mine.task.task_id):
+            self._finish(mine)
+        elif was_new or freed:
+            self.dispatch_pending()
+
+    def on_trip(self, key: str, payload: bytes) -> None:
+        trip = decode(TripReport, payload)
+        rec = self._tasks.get(trip.task_id) if trip.task_id else None
+        if rec is None or rec.truck_id != trip.truck_id:
+            self.metrics.request("trip", "unknown_task")
+            return
+        for leg in rec.legs:
+            if leg.route_id == trip.route_id:
+                leg.done = True
+        if trip.leg == "haul" and rec.status not in ("failed", "done"):
+            rec.hauled = True  # at the dump: done once the truck reports it has dumped
+            truck = self._trucks[trip.truck_id]
+            if truck.state is not None and truck.state.header.seq > trip.header.seq \
+                    and truck.state.done_with(rec.task.task_id):
+                self._finish(rec)  # the idle report overtook the trip report
+
+    def on_truck_alive(self, key: str, alive: bool) -> None:
+        truck = self._trucks.get(key.rsplit("/", 1)[-1])
+        if truck is None:
+            return
+        truck.alive = alive
+        truck.was_alive |= alive
+        if alive:
+            self.dispatch_pending()
+        else:
+            log.info("truck %s offline", truck.truck_id)
+
+    # -- other dispatchers ------------------------------------------------------------------
+    def on_status(self, key: str, payload: bytes) -> None:
+        """Another dispatcher's task status: which truck it gave a task, and when that ended."""
+        try:
+            status = decode(TaskStatus, payload)
+        except ValidationError:  # not ours to refuse: whoever sent it is no dispatcher
+            log.debug("task status on %s ignored: not a TaskStatus", key)
+            return
+        if status.header.sender == self.me or status.task_id in self._tasks:
+            return
+        if status.status != "failed" or status.truck_id is not None:  # not a refused message
+            self._foreign_tasks.setdefault(status.task_id, status.header.sender)
+        truck = self._trucks.get(status.truck_id or "")
+        if truck is None:
+            return
+        if status.status in ("assigned", "in_progress"):
+            if truck.foreign_task != status.task_id:
+                truck.foreign_task, truck.foreign_started = status.task_id, False
+        elif status.status in ("done", "failed") and truck.foreign_task == status.task_id:
+            truck.foreign_task, truck.foreign_started = None, False
+            self.dispatch_pending()
+
+    def on_dispatcher_alive(self, key: str, alive: bool) -> None:
+        other = key.rsplit("/", 1)[-1]
+        before = sorted(self._dispatchers)
+        if alive:
+            self._dispatchers.add(other)
+        elif other != self.me:
+            self._dispatchers.discard(other)
+        if sorted(self._dispatchers) == before:
+            return
+        log.info("dispatchers alive: %s; this one owns %d trucks",
+                 ", ".join(sorted(self._dispatchers)), sum(map(self._owns_truck, self._trucks)))
+        # tell a newcomer (or a new owner) which trucks this one keeps busy
+        for rec in self._tasks.values():
+            if rec.status in ("assigned", "in_progress"):
+                self._publish_status(rec)
+        self.dispatch_pending()  # trucks it has just taken over may be free
+
+    def _note_foreign_state(self, truck: _Truck, state: TruckState) -> bool:
+        """Track a task another dispatcher gave ``truck`` from its state; True once it ended."""
+        if state.task_id is not None and state.task_id not in self._tasks:
+            truck.foreign_task, truck.foreign_started = state.task_id, True
+            return False
+        if truck.foreign_task is not None and truck.foreign_started \
+                and state.done_with(truck.foreign_task):
+            truck.foreign_task, truck.foreign_started = None, False
+            return True
+        return False
+
+    # -- outcomes -------------------------------------------------------------------------
+    def _finish(self, rec: _Task) -> None:
+        """The task's load is dumped: ``done``, and its truck is free."""
+        rec.status = "done"
+        self._release_truck(rec)
+        self._publish_status(rec)
+        self.terrains.release(self.used_versions())
+        self.dispatch_pending()
+
+    def _fail(self, rec: _Task, error: Error) -> None:
+        rec.status, rec.error = "failed", error
+        self._count_error(error)
+        self._release_truck(rec)
+        self._publish_status(rec)
+        log.info("task %s failed: %s %s", rec.task.task_id, error.code.value, error.message)
+
+    def _refuse(self, task_id: str, error: Error) -> None:
+        """A failed status for a task message that was not taken (no task record)."""
+        self._count_error(error)
+        self.bus.put(self.keys.task_status(task_id), encode(TaskStatus(
+            header=self.headers.next(), task_id=task_id, status="failed", error=error)))
+
+    def _release_truck(self, rec: _Task) -> None:
+        truck = self._trucks.get(rec.truck_id) if rec.truck_id is not None else None
+        if truck is not None and truck.task_id == rec.task.task_id:
+            truck.task_id = None
+
+    def _count_error(self, error: Error) -> None:
+        self.metrics.request("task", error.code.value)
+        self.metrics.error(error.code.value)
+
+    def _publish_status(self, rec: _Task) -> None:
+        status = TaskStatus(header=self.headers.next(), task_id=rec.task.task_id,
+                            status=rec.status, truck_id=rec.truck_id,
+                            route_ids=tuple(leg.route_id for leg in rec.legs if leg.revision),
+                            eta_s=rec.eta_s, error=rec.error)
+        self.bus.put(self.keys.task_status(rec.task.task_id), encode(status))
+
+    def _publish_route(self, leg: _Leg) -> None:
+        self.bus.put(self.keys.truck_route(leg.truck_id), leg.message)
+        self.metrics.route_published()
+        log.info("route %s rev %d -> %s (task %s, terrain %s)", leg.route_id, leg.revision,
+                 leg.truck_id, leg.task_id, leg.terrain_version)
+
+    def _truck_cell(self, truck: _Truck) -> Cell:
+        terrain = self.terrains.current
+        if truck.state is not None:
+            return terrain.cell_of_world(truck.state.x, truck.state.y, field="truck")
+        return terrain.cell_of_location(truck.start, field="truck")
+
