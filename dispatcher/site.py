@@ -4,15 +4,14 @@
 (``deploy/sites/demo.toml`` is the demo written out). Errors::
 
     SiteError (ValueError)     a site file or a Site is unusable; the message starts
-                               with the file and names the key
+                               with "site file <path>:" and names the key (fleet[2].profile)
     BadRequest (dispatcher.errors)   Site.profile / Site.truck with an unknown name
-    UnknownLocation, OutOfBounds (planner.errors)
-                               Site.resolve with a point the terrain does not have
 
 The site file
 -------------
 Every table but ``[terrain]`` is optional. Unknown tables and keys are
-errors, so a typo never passes silently::
+errors, so a typo never passes silently; each table is a pydantic model below
+(``_SiteFile`` and the models of its keys), whose fields say what a key takes::
 
     name = "demo"                  # the site id in key expressions; default the file's stem
 
@@ -41,8 +40,9 @@ errors, so a typo never passes silently::
     profile = "default"            # "default" or a profile name
 
     # [fleet]                      # ... or a numbered fleet
-    # count = 12                   # ids prefix + 1 .. prefix + count
+    # count = 12                   # ids prefix + first .. prefix + (first + count - 1)
     # prefix = "truck-"
+    # first = 1
     # start = "park"
     # payload_t = 220.0
     # profile = "default"
@@ -69,20 +69,33 @@ from __future__ import annotations
 
 import math
 import os
+import reprlib
 import tomllib
-from collections.abc import Mapping
-from dataclasses import dataclass, field, fields, replace
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Literal
+from typing import Annotated, Any, Literal, Self
+
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from dispatcher.errors import BadRequest
 from dispatcher.protocol import check_id
 from planner.errors import PlannerError
 from planner.loaders import load_terrain
-from planner.search import ALGORITHMS, HEURISTICS, PlanOptions
+from planner.search import Algorithm, PlanOptions
 from planner.synthetic import SITES, build_open_pit, builtin_terrain
-from planner.terrain import Cell, Terrain
+from planner.terrain import Terrain
 from planner.vehicle import VehicleProfile
 
 __all__ = [
@@ -97,8 +110,9 @@ __all__ = [
 ]
 
 DEFAULT_PROFILE = "default"
-MIN_EXPANSION_BUDGET = 2_000_000  # the least default search budget, in expansions
 """``TruckSpec.profile`` of a truck that uses the site's ``loaded`` / ``empty`` profiles."""
+MIN_EXPANSION_BUDGET = 2_000_000
+"""The least default search budget, in expansions (see :meth:`PlannerDefaults.expansion_budget`)."""
 
 _DEMO_FLEET = 12
 _DEMO_START = "park"
@@ -327,16 +341,176 @@ def builtin_site(name: str = "demo") -> Site:
                 profiles={"loaded": loaded, "empty": loaded.empty()}, fleet=fleet)
 
 
-# -- site files ----------------------------------------------------------------------------
-_PROFILE_FIELDS = tuple(f.name for f in fields(VehicleProfile) if f.name not in ("name", "loaded"))
-_SYNTHETIC_KEYS = ("size", "cell_size", "seed", "bench_height_m", "ramp_grade", "ramp_width_m",
-                   "face_angle_deg", "obstacles", "grade_limit")
-_TOP_KEYS = ("name", "terrain", "locations", "truck", "profiles", "fleet", "planner", "shift")
-_FLEET_ENTRY_KEYS = ("truck_id", "start", "payload_t", "profile")
-_FLEET_TABLE_KEYS = ("count", "prefix", "first", "start", "payload_t", "profile")
-_PLANNER_KEYS = tuple(f.name for f in fields(PlannerDefaults))
+# -- site files: one model per table --------------------------------------------------------
+def _form(value: object) -> str | None:
+    """The tag of a TOML value's form, for the unions of a key that takes two forms."""
+    return {dict: "table", list: "array", int: "number", float: "number"}.get(type(value))
 
 
+def _either(expected: str, tag: Callable[[Any], str | None] = _form) -> Discriminator:
+    """Pick a union's member by the value's form; a value of no member's form is ``expected``."""
+    return Discriminator(tag, custom_error_type="form",
+                         custom_error_message=f"should be {expected}")
+
+
+def _valid_id(what: str) -> AfterValidator:
+    return AfterValidator(lambda v: check_id(v, what))
+
+
+def _builtin(name: str) -> str:
+    if name not in SITES:
+        raise ValueError(f"unknown built-in terrain {name!r}; built-in: {', '.join(sorted(SITES))}")
+    return name
+
+
+def _profile_name(name: str) -> str:
+    if name == DEFAULT_PROFILE:
+        raise ValueError(f"{DEFAULT_PROFILE!r} names the loaded/empty pair; define "
+                         f"[profiles.loaded] or [truck] instead")
+    return check_id(name, "profile name")
+
+
+_Positive = Annotated[float, Field(gt=0)]
+_NonNegative = Annotated[float, Field(ge=0)]
+_PositiveInt = Annotated[int, Field(gt=0)]
+_Count = Annotated[int, Field(ge=0)]
+_Text = Annotated[str, Field(min_length=1)]
+
+
+class _Table(BaseModel):
+    """A table of a site file: TOML's own types (no "1" for 1), finite numbers, known keys."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _known_keys(cls, data: Any) -> Any:
+        # extra="forbid" would say "extra inputs are not permitted"; this names the allowed keys
+        unknown = [k for k in data if k not in cls.model_fields] if isinstance(data, dict) else []
+        if unknown:
+            raise ValueError(f"unknown key {unknown[0]!r}; allowed: {', '.join(cls.model_fields)}")
+        return data
+
+
+class _Truck(_Table):
+    """``[truck]``: :class:`VehicleProfile` fields and ranges; unset ones keep its defaults."""
+
+    empty_mass_kg: _Positive | None = None
+    payload_kg: _NonNegative | None = None
+    power_w: _Positive | None = None
+    efficiency: Annotated[float, Field(gt=0, le=1)] | None = None
+    rolling_resistance: _Positive | None = None
+    top_speed_mps: _Positive | None = None
+    grade_limit: Annotated[float, Field(gt=0, lt=1)] | None = None
+
+
+class _Profile(_Truck):
+    """``[profiles.NAME]``: over ``[truck]``; ``loaded`` is by default ``NAME != "empty"``."""
+
+    loaded: bool | None = None
+
+
+class _Synthetic(_Table):
+    """``[terrain.synthetic]``: keywords of :func:`~planner.synthetic.build_open_pit`."""
+
+    size: Annotated[Annotated[_PositiveInt, Tag("number")]
+                    | Annotated[list[_PositiveInt], Field(min_length=2, max_length=2),
+                                Tag("array")], _either("n or [rows, cols]")] | None = None
+    cell_size: _Positive | None = None
+    seed: _Count | None = None
+    bench_height_m: _Positive | None = None
+    ramp_grade: Annotated[float, Field(gt=0, lt=1)] | None = None
+    ramp_width_m: _Positive | None = None
+    face_angle_deg: Annotated[float, Field(gt=0, lt=90)] | None = None
+    obstacles: _Count | None = None
+    grade_limit: _Positive | None = None
+
+
+class _TerrainSource(_Table):
+    """``[terrain]``: exactly one of a built-in terrain, a terrain file or a synthetic pit."""
+
+    builtin: Annotated[str, AfterValidator(_builtin)] | None = None
+    file: _Text | None = None
+    cell_size: _Positive | None = None
+    synthetic: _Synthetic | None = None
+
+    @model_validator(mode="after")
+    def _one_source(self) -> Self:
+        forms = [k for k in ("builtin", "file", "synthetic") if getattr(self, k) is not None]
+        if len(forms) != 1:
+            raise ValueError("give exactly one of 'builtin', 'file' or a [terrain.synthetic] "
+                             "table" + (f" (found {', '.join(forms)})" if forms else ""))
+        if self.cell_size is not None and self.file is None:
+            raise ValueError(f"cell_size goes with file, not with {forms[0]}")
+        return self
+
+
+class _Trucks(_Table):
+    """What a ``[[fleet]]`` entry and a numbered ``[fleet]`` share."""
+
+    start: _Text
+    payload_t: _NonNegative | None = None
+    profile: _Text = DEFAULT_PROFILE
+
+
+class _FleetEntry(_Trucks):
+    """One ``[[fleet]]`` entry."""
+
+    truck_id: Annotated[str, _valid_id("truck_id")]
+
+
+class _NumberedFleet(_Trucks):
+    """A ``[fleet]`` table: ``count`` trucks ``prefix + first`` onwards."""
+
+    count: _Count
+    prefix: _Text = "truck-"
+    first: _Count = 1
+
+
+class _Planner(_Table):
+    """``[planner]``: :class:`PlannerDefaults` fields; unset ones keep its defaults."""
+
+    algorithm: Algorithm | None = None
+    alpha: Annotated[Annotated[float, Field(ge=0, le=1), Tag("number")]
+                     | Annotated[Literal["dynamic"], Tag("dynamic")],
+                     _either("a number in [0, 1] or 'dynamic'",
+                             lambda v: "dynamic" if v == "dynamic" else _form(v))] | None = None
+    heuristic: Literal["eq7", "elevation"] | None = None
+    max_expansions: _PositiveInt | None = None
+    max_time_s: _Positive | None = None
+
+    @model_validator(mode="after")
+    def _plannable(self) -> Self:
+        PlannerDefaults(**self.model_dump(exclude_unset=True))  # InvalidOptions is a ValueError
+        return self
+
+
+class _SiteFile(_Table):
+    """A site file; what needs the terrain (bounds, locations, profiles in use) is checked later."""
+
+    name: Annotated[str, _valid_id("site name")] | None = None
+    terrain: _TerrainSource
+    locations: dict[Annotated[str, _valid_id("location name")],
+                    Annotated[list[int], Field(min_length=2, max_length=2)]] = {}
+    truck: _Truck = _Truck()
+    profiles: dict[Annotated[str, AfterValidator(_profile_name)], _Profile] = {}
+    fleet: Annotated[Annotated[list[_FleetEntry], Tag("array")]
+                     | Annotated[_NumberedFleet, Tag("table")],
+                     _either("[[fleet]] entries or a [fleet] table")] = []
+    planner: _Planner = _Planner()
+    shift: dict[str, Any] = {}
+
+    @field_validator("profiles")
+    @classmethod
+    def _load_states(cls, profiles: dict[str, _Profile]) -> dict[str, _Profile]:
+        for name in ("loaded", "empty"):
+            if name in profiles and profiles[name].loaded not in (None, name == "loaded"):
+                raise ValueError(f"profile {name!r} must have loaded = "
+                                 f"{str(name == 'loaded').lower()}")
+        return profiles
+
+
+# -- reading a site file -------------------------------------------------------------------
 def load_site(path_or_name: str | os.PathLike[str]) -> Site:
     """A site from a TOML file, or the built-in site of that name.
 
@@ -351,9 +525,17 @@ def load_site(path_or_name: str | os.PathLike[str]) -> Site:
     ------
     SiteError
         For anything unusable: a missing or malformed file, an unknown table or
-        key, a value of the wrong type, a terrain file that cannot be loaded (the
-        :class:`~planner.errors.TerrainError` is chained), an unknown location
-        or profile. The message starts with the file's path and names the key.
+        key, a value of the wrong type or out of range, a terrain file that
+        cannot be loaded (the :class:`~planner.errors.TerrainError` is
+        chained), an unknown location or profile. The message starts with
+        ``site file <path>:``, names the key as a dotted path
+        (``fleet[2].profile``, ``planner.alpha``) and says what it takes.
+
+    Notes
+    -----
+    Only the first problem is described, followed by ``(and N more problems)``
+    when the file has several; the chained ``pydantic.ValidationError`` lists
+    them all. ``fleet[i]`` counts from 0.
     """
     text = os.fspath(path_or_name)
     p = Path(text)
@@ -364,261 +546,115 @@ def load_site(path_or_name: str | os.PathLike[str]) -> Site:
             return builtin_site(text)
         raise SiteError(f"unknown site {text!r}: not a built-in site "
                         f"({', '.join(sorted(SITES))}) and not a .toml site file")
-    return _SiteFile(p).load()
+    data = _read_toml(p)
+    try:
+        spec = _SiteFile.model_validate(data)
+    except ValidationError as exc:
+        raise _invalid(p, exc, data) from exc
+    return _site(p, spec)
 
 
-class _SiteFile:
-    """One site file being read; every error names the file."""
+def _error(path: Path, where: str, problem: str) -> SiteError:
+    return SiteError(f"site file {path}: {where + ': ' if where else ''}{problem}")
 
-    def __init__(self, path: Path) -> None:
-        self.path = path
 
-    def err(self, where: str, problem: str) -> SiteError:
-        return SiteError(f"{self.path}: {where}: {problem}" if where else f"{self.path}: {problem}")
+def _read_toml(path: Path) -> dict[str, Any]:
+    try:
+        raw = path.read_bytes()
+    except FileNotFoundError:
+        raise _error(path, "", "no such file; check the path") from None
+    except IsADirectoryError:
+        raise _error(path, "", "is a directory, not a site file") from None
+    except OSError as exc:
+        raise _error(path, "", f"cannot be read: {exc.strerror or exc}") from exc
+    try:
+        return tomllib.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise _error(path, "", f"not UTF-8 text (byte {exc.start})") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise _error(path, "", f"not valid TOML: {exc}") from exc
 
-    # -- generic checks -------------------------------------------------------------------
-    def table(self, data: Mapping[str, Any], key: str, where: str) -> dict[str, Any]:
-        v = data.get(key, {})
-        if not isinstance(v, dict):
-            raise self.err(where, f"must be a table, got {_kind(v)}")
-        return v
 
-    def only(self, data: Mapping[str, Any], allowed: tuple[str, ...], where: str) -> None:
-        unknown = [k for k in data if k not in allowed]
-        if unknown:
-            raise self.err(where, f"unknown key {unknown[0]!r}; allowed: {', '.join(allowed)}")
+_PROBLEMS = {"missing": "required but missing", "model_type": "should be a table",
+             "dict_type": "should be a table", "string_too_short": "should not be empty",
+             "too_short": "should have {min_length} items",
+             "too_long": "should have {max_length} items"}
+"""Problems worded for a site file, by pydantic error type (the rest keep pydantic's words)."""
 
-    def number(self, v: object, where: str, *, integer: bool = False) -> float:
-        ok = isinstance(v, int) if integer else isinstance(v, int | float)
-        if isinstance(v, bool) or not ok or not math.isfinite(v):  # type: ignore[arg-type]
-            raise self.err(where, f"must be {'a whole number' if integer else 'a number'}, "
-                                  f"got {v!r}")
-        return v  # type: ignore[return-value]
 
-    def string(self, v: object, where: str) -> str:
-        if not isinstance(v, str) or not v:
-            raise self.err(where, f"must be a non-empty string, got {v!r}")
-        return v
+def _invalid(path: Path, exc: ValidationError, data: dict[str, Any]) -> SiteError:
+    """``exc``'s first problem, at its dotted key in ``data``, and how many more there are."""
+    errors = exc.errors(include_url=False)
+    e, ctx = errors[0], errors[0].get("ctx", {})
+    where, node = "", data
+    for part in e["loc"]:  # keys and indices of the file; not union tags or "[key]"
+        if (isinstance(node, dict) and part in node) or (isinstance(node, list)
+                                                         and isinstance(part, int)):
+            where, node = where + (f"[{part}]" if isinstance(part, int) else f".{part}"), node[part]
+    cause = ctx.get("error")
+    if e["type"] == "missing":
+        where += f".{e['loc'][-1]}"
+    elif isinstance(cause, PlannerError) and cause.field:
+        where += f".{cause.field}"
+    problem = _PROBLEMS[e["type"]].format(**ctx) if e["type"] in _PROBLEMS else e["msg"]
+    problem = problem.removeprefix("Value error, ").removeprefix("Input ")
+    if e["type"] not in ("missing", "value_error"):
+        problem += f", got {reprlib.repr(e['input'])}"
+    more = len(errors) - 1
+    return _error(path, where.lstrip("."), problem + (
+        f" (and {more} more problem{'s' if more > 1 else ''})" if more else ""))
 
-    # -- the file -------------------------------------------------------------------------
-    def load(self) -> Site:
-        data = self.read()
-        self.only(data, _TOP_KEYS, "top level")
-        name = self.string(data.get("name", self.path.stem), "name")
-        try:
-            check_id(name, "site name")
-        except ValueError as exc:
-            raise self.err("name", str(exc)) from None
-        terrain = self.terrain(self.table(data, "terrain", "[terrain]"), name)
-        terrain = self.locations(terrain, self.table(data, "locations", "[locations]"))
-        truck = self.profile_values(self.table(data, "truck", "[truck]"), "[truck]",
-                                    allow_loaded=False)
-        profiles = self.profiles(truck, self.table(data, "profiles", "[profiles]"))
-        fleet = self.fleet(data.get("fleet", []), profiles)
-        planner = self.planner(self.table(data, "planner", "[planner]"))
-        shift = self.table(data, "shift", "[shift]")
-        try:
-            return Site(name=name, terrain=terrain, profiles=profiles, fleet=fleet,
-                        planner=planner, shift=shift)
-        except SiteError as exc:
-            raise self.err("", str(exc)) from None
 
-    def read(self) -> dict[str, Any]:
-        try:
-            raw = self.path.read_bytes()
-        except FileNotFoundError:
-            raise self.err("", "no such site file; check the path") from None
-        except IsADirectoryError:
-            raise self.err("", "is a directory, not a site file") from None
-        except OSError as exc:
-            raise self.err("", f"cannot be read: {exc.strerror or exc}") from exc
-        try:
-            return tomllib.loads(raw.decode("utf-8"))
-        except UnicodeDecodeError as exc:
-            raise self.err("", f"not UTF-8 text (byte {exc.start})") from exc
-        except tomllib.TOMLDecodeError as exc:
-            raise self.err("", f"not valid TOML: {exc}") from exc
+def _site(path: Path, spec: _SiteFile) -> Site:
+    """The site of a validated file: its terrain loaded, locations and profiles checked on it."""
+    name, src = spec.name or path.stem, spec.terrain
+    form = "builtin" if src.builtin else "file" if src.file else "synthetic"
+    try:
+        if src.builtin:
+            terrain = builtin_terrain(src.builtin)
+        elif src.file:
+            terrain = load_terrain(path.parent / src.file, cell_size=src.cell_size)
+        else:
+            kwargs = src.synthetic.model_dump(exclude_unset=True) if src.synthetic else {}
+            terrain = build_open_pit(**kwargs, name=name).terrain
+    except PlannerError as exc:
+        raise _error(path, f"terrain.{form}", exc.message) from exc
+    cells = {k: (c, r) for k, (c, r) in spec.locations.items()}
+    for k, (c, r) in cells.items():
+        if not terrain.in_bounds(c, r):
+            raise _error(path, f"locations.{k}", f"cell ({c}, {r}) is outside the grid: columns"
+                         f" 0..{terrain.cols - 1}, rows 0..{terrain.rows - 1}")
+    if any(terrain.locations.get(k) != cell for k, cell in cells.items()):
+        terrain = terrain.replace(locations={**terrain.locations, **cells})
 
-    def terrain(self, spec: dict[str, Any], site_name: str) -> Terrain:
-        forms = [k for k in ("builtin", "file", "synthetic") if k in spec]
-        if len(forms) != 1:
-            raise self.err("[terrain]", "give exactly one of 'builtin', 'file' or a "
-                                        "[terrain.synthetic] table"
-                                        + (f" (found {', '.join(forms)})" if forms else ""))
-        form = forms[0]
-        self.only(spec, ("file", "cell_size") if form == "file" else (form,), "[terrain]")
-        try:
-            if form == "builtin":
-                name = self.string(spec["builtin"], "[terrain] builtin")
-                if name not in SITES:
-                    raise self.err("[terrain] builtin", f"unknown built-in terrain {name!r}; "
-                                   f"built-in: {', '.join(sorted(SITES))}")
-                return builtin_terrain(name)
-            if form == "file":
-                rel = Path(self.string(spec["file"], "[terrain] file"))
-                cell = spec.get("cell_size")
-                if cell is not None:
-                    cell = self.number(cell, "[terrain] cell_size")
-                target = rel if rel.is_absolute() else self.path.parent / rel
-                return load_terrain(target, cell_size=cell)
-            syn = self.table(spec, "synthetic", "[terrain.synthetic]")
-            self.only(syn, _SYNTHETIC_KEYS, "[terrain.synthetic]")
-            kwargs: dict[str, Any] = {}
-            for k, v in syn.items():
-                if k == "size" and isinstance(v, list):
-                    if len(v) != 2:
-                        raise self.err("[terrain.synthetic] size",
-                                       f"is n or [rows, cols], got {v!r}")
-                    kwargs[k] = tuple(int(self.number(x, "[terrain.synthetic] size",
-                                                      integer=True)) for x in v)
-                else:
-                    kwargs[k] = self.number(v, f"[terrain.synthetic] {k}",
-                                            integer=k in ("size", "seed", "obstacles"))
-            return build_open_pit(**kwargs, name=site_name).terrain
-        except PlannerError as exc:
-            raise self.err(f"[terrain] {form}", exc.message) from exc
+    truck = spec.truck.model_dump(exclude_unset=True)
+    profiles = {n: VehicleProfile(**{"loaded": n != "empty", **truck,
+                                     **p.model_dump(exclude_unset=True)}, name=n)
+                for n, p in spec.profiles.items()}
+    profiles.setdefault("loaded", VehicleProfile(**truck))
+    profiles.setdefault("empty", profiles["loaded"].empty())
+    for n in [n for n in profiles if n not in ("loaded", "empty") and not n.endswith("-empty")]:
+        profiles.setdefault(f"{n}-empty", replace(profiles[n], loaded=False, name=f"{n}-empty"))
 
-    def locations(self, terrain: Terrain, locs: dict[str, Any]) -> Terrain:
-        if not locs:
-            return terrain
-        merged: dict[str, Cell] = dict(terrain.locations)
-        for k, v in locs.items():
-            where = f"[locations] {k}"
-            try:
-                check_id(k, "location name")
-            except ValueError as exc:
-                raise self.err(where, str(exc)) from None
-            if not (isinstance(v, list) and len(v) == 2):
-                raise self.err(where, f"must be [col, row], got {v!r}")
-            c, r = (int(self.number(x, where, integer=True)) for x in v)
-            if not terrain.in_bounds(c, r):
-                raise self.err(where, f"cell ({c}, {r}) is outside the grid: columns "
-                                      f"0..{terrain.cols - 1}, rows 0..{terrain.rows - 1}")
-            merged[k] = (c, r)
-        if merged == dict(terrain.locations):
-            return terrain  # same content, same version (and the cached derived arrays)
-        return terrain.replace(locations=merged)
-
-    def profile_values(self, table: dict[str, Any], where: str, *,
-                       allow_loaded: bool) -> dict[str, Any]:
-        allowed = _PROFILE_FIELDS + (("loaded",) if allow_loaded else ())
-        self.only(table, allowed, where)
-        out: dict[str, Any] = {}
-        for k, v in table.items():
-            if k == "loaded":
-                if not isinstance(v, bool):
-                    raise self.err(f"{where} loaded", f"must be true or false, got {v!r}")
-                out[k] = v
-            else:
-                out[k] = float(self.number(v, f"{where} {k}"))
-        return out
-
-    def make_profile(self, values: dict[str, Any], where: str) -> VehicleProfile:
-        try:
-            return VehicleProfile(**values)
-        except PlannerError as exc:
-            key = f" {exc.field}" if exc.field else ""
-            raise self.err(f"{where}{key}", exc.message) from exc
-
-    def profiles(self, truck: dict[str, Any],
-                 tables: dict[str, Any]) -> dict[str, VehicleProfile]:
-        out: dict[str, VehicleProfile] = {}
-        for name, table in tables.items():
-            where = f"[profiles.{name}]"
-            try:
-                check_id(name, "profile name")
-            except ValueError as exc:
-                raise self.err(where, str(exc)) from None
-            if name == DEFAULT_PROFILE:
-                raise self.err(where, f"{DEFAULT_PROFILE!r} names the loaded/empty pair; "
-                                      f"define [profiles.loaded] or [truck] instead")
-            if not isinstance(table, dict):
-                raise self.err(where, f"must be a table, got {_kind(table)}")
-            values = {**truck, **self.profile_values(table, where, allow_loaded=True)}
-            state = values.setdefault("loaded", name != "empty")
-            if name in ("loaded", "empty") and state != (name == "loaded"):
-                raise self.err(f"{where} loaded", f"profile {name!r} must have "
-                                                  f"loaded = {str(name == 'loaded').lower()}")
-            out[name] = self.make_profile({**values, "name": name}, where)
-        if "loaded" not in out:
-            out["loaded"] = self.make_profile(truck, "[truck]").laden()
-        if "empty" not in out:
-            out["empty"] = out["loaded"].empty()
-        for name in [n for n in out if n not in ("loaded", "empty")]:
-            if not name.endswith("-empty") and f"{name}-empty" not in out:
-                out[f"{name}-empty"] = replace(out[name], loaded=False, name=f"{name}-empty")
-        return out
-
-    def fleet(self, spec: object, profiles: dict[str, VehicleProfile]) -> tuple[TruckSpec, ...]:
-        def default_payload(profile: str, where: str) -> float:
-            _, loaded = _truck_profiles(profile)
-            if loaded not in profiles:
-                raise self.err(f"{where} profile", f"unknown profile {profile!r}; the site has:"
-                                                   f" {DEFAULT_PROFILE}, "
+    def payload_t(trucks: _Trucks, where: str) -> float:
+        loaded = _truck_profiles(trucks.profile)[1]
+        if loaded not in profiles:
+            raise _error(path, f"{where}.profile", f"unknown profile {trucks.profile!r}; the site "
+                                                   f"has: {DEFAULT_PROFILE}, "
                                                    f"{', '.join(sorted(profiles))}")
-            return profiles[loaded].payload_kg / 1000.0
+        return (trucks.payload_t if trucks.payload_t is not None
+                else profiles[loaded].payload_kg / 1000.0)
 
-        if isinstance(spec, list):
-            trucks = []
-            for i, entry in enumerate(spec):
-                where = f"[[fleet]] #{i + 1}"
-                if not isinstance(entry, dict):
-                    raise self.err(where, f"must be a table, got {_kind(entry)}")
-                self.only(entry, _FLEET_ENTRY_KEYS, where)
-                for k in ("truck_id", "start"):
-                    if k not in entry:
-                        raise self.err(where, f"needs {k!r}")
-                tid = self.string(entry["truck_id"], f"{where} truck_id")
-                start = self.string(entry["start"], f"{where} start")
-                profile = self.string(entry.get("profile", DEFAULT_PROFILE), f"{where} profile")
-                payload = entry.get("payload_t")
-                payload = (default_payload(profile, where) if payload is None
-                           else float(self.number(payload, f"{where} payload_t")))
-                trucks.append(TruckSpec(tid, start, payload, profile))
-            return tuple(trucks)
-        if isinstance(spec, dict):
-            where = "[fleet]"
-            self.only(spec, _FLEET_TABLE_KEYS, where)
-            for k in ("count", "start"):
-                if k not in spec:
-                    raise self.err(where, f"needs {k!r} (or use [[fleet]] entries)")
-            count = int(self.number(spec["count"], f"{where} count", integer=True))
-            first = int(self.number(spec.get("first", 1), f"{where} first", integer=True))
-            if count < 0 or first < 0:
-                raise self.err(where, f"count and first must be >= 0, got {count}, {first}")
-            prefix = self.string(spec.get("prefix", "truck-"), f"{where} prefix")
-            start = self.string(spec["start"], f"{where} start")
-            profile = self.string(spec.get("profile", DEFAULT_PROFILE), f"{where} profile")
-            payload = spec.get("payload_t")
-            payload = (default_payload(profile, where) if payload is None
-                       else float(self.number(payload, f"{where} payload_t")))
-            return tuple(TruckSpec(f"{prefix}{i}", start, payload, profile)
-                         for i in range(first, first + count))
-        raise self.err("fleet", f"must be [[fleet]] entries or a [fleet] table, got {_kind(spec)}")
-
-    def planner(self, table: dict[str, Any]) -> PlannerDefaults:
-        self.only(table, _PLANNER_KEYS, "[planner]")
-        values: dict[str, Any] = {}
-        for k, v in table.items():
-            where = f"[planner] {k}"
-            if k in ("algorithm", "heuristic"):
-                choices = ALGORITHMS if k == "algorithm" else HEURISTICS
-                if v not in choices:
-                    raise self.err(where, f"must be one of {', '.join(choices)}, got {v!r}")
-                values[k] = v
-            elif k == "alpha":
-                values[k] = v if v == "dynamic" else float(self.number(v, where))
-            elif k == "max_expansions":
-                values[k] = int(self.number(v, where, integer=True))
-            else:
-                values[k] = float(self.number(v, where))
-        try:
-            return PlannerDefaults(**values)
-        except PlannerError as exc:
-            key = f" {exc.field}" if exc.field else ""
-            raise self.err(f"[planner]{key}", exc.message) from exc
-
-
-def _kind(v: object) -> str:
-    return {dict: "a table", list: "an array", str: "a string", bool: "a boolean"}.get(
-        type(v), type(v).__name__)
+    if isinstance(spec.fleet, list):
+        fleet = tuple(TruckSpec(t.truck_id, t.start, payload_t(t, f"fleet[{i}]"), t.profile)
+                      for i, t in enumerate(spec.fleet))
+    else:
+        f, payload = spec.fleet, payload_t(spec.fleet, "fleet")
+        fleet = tuple(TruckSpec(f"{f.prefix}{i}", f.start, payload, f.profile)
+                      for i in range(f.first, f.first + f.count))
+    try:
+        return Site(name=name, terrain=terrain, profiles=profiles, fleet=fleet,
+                    planner=PlannerDefaults(**spec.planner.model_dump(exclude_unset=True)),
+                    shift=spec.shift)
+    except SiteError as exc:
+        raise _error(path, "", str(exc)) from None

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pydantic import ValidationError
 
 from dispatcher.errors import BadRequest, to_error
 from dispatcher.protocol import ErrorCode
@@ -249,45 +250,59 @@ top_speed_mps = 12.0
 
 BAD_FILES = [
     ("terrain = [", "not valid TOML"),
-    ('[terrain]\nbuiltin = "demo"\n[trucks]\n', "top level: unknown key 'trucks'"),
-    ("name = 'x'\n", "[terrain]: give exactly one of"),
-    ('[terrain]\nbuiltin = "demo"\nfile = "a.npy"\n', "found builtin, file"),
-    ('[terrain]\nbuiltin = "moon"\n', "[terrain] builtin: unknown built-in terrain 'moon'"),
-    ('[terrain]\nbuiltin = "demo"\ncell_size = 2.0\n', "[terrain]: unknown key 'cell_size'"),
-    ('[terrain]\nfile = "missing.npy"\ncell_size = 2.0\n', "[terrain] file: "),
+    ('[terrain]\nbuiltin = "demo"\n[trucks]\n',
+     "unknown key 'trucks'; allowed: name, terrain, locations"),
+    ("name = 'x'\n", "terrain: required but missing"),
+    ('[terrain]\nbuiltin = "demo"\nfile = "a.npy"\n',
+     "terrain: give exactly one of 'builtin', 'file' or a [terrain.synthetic] table "
+     "(found builtin, file)"),
+    ('[terrain]\nbuiltin = "moon"\n', "terrain.builtin: unknown built-in terrain 'moon'"),
+    ('[terrain]\nbuiltin = "demo"\ncell_size = 2.0\n', "terrain: cell_size goes with file"),
+    ('[terrain]\nfile = "missing.npy"\ncell_size = 2.0\n', "terrain.file: "),
     ('[terrain]\nbuiltin = "demo"\n[locations]\nfar = [500, 3]\n',
-     "[locations] far: cell (500, 3) is outside the grid"),
+     "locations.far: cell (500, 3) is outside the grid"),
     ('[terrain]\nbuiltin = "demo"\n[locations]\nodd = [1, 2, 3]\n',
-     "[locations] odd: must be [col, row]"),
+     "locations.odd: should have 2 items, got [1, 2, 3]"),
     ('[terrain]\nbuiltin = "demo"\n[locations]\nhalf = [1.5, 2]\n',
-     "[locations] half: must be a whole number"),
+     "locations.half[0]: should be a valid integer, got 1.5"),
     ('[terrain]\nbuiltin = "demo"\n[truck]\npower_w = -1.0\n',
-     "[truck] power_w: vehicle profile power_w must be a positive number"),
+     "truck.power_w: should be greater than 0, got -1.0"),
     ('[terrain]\nbuiltin = "demo"\n[truck]\nhorsepower = 2000\n',
-     "[truck]: unknown key 'horsepower'"),
+     "truck: unknown key 'horsepower'"),
     ('[terrain]\nbuiltin = "demo"\n[truck]\npayload_kg = "lots"\n',
-     "[truck] payload_kg: must be a number"),
+     "truck.payload_kg: should be a valid number, got 'lots'"),
     ('[terrain]\nbuiltin = "demo"\n[profiles.empty]\nloaded = true\n',
-     "[profiles.empty] loaded: profile 'empty' must have loaded = false"),
-    ('[terrain]\nbuiltin = "demo"\n[[fleet]]\nstart = "park"\n', "[[fleet]] #1: needs 'truck_id'"),
+     "profiles: profile 'empty' must have loaded = false"),
+    ('[terrain]\nbuiltin = "demo"\n[profiles.default]\npayload_kg = 1.0\n',
+     "profiles.default: 'default' names the loaded/empty pair"),
+    ('[terrain]\nbuiltin = "demo"\n[[fleet]]\nstart = "park"\n',
+     "fleet[0].truck_id: required but missing"),
     ('[terrain]\nbuiltin = "demo"\n[[fleet]]\ntruck_id = "t1"\nstart = "mars"\n',
      "truck 't1' starts at unknown location 'mars'"),
     ('[terrain]\nbuiltin = "demo"\n[[fleet]]\ntruck_id = "t1"\nstart = "park"\n'
      '[[fleet]]\ntruck_id = "t1"\nstart = "park"\n', "truck 't1' is listed twice"),
     ('[terrain]\nbuiltin = "demo"\n[[fleet]]\ntruck_id = "t1"\nstart = "park"\nprofile = "big"\n',
-     "[[fleet]] #1 profile: unknown profile 'big'"),
+     "fleet[0].profile: unknown profile 'big'"),
     ('[terrain]\nbuiltin = "demo"\n[[fleet]]\ntruck_id = "t/1"\nstart = "park"\n',
-     "truck_id 't/1' is not a valid id"),
-    ('[terrain]\nbuiltin = "demo"\n[fleet]\ncount = 2\n', "[fleet]: needs 'start'"),
-    ('[terrain]\nbuiltin = "demo"\n[fleet]\ncount = -2\nstart = "park"\n', "[fleet]: count"),
+     "fleet[0].truck_id: truck_id 't/1' is not a valid id"),
+    ('[terrain]\nbuiltin = "demo"\n[fleet]\ncount = 2\n', "fleet.start: required but missing"),
+    ('[terrain]\nbuiltin = "demo"\n[fleet]\ncount = 2\nstart = "park"\nprofile = "big"\n',
+     "fleet.profile: unknown profile 'big'; the site has: default, empty, loaded"),
+    ('[terrain]\nbuiltin = "demo"\n[fleet]\ncount = -2\nstart = "park"\n',
+     "fleet.count: should be greater than or equal to 0, got -2"),
     ('[terrain]\nbuiltin = "demo"\n[planner]\nalgorithm = "dijkstra"\n',
-     "[planner] algorithm: must be one of astar"),
+     "planner.algorithm: should be 'astar', 'bidirectional', 'improved' or 'exact', "
+     "got 'dijkstra'"),
     ('[terrain]\nbuiltin = "demo"\n[planner]\nalgorithm = "exact"\nalpha = 0.5\n',
-     "[planner] alpha: the exact algorithm"),
-    ('[terrain]\nbuiltin = "demo"\n[planner]\nbudget = 5\n', "[planner]: unknown key 'budget'"),
+     "planner.alpha: the exact algorithm"),
+    ('[terrain]\nbuiltin = "demo"\n[planner]\nalpha = "fast"\n',
+     "planner.alpha: should be a number in [0, 1] or 'dynamic', got 'fast'"),
+    ('[terrain]\nbuiltin = "demo"\n[planner]\nbudget = 5\n', "planner: unknown key 'budget'"),
     ('name = "a b"\n[terrain]\nbuiltin = "demo"\n', "name: site name 'a b' is not a valid id"),
-    ('[terrain]\nbuiltin = "demo"\nshift = 3\n', "[terrain]: unknown key 'shift'"),
-    ('shift = 3\n[terrain]\nbuiltin = "demo"\n', "[shift]: must be a table"),
+    ('[terrain]\nbuiltin = "demo"\nshift = 3\n', "terrain: unknown key 'shift'"),
+    ('shift = 3\n[terrain]\nbuiltin = "demo"\n', "shift: should be a table, got 3"),
+    ('[terrain.synthetic]\nsize = "big"\n',
+     "terrain.synthetic.size: should be n or [rows, cols], got 'big'"),
 ]
 
 
@@ -296,9 +311,50 @@ def test_bad_site_files_name_the_file_and_key(tmp_path: Path, text: str, message
     path = write(tmp_path, text)
     with pytest.raises(SiteError) as info:
         load_site(path)
-    assert str(info.value).startswith(f"{path}: "), str(info.value)
+    assert str(info.value).startswith(f"site file {path}: "), str(info.value)
     assert message in str(info.value)
     assert isinstance(info.value, ValueError)
+
+
+def test_an_unknown_key_names_the_allowed_keys(tmp_path: Path) -> None:
+    path = write(tmp_path, '[terrain]\nbuiltin = "demo"\n[[fleet]]\ntruck_id = "t1"\n'
+                           'start = "park"\ncolour = "red"\n')
+    with pytest.raises(SiteError) as info:
+        load_site(path)
+    assert str(info.value) == (f"site file {path}: fleet[0]: unknown key 'colour'; allowed: "
+                               f"start, payload_t, profile, truck_id")
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("[planner]\nmax_expansions = 1.5",
+     "planner.max_expansions: should be a valid integer, got 1.5"),
+    ('[planner]\nmax_time_s = "2"', "planner.max_time_s: should be a valid number, got '2'"),
+    ("[[fleet]]\ntruck_id = 7\nstart = 'park'",
+     "fleet[0].truck_id: should be a valid string, got 7"),
+    ("[profiles.small]\nloaded = 1", "profiles.small.loaded: should be a valid boolean, got 1"),
+    ("truck = [1, 2]", "truck: should be a table, got [1, 2]"),
+    ("fleet = 3", "fleet: should be [[fleet]] entries or a [fleet] table, got 3"),
+])
+def test_a_wrong_type_names_the_key_and_the_type_expected(tmp_path: Path, text: str,
+                                                          message: str) -> None:
+    # text: tables after [terrain], or top-level keys (which come before any table)
+    terrain = '[terrain]\nbuiltin = "demo"\n'
+    path = write(tmp_path, terrain + text if text.startswith("[") else text + "\n" + terrain)
+    with pytest.raises(SiteError) as info:
+        load_site(path)
+    assert str(info.value) == f"site file {path}: {message}"
+
+
+def test_the_message_names_the_file_and_counts_the_other_problems(tmp_path: Path) -> None:
+    path = write(tmp_path, '[terrain]\nbuiltin = "demo"\n[planner]\nmax_time_s = -1\n'
+                           'heuristic = "manhattan"\n', name="north.toml")
+    with pytest.raises(SiteError) as info:
+        load_site(str(path))
+    message = str(info.value)
+    assert message.startswith(f"site file {path}: planner.")
+    assert message.endswith(" (and 1 more problem)")
+    assert isinstance(info.value.__cause__, ValidationError)
+    assert len(info.value.__cause__.errors()) == 2
 
 
 def test_missing_terrain_file_chains_the_terrain_error(tmp_path: Path) -> None:
@@ -310,7 +366,7 @@ def test_missing_terrain_file_chains_the_terrain_error(tmp_path: Path) -> None:
 
 
 def test_missing_and_unreadable_site_files(tmp_path: Path) -> None:
-    with pytest.raises(SiteError, match="no such site file"):
+    with pytest.raises(SiteError, match="no such file"):
         load_site(tmp_path / "absent.toml")
     with pytest.raises(SiteError, match="is a directory"):
         load_site(tmp_path)
