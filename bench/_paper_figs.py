@@ -16,6 +16,7 @@ from matplotlib.colors import LightSource, ListedColormap, Normalize
 from matplotlib.figure import Figure
 
 from bench._paper_map import build_paper_map
+from bench._paper_tables import PAPER_TABLE2
 from planner.hillshade import hillshade
 from planner.synthetic import build_open_pit
 
@@ -111,8 +112,6 @@ def map_3d(res: dict[str, Any], m: dict[str, Any], out: Path) -> Path:
 def bars(res: dict[str, Any], m: dict[str, Any], out: Path) -> Path:
     """Nodes and time per algorithm over the four routes, ours above the paper's
     (the paper's Figure 8)."""
-    from bench.paper import PAPER_TABLE2
-
     paper = m["map"] == "paper50"
     algs = ("astar", "bidirectional", "improved", "exact")
     n = len(m["routes"])

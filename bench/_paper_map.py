@@ -4,7 +4,8 @@ The paper's map is not published. Its Section IV.A says how it was made: a
 "mountain model", points "uniformly sampled on the surface", meshed by
 interpolation (MATLAB ``griddata`` / ``delaunayTriangulation``), some
 obstacles. The four start/goal pairs of its Table II come with their
-elevations, so the rebuilt surface must pass through those 8 points.
+elevations (:data:`bench._paper_tables.PAPER_PAIRS`), so the rebuilt surface
+must pass through those 8 points.
 
 Recipe (every random draw from one ``numpy.random.default_rng(seed)``, in
 this order):
@@ -49,9 +50,10 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.interpolate import RBFInterpolator, griddata
 
+from bench._paper_tables import PAPER_PAIRS
 from planner import Terrain, move_graph
 
-__all__ = ["DEFAULT_CELL_M", "PAPER_PAIRS", "PaperMap", "build_paper_map", "cell_size_sweep"]
+__all__ = ["DEFAULT_CELL_M", "PaperMap", "build_paper_map", "cell_size_sweep"]
 
 N = 50
 DEFAULT_CELL_M = 12.0
@@ -69,14 +71,6 @@ N_OBSTACLES = 6
 OBSTACLE_R_CELLS = (1.5, 3.0)
 OBSTACLE_CLEARANCE_CELLS = 3.0
 MAX_OBSTACLE_DRAWS = 200
-
-PAPER_PAIRS: tuple[tuple[tuple[int, int, float], tuple[int, int, float]], ...] = (
-    ((1, 1, 0.0), (48, 48, 0.0)),
-    ((31, 1, 15.0), (6, 26, 17.0)),  # the paper's text says (32, 1, 15); its Table II (31, 1, 15)
-    ((45, 16, 12.0), (7, 14, 26.0)),
-    ((11, 26, 15.0), (44, 48, 20.0)),
-)
-"""The paper's Table II start/goal pairs, ``(x, y, z)`` = ``(col, row, metres)``."""
 
 
 def _endpoints() -> NDArray[np.float64]:

@@ -21,6 +21,7 @@ from bench._paper_map import (
     SAMPLE_MARGIN_CELLS,
     Z_TOP_M,
 )
+from bench._paper_tables import PAPER_TABLE1, PAPER_TABLE2
 
 ALGS = ("astar", "bidirectional", "improved", "exact")
 
@@ -203,8 +204,6 @@ def _seeds(res: dict[str, Any]) -> str:
 
 
 def write_report(res: dict[str, Any], path: Path) -> None:
-    from bench.paper import PAPER_TABLE1, PAPER_TABLE2
-
     env, st = res["env"], res["settings"]
     L: list[str] = ["# The paper's experiments, reproduced", ""]
     L.append(f"Written by `bench/paper.py` ({'quick smoke run' if st['quick'] else 'full run'}):"

@@ -41,14 +41,10 @@ from typing import Any
 
 import numpy as np
 
-from bench import _common
+from bench import _common, _paper_figs, _paper_report
 from bench._common import jsonable, median, time_calls
-from bench._paper_map import (
-    DEFAULT_CELL_M,
-    PAPER_PAIRS,
-    build_paper_map,
-    cell_size_sweep,
-)
+from bench._paper_map import DEFAULT_CELL_M, build_paper_map, cell_size_sweep
+from bench._paper_tables import PAPER_CLAIMS, PAPER_PAIRS
 from planner import PlanOptions, Terrain, VehicleProfile, move_graph, plan
 from planner import search as _search
 from planner.synthetic import build_open_pit
@@ -66,18 +62,8 @@ PIT_PAIRS: tuple[tuple[str, str], ...] = (("shovel-1", "crusher"), ("shovel-2", 
 
 HAS_BALANCE = "balance" in getattr(PlanOptions, "__dataclass_fields__", {})
 
-# The paper's numbers (METHOD.md): Table I and Table II.
-PAPER_TABLE1: dict[str, tuple[int, int]] = {
-    "0": (94, 328), "0.1": (94, 326), "0.2": (94, 334), "0.3": (94, 328), "0.5": (94, 307),
-    "0.7": (94, 277), "0.9": (97, 260), "1": (97, 308)}
-PAPER_TABLE2: dict[str, list[tuple[int, int, float]]] = {  # (length, nodes, seconds) per pair
-    "astar": [(98, 938, 21.53), (70, 745, 15.72), (76, 812, 17.63), (65, 675, 14.35)],
-    "bidirectional": [(98, 410, 13.44), (70, 326, 10.34), (76, 379, 11.58), (65, 281, 9.45)],
-    "improved": [(98, 331, 11.72), (70, 268, 9.37), (76, 277, 9.65), (65, 193, 7.78)],
-}
-PAPER_CLAIMS = {"nodes_vs_astar": 66.28, "time_vs_astar": 44.36,
-                "nodes_vs_bidirectional": 23.42, "time_vs_bidirectional": 14.04}
 TIME_NOISE_PCT = 20.0
+"""A time reduction smaller than this (in %) is "within noise" on a shared machine."""
 
 Config = dict[str, Any]
 """``PlanOptions`` keyword arguments."""
@@ -620,8 +606,6 @@ def _warm_up(profile: VehicleProfile) -> float:
 def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
     args = parse_args(argv)
-    from bench import _paper_figs, _paper_report
-
     if args.render:
         def figures(res: dict[str, Any]) -> None:
             if args.figures:
