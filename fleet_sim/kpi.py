@@ -1,10 +1,10 @@
-"""Shift KPIs from a :class:`~fleet_sim.model.SimResult`: the ``report.json`` contents.
+"""Shift KPIs from a :class:`~fleet_sim.records.SimResult`: the ``report.json`` contents.
 
 Definitions (all times in sim seconds, within the shift ``[0, duration_s]``):
 
 cycle
     One delivered load, from the moment the truck sets off empty for the
-    shovel to the end of its dump (:class:`~fleet_sim.model.DumpRecord`).
+    shovel to the end of its dump (:class:`~fleet_sim.records.DumpRecord`).
     Its parts, in this order: ``queue_shovel_s``, ``load_s``, ``loaded_haul_s``,
     ``queue_dump_s``, ``dump_s``, ``empty_return_s``; they add up to the cycle
     time, and so do their means. ``p95_s`` is the 95th percentile of the cycle
@@ -38,12 +38,11 @@ up to the end of the shift only.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from fleet_sim.model import DumpRecord, ServiceRecord, SimResult, TripRecord
+from fleet_sim.records import DumpRecord, ServiceRecord, SimResult, TripRecord
 
 __all__ = ["BREAKDOWN", "PRODUCTIVE", "match_factor", "report"]
 

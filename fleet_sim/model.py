@@ -24,8 +24,8 @@ import logging
 import queue
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import asdict, dataclass, field
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any, Literal
 
@@ -43,14 +43,13 @@ from dispatcher.protocol import (
     TruckState,
     TruckStatus,
 )
-from fleet_sim import kpi
 from fleet_sim.config import Feed, ShiftPlan, StationSpec, TruckSpec
 from fleet_sim.kinematics import LegTimes, leg_times
 from fleet_sim.link import DispatchLink, Incoming, RouteIn, StatusIn
+from fleet_sim.records import DumpRecord, PathUse, ServiceRecord, SimResult, TripRecord
 from planner.vehicle import VehicleProfile
 
-__all__ = ["DispatcherTimeout", "DumpRecord", "PathUse", "ServiceRecord", "SimResult",
-           "Simulation", "TripRecord"]
+__all__ = ["DispatcherTimeout", "Simulation"]
 
 log = logging.getLogger(__name__)
 
@@ -63,106 +62,6 @@ EPOCH = datetime(2026, 1, 1, tzinfo=UTC)
 
 class DispatcherTimeout(RuntimeError):
     """The dispatcher did not answer an outstanding request within ``reply_timeout_s``."""
-
-
-@dataclass(frozen=True)
-class TripRecord:
-    """One driven leg. ``planned_eta_s`` is the ``eta_s`` of the revision the truck set
-    off on; ``travel_time_s`` includes every re-route (``replans`` of them)."""
-
-    truck_id: str
-    task_id: str
-    route_id: str
-    revision: int
-    leg: str
-    loaded: bool
-    depart_s: float
-    arrive_s: float
-    planned_eta_s: float
-    travel_time_s: float
-    length_m: float
-    replans: int
-
-
-@dataclass(frozen=True)
-class DumpRecord:
-    """A payload delivered: ``tonnes`` from ``shovel`` to ``destination``; one full cycle.
-
-    The cycle runs from ``depart_s`` (the truck sets off empty for the shovel)
-    to ``t_s`` (the dump ends). Its parts, in order: ``empty_s`` (driving to
-    the shovel: the empty return, or from the start location on a truck's
-    first cycle), ``queued_shovel_s``, ``load_s``, ``haul_s`` (loaded),
-    ``queued_dump_s`` and ``dump_s``; they add up to :attr:`cycle_s`.
-    """
-
-    truck_id: str
-    task_id: str
-    shovel: str
-    destination: str
-    tonnes: float
-    t_s: float
-    queued_shovel_s: float
-    load_s: float
-    queued_dump_s: float
-    dump_s: float
-    depart_s: float = 0.0
-    empty_s: float = 0.0
-    haul_s: float = 0.0
-
-    @property
-    def cycle_s(self) -> float:
-        return self.t_s - self.depart_s
-
-
-@dataclass(frozen=True)
-class ServiceRecord:
-    """One truck served at a station (loaded at a shovel, or dumped), ``start_s`` to ``end_s``.
-
-    Recorded when service starts, so ``end_s`` may lie past the end of the shift.
-    """
-
-    station: str
-    kind: Literal["shovel", "dump"]
-    truck_id: str
-    start_s: float
-    end_s: float
-
-
-@dataclass(frozen=True)
-class PathUse:
-    """A distinct driven path (its final waypoints) and how many legs drove it."""
-
-    waypoints: tuple[tuple[float, float, float], ...]
-    loaded: bool
-    legs: int
-
-
-@dataclass(frozen=True)
-class SimResult:
-    """What a run produced; :meth:`report` gives the KPIs (see :mod:`fleet_sim.kpi`).
-
-    ``status_s[truck][status]`` is the sim time the truck spent in each
-    :data:`~dispatcher.protocol.TruckStatus` within the shift (it sums to
-    ``duration_s``); ``shovels`` are the loading units of the shift plan.
-    """
-
-    duration_s: float
-    seed: int | None
-    truck_ids: tuple[str, ...]
-    trips: tuple[TripRecord, ...]
-    dumps: tuple[DumpRecord, ...]
-    failed_tasks: int
-    services: tuple[ServiceRecord, ...] = ()
-    status_s: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
-    shovels: tuple[str, ...] = ()
-    paths: tuple[PathUse, ...] = ()
-
-    def report(self) -> dict[str, Any]:
-        """Per-truck, per-shovel and fleet KPIs (plain JSON); see :func:`fleet_sim.kpi.report`."""
-        return kpi.report(self)
-
-    def trip_rows(self) -> list[dict[str, Any]]:
-        return [asdict(t) for t in self.trips]
 
 
 @dataclass

@@ -21,8 +21,9 @@ from dataclasses import fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from fleet_sim import kpi
 from fleet_sim.kpi import BREAKDOWN
-from fleet_sim.model import SimResult, TripRecord
+from fleet_sim.records import SimResult, TripRecord
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -57,7 +58,7 @@ def write_outputs(result: SimResult, out_dir: str | Path, *,
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    report = {"run": dict(meta or {}), **result.report()}
+    report = {"run": dict(meta or {}), **kpi.report(result)}
     (out / "report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     names = [f.name for f in fields(TripRecord)]
     with (out / "trips.csv").open("w", newline="") as fh:

@@ -20,7 +20,8 @@ from dispatcher.transport import InMemoryBus
 from fleet_sim.config import Feed, ShiftPlan, StationSpec, trucks_from_site
 from fleet_sim.direct_link import PlannerLink
 from fleet_sim.link import BusLink, RouteIn, StatusIn
-from fleet_sim.model import EPOCH, SimResult, Simulation
+from fleet_sim.model import EPOCH, Simulation
+from fleet_sim.records import SimResult
 from fleet_sim.report import PLOTS, summary_table, write_outputs
 from planner.search import plan as plan_route
 

@@ -12,7 +12,8 @@ from dispatcher.site import Site
 from dispatcher.transport import InMemoryBus
 from fleet_sim.config import ShiftPlan, StationSpec, trucks_from_site
 from fleet_sim.link import BusLink
-from fleet_sim.model import SimResult, Simulation
+from fleet_sim.model import Simulation
+from fleet_sim.records import SimResult
 
 
 def shift(site: Site, jitter: float = 0.0) -> ShiftPlan:

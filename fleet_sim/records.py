@@ -1,0 +1,120 @@
+"""What a simulated shift produced: plain, frozen records of trips, cycles and services.
+
+:class:`~fleet_sim.model.Simulation` fills them in; :mod:`fleet_sim.kpi` and
+:mod:`fleet_sim.report` read them. They hold data only: no simpy, no
+dispatcher, no clock, so the KPI and report code does not depend on the model.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+__all__ = ["DumpRecord", "PathUse", "ServiceRecord", "SimResult", "TripRecord"]
+
+
+@dataclass(frozen=True)
+class TripRecord:
+    """One driven leg. ``planned_eta_s`` is the ``eta_s`` of the revision the truck set
+    off on; ``travel_time_s`` includes every re-route (``replans`` of them)."""
+
+    truck_id: str
+    task_id: str
+    route_id: str
+    revision: int
+    leg: str
+    loaded: bool
+    depart_s: float
+    arrive_s: float
+    planned_eta_s: float
+    travel_time_s: float
+    length_m: float
+    replans: int
+
+
+@dataclass(frozen=True)
+class DumpRecord:
+    """A payload delivered: ``tonnes`` from ``shovel`` to ``destination``; one full cycle.
+
+    The cycle runs from ``depart_s`` (the truck sets off empty for the shovel)
+    to ``t_s`` (the dump ends). Its parts, in order: ``empty_s`` (driving to
+    the shovel: the empty return, or from the start location on a truck's
+    first cycle), ``queued_shovel_s``, ``load_s``, ``haul_s`` (loaded),
+    ``queued_dump_s`` and ``dump_s``; they add up to :attr:`cycle_s`.
+    """
+
+    truck_id: str
+    task_id: str
+    shovel: str
+    destination: str
+    tonnes: float
+    t_s: float
+    queued_shovel_s: float
+    load_s: float
+    queued_dump_s: float
+    dump_s: float
+    depart_s: float = 0.0
+    empty_s: float = 0.0
+    haul_s: float = 0.0
+
+    @property
+    def cycle_s(self) -> float:
+        """The cycle time: from ``depart_s`` to the end of the dump, in sim seconds."""
+        return self.t_s - self.depart_s
+
+
+@dataclass(frozen=True)
+class ServiceRecord:
+    """One truck served at a station (loaded at a shovel, or dumped), ``start_s`` to ``end_s``.
+
+    Recorded when service starts, so ``end_s`` may lie past the end of the shift.
+    """
+
+    station: str
+    kind: Literal["shovel", "dump"]
+    truck_id: str
+    start_s: float
+    end_s: float
+
+
+@dataclass(frozen=True)
+class PathUse:
+    """A distinct driven path (its final waypoints) and how many legs drove it."""
+
+    waypoints: tuple[tuple[float, float, float], ...]
+    loaded: bool
+    legs: int
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """What a run produced; :meth:`report` gives the KPIs (see :mod:`fleet_sim.kpi`).
+
+    ``status_s[truck][status]`` is the sim time the truck spent in each
+    :data:`~dispatcher.protocol.TruckStatus` within the shift (it sums to
+    ``duration_s``); ``shovels`` are the loading units of the shift plan.
+    """
+
+    duration_s: float
+    seed: int | None
+    truck_ids: tuple[str, ...]
+    trips: tuple[TripRecord, ...]
+    dumps: tuple[DumpRecord, ...]
+    failed_tasks: int
+    services: tuple[ServiceRecord, ...] = ()
+    status_s: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
+    shovels: tuple[str, ...] = ()
+    paths: tuple[PathUse, ...] = ()
+
+    def report(self) -> dict[str, Any]:
+        """Per-truck, per-shovel and fleet KPIs (plain JSON); see :func:`fleet_sim.kpi.report`."""
+        # kpi imports this module for the record types: import it when called, not at
+        # import time, so records stays the bottom layer (kpi.report(result) is the same)
+        from fleet_sim.kpi import report
+
+        return report(self)
+
+    def trip_rows(self) -> list[dict[str, Any]]:
+        """The trips as plain dicts, one per leg (the rows of ``trips.csv``)."""
+        return [asdict(t) for t in self.trips]
