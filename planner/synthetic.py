@@ -56,7 +56,6 @@ __all__ = [
     "build_open_pit",
     "builtin_pit",
     "builtin_terrain",
-    "open_pit",
 ]
 
 ZONE_RAMP = -2
@@ -913,18 +912,6 @@ def build_open_pit(size: int | tuple[int, int] = 200, cell_size: float = 4.0, *,
         ramp_radii_m=(d.r_a, d.r_b), ramp_theta0=d.theta0, ramp_turns=d.turns,
         ramp_direction=d.direction, ramp_length_m=_ramp_length(d.r_a, d.r_b, d.turns),
         zone=zone)
-
-
-def open_pit(size: int | tuple[int, int] = 200, cell_size: float = 4.0, *,
-             seed: int | np.random.Generator = 0, bench_height_m: float = 10.0,
-             ramp_grade: float = 0.085, ramp_width_m: float | None = None,
-             face_angle_deg: float = 70.0, obstacles: int | None = None,
-             grade_limit: float = 0.15, name: str | None = None) -> Terrain:
-    """:func:`build_open_pit` (same arguments), returning only the terrain."""
-    return build_open_pit(size, cell_size, seed=seed, bench_height_m=bench_height_m,
-                          ramp_grade=ramp_grade, ramp_width_m=ramp_width_m,
-                          face_angle_deg=face_angle_deg, obstacles=obstacles,
-                          grade_limit=grade_limit, name=name).terrain
 
 
 SITES: Mapping[str, Mapping[str, Any]] = MappingProxyType({

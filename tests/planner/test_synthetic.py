@@ -23,7 +23,6 @@ from planner.synthetic import (
     build_open_pit,
     builtin_pit,
     builtin_terrain,
-    open_pit,
 )
 from planner.terrain import Terrain
 
@@ -114,9 +113,9 @@ def labelled(pit: OpenPit) -> NDArray[np.int32]:
 
 
 def test_same_seed_same_version_and_different_seed_different_version() -> None:
-    a = open_pit(80, 4.0, seed=11)
-    b = open_pit(80, 4.0, seed=11)
-    c = open_pit(80, 4.0, seed=12)
+    a = build_open_pit(80, 4.0, seed=11).terrain
+    b = build_open_pit(80, 4.0, seed=11).terrain
+    c = build_open_pit(80, 4.0, seed=12).terrain
     assert a is not b
     assert a.version == b.version
     assert np.array_equal(a.z, b.z) and np.array_equal(a.blocked, b.blocked)
@@ -125,8 +124,8 @@ def test_same_seed_same_version_and_different_seed_different_version() -> None:
 
 
 def test_a_generator_can_be_injected() -> None:
-    a = open_pit(60, 4.0, seed=np.random.default_rng(5))
-    b = open_pit(60, 4.0, seed=np.random.default_rng(5))
+    a = build_open_pit(60, 4.0, seed=np.random.default_rng(5)).terrain
+    b = build_open_pit(60, 4.0, seed=np.random.default_rng(5)).terrain
     assert a.version == b.version
 
 
