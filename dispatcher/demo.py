@@ -39,7 +39,7 @@ class DemoOptions:
     metrics_port: int = 9464
     dashboard_port: int | None = 8050
     host: str = "127.0.0.1"
-    workers: int = 1
+    workers: int = 0  # planning threads (ServiceSettings' default)
     speedup: float = 20.0
     hours: float = 8.0
     trucks: int | None = None
@@ -71,6 +71,7 @@ def run_demo(opts: DemoOptions, stop: threading.Event,
                                "metrics_addr": opts.host, "dispatcher_id": "dispatcher-1"})
     with Server(settings) as service:
         site, keys = service.site, service.keys
+        assert site is not None and keys is not None  # started
         dashboard = None
         if opts.dashboard_port is not None:
             from dispatcher.dashboard import Dashboard

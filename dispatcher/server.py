@@ -1,17 +1,18 @@
 """Assemble and run the dispatcher: settings in, a running service out.
 
-``Server`` owns the Zenoh session, the planner pool, the metrics server and
-the :class:`~dispatcher.service.Dispatcher`, and shuts them down in order:
-the token and intake first, then the pool (in-flight requests are still
-answered), the dispatcher's threads, the metrics server and the session. ``pitdispatch serve`` and
-``pitdispatch demo`` use it.
+:class:`Server` owns the Zenoh session, the planner pool, the metrics server
+and the :class:`~dispatcher.service.Dispatcher`. :meth:`Server.start` opens
+them; :meth:`Server.close` shuts them down in order: the token and intake
+first, then the pool (in-flight requests are still answered), the
+dispatcher's threads, the metrics server and the session. ``pitdispatch
+serve`` and ``pitdispatch demo`` use it; :func:`in_process` runs the same
+dispatcher on an in-memory bus (``pitdispatch sim --embedded``, tests).
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from types import TracebackType
@@ -30,74 +31,94 @@ __all__ = ["Server", "in_process"]
 log = logging.getLogger(__name__)
 
 
-class Server:
-    """A running dispatcher built from :class:`ServiceSettings`.
+def _grade_limits(site: Site) -> tuple[float, ...]:
+    """The grade limits of the site's profiles: the move graphs every pool prepares."""
+    return tuple(sorted({p.grade_limit for p in site.profiles.values()}))
 
-    ``workers == 0`` plans in threads of this process (two of them); any
-    other number starts that many worker processes on a shared-memory terrain.
+
+class Server:
+    """A dispatcher built from :class:`ServiceSettings`; :meth:`start` runs it.
+
+    ``workers == 0`` (the default) plans in one thread per core of this process
+    (the kernels release the GIL); ``workers = N`` starts N worker processes
+    on a shared-memory terrain, for crash isolation. ``with Server(settings) as
+    server:`` starts it and closes it on leaving the block.
     """
 
     def __init__(self, settings: ServiceSettings, site: Site | None = None) -> None:
-        from dispatcher.transport.zenoh_bus import ZenohBus  # the transport, imported at the edge
-
         self.settings = settings
-        self.site = site or load_site(settings.site)
-        self.keys = Keys(settings.prefix, self.site.name)
+        self.site = site
+        self.keys: Keys | None = None
         self.metrics = DispatcherMetrics(settings.dispatcher_id)
-        self.metrics_server: MetricsServer | None = None
+        self.bus: Bus | None = None
         self.pool: PlannerPool | None = None
-        self.bus = ZenohBus(zenoh_config_json(settings), base_file=settings.zenoh_config)
+        self.dispatcher: Dispatcher | None = None
+        self.metrics_server: MetricsServer | None = None
+
+    def start(self) -> Server:
+        """Load the site, open the session, start the pool, the dispatcher and ``/metrics``.
+
+        Raises
+        ------
+        dispatcher.site.SiteError
+            A bad site.
+        ConnectionError
+            A Zenoh endpoint or the metrics port cannot be used.
+        ValueError
+            A Zenoh config file zenoh or pitdispatch refuses.
+        """
+        from dispatcher.transport.zenoh_bus import ZenohBus  # the transport, at the edge
+
+        s = self.settings
         try:
-            warm_kernels()  # load the compiled kernels once, before workers start
-            limits = sorted({p.grade_limit for p in self.site.profiles.values()})
-            self.pool = (ThreadPool(self.site.terrain, workers=os.cpu_count() or 1,
-                                    grade_limits=tuple(limits))
-                         if settings.workers == 0 else
-                         ProcessPool(self.site.terrain, workers=settings.workers,
-                                     grade_limits=tuple(limits)))
-            self.metrics.set_workers(self.pool.workers)
+            site = self.site = self.site or load_site(s.site)
+            self.keys = Keys(s.prefix, site.name)
+            metrics = self.metrics
+            self.bus = ZenohBus(zenoh_config_json(s), base_file=s.zenoh_config)
+            warm_kernels()  # load the compiled kernels once, before any request or worker
+            self.pool = (ThreadPool(site.terrain, workers=os.cpu_count() or 1,
+                                    grade_limits=_grade_limits(site))
+                         if s.workers == 0 else
+                         ProcessPool(site.terrain, workers=s.workers,
+                                     grade_limits=_grade_limits(site)))
+            metrics.set_workers(self.pool.workers)
             self.dispatcher = Dispatcher(
-                self.site, self.bus, self.pool, keys=self.keys,
-                dispatcher_id=settings.dispatcher_id, cache=RouteCache(settings.cache_entries),
-                metrics=self.metrics, queue_bound=settings.queue_bound,
-                max_expansions_cap=settings.max_expansions,
-                plan_timeout_s=settings.plan_timeout_s,
-                metrics_interval_s=settings.metrics_interval_s)
+                site, self.bus, self.pool, keys=self.keys, dispatcher_id=s.dispatcher_id,
+                cache=RouteCache(s.cache_entries), metrics=metrics, queue_bound=s.queue_bound,
+                max_expansions_cap=s.max_expansions, plan_timeout_s=s.plan_timeout_s,
+                metrics_interval_s=s.metrics_interval_s)
             self.dispatcher.start()
-            if settings.metrics_port is not None:
+            if s.metrics_port is not None:
                 try:
-                    self.metrics_server = self.metrics.serve_http(settings.metrics_port,
-                                                                  settings.metrics_addr)
+                    self.metrics_server = metrics.serve_http(s.metrics_port, s.metrics_addr)
                 except OSError as exc:  # port taken, address not local: like a zenoh listener
                     raise ConnectionError(
-                        f"cannot serve /metrics on {settings.metrics_addr}:"
-                        f"{settings.metrics_port}: {exc.strerror or exc}") from exc
+                        f"cannot serve /metrics on {s.metrics_addr}:{s.metrics_port}: "
+                        f"{exc.strerror or exc}") from exc
         except BaseException:
             self.close()
             raise
-
-    def run(self, stop: threading.Event) -> None:
-        """Serve until ``stop`` is set (by a signal handler, a test or the demo)."""
-        stop.wait()
+        return self
 
     def close(self) -> None:
-        """Stop in order; safe to call twice."""
-        dispatcher = getattr(self, "dispatcher", None)
-        if dispatcher is not None:
-            dispatcher.close_intake()
+        """Stop in order; safe to call twice, and after a failed :meth:`start`."""
+        if self.dispatcher is not None:
+            self.dispatcher.close_intake()
         if self.pool is not None:
             self.pool.close()  # answers accepted jobs and waits for their callbacks
             self.pool = None
-        if dispatcher is not None:
-            dispatcher.stop()
-            self.dispatcher = None  # type: ignore[assignment]
+        if self.dispatcher is not None:
+            self.dispatcher.stop()
+            self.dispatcher = None
         if self.metrics_server is not None:
             self.metrics_server.close()
             self.metrics_server = None
-        self.bus.close()
+        if self.bus is not None:
+            self.bus.close()
+            self.bus = None
 
     def __enter__(self) -> Server:
-        return self
+        return self.start()
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
@@ -106,18 +127,17 @@ class Server:
 
 @contextmanager
 def in_process(site: Site, *, prefix: str = "mine", dispatcher_id: str = "embedded",
-               threads: int = 2) -> Iterator[Bus]:
+               threads: int = 2, cache_entries: int = 10_000) -> Iterator[Bus]:
     """A dispatcher on an in-memory bus in this process; yields a client session of that bus.
 
-    For ``pitdispatch sim --embedded`` and tests: the same service, pool
-    (threads) and protocol, without a network.
+    For ``pitdispatch sim --embedded``, benchmarks and tests: the same service,
+    pool (threads) and protocol, without a network.
     """
     bus = InMemoryBus()
     client = bus.connect()
-    limits = tuple(sorted({p.grade_limit for p in site.profiles.values()}))
-    pool = ThreadPool(site.terrain, workers=threads, grade_limits=limits)
+    pool = ThreadPool(site.terrain, workers=threads, grade_limits=_grade_limits(site))
     dispatcher = Dispatcher(site, bus, pool, keys=Keys(prefix, site.name),
-                            dispatcher_id=dispatcher_id, cache=RouteCache(10_000),
+                            dispatcher_id=dispatcher_id, cache=RouteCache(cache_entries),
                             metrics=DispatcherMetrics(dispatcher_id))
     dispatcher.start()
     try:

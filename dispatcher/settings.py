@@ -128,8 +128,11 @@ class ServiceSettings(BaseSettings):
         description="Zenoh config file (JSON5/YAML: TLS, auth, access control) under the "
                     "mode and endpoints set here; a relative path is from the working "
                     "directory")
-    workers: int = Field(default_factory=lambda: os.cpu_count() or 1, ge=0,
-                         description="planning worker processes; 0 = a thread per core in-process")
+    workers: int = Field(
+        default=0, ge=0,
+        description="0 = planning threads in this process, one per core (the default: the "
+                    "lowest latency); N = N worker processes on a shared-memory terrain, "
+                    "for crash isolation")
     queue_bound: int = Field(default=256, ge=1, description="plans in flight before 'overloaded'")
     cache_entries: int = Field(default=10_000, ge=0, description="route cache size; 0 = off")
     max_expansions: int | None = Field(

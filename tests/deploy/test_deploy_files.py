@@ -36,7 +36,7 @@ def test_the_settings_example_loads_as_a_tls_client(tmp_path: Path) -> None:
     assert (s.zenoh_mode, s.listen, s.connect) == ("client", [],
                                                    ["tls/router.pit.example:7447"])
     assert s.zenoh_config == zenoh_file
-    assert (s.workers, s.metrics_port, s.dispatcher_id) == (2, 9464, "dispatcher-1")
+    assert (s.workers, s.metrics_port, s.dispatcher_id) == (0, 9464, "dispatcher-1")
 
 
 def exec_start(unit: Path) -> list[str]:

@@ -1,12 +1,15 @@
-"""``pitdispatch plan`` and ``pitdispatch matrix``, run in-process through ``main(argv)``.
+"""``pitdispatch plan`` and ``matrix``, and the flags of every command, through ``main(argv)``.
 
 Outputs are checked against relations and against :func:`planner.plan` called
-directly with the same inputs, not against golden numbers. One test runs the
-installed console script in a subprocess.
+directly with the same inputs, not against golden numbers. ``sim`` is run only
+as far as its checks, with the shift (and the bus) replaced, so no dispatcher
+or network is involved. Two tests run the console script and ``python -m
+dispatcher.cli`` in a subprocess.
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import math
@@ -15,12 +18,18 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
-import dispatcher.cli
-from dispatcher.cli import main
+import dispatcher.cli.plan
+import dispatcher.cli.sim
+import fleet_sim.run
+from dispatcher.cli import build_parser, main
+from dispatcher.settings import ServiceSettings
+from dispatcher.site import load_site
+from fleet_sim.model import DispatcherTimeout
 from planner import PlanOptions, PlanResult, Terrain, VehicleProfile, plan
 from planner.errors import InvalidOptions, UnknownLocation
 from planner.hillshade import hillshade
@@ -30,6 +39,7 @@ from planner.synthetic import builtin_terrain
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 ROUTE = ("--from", "shovel-1", "--to", "crusher")
+DEMO_SITE_FILE = Path(__file__).resolve().parents[2] / "deploy" / "sites" / "demo.toml"
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
@@ -73,6 +83,16 @@ def walled(tmp_path_factory: pytest.TempPathFactory) -> Path:
                 locations={"a": (0, 0), "c": (5, 11), "b": (10, 10), "blk": (2, 3)})
     path = tmp_path_factory.mktemp("terrain") / "walled.npz"
     save_npz(t, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def steep(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A site file on the demo terrain with its own truck (10 %, 100 t) and planner (exact)."""
+    path = tmp_path_factory.mktemp("site") / "steep.toml"
+    path.write_text('name = "steep"\n[terrain]\nbuiltin = "demo"\n'
+                    "[truck]\ngrade_limit = 0.10\npayload_kg = 100000.0\n"
+                    '[planner]\nalgorithm = "exact"\nmax_time_s = 5.0\n')
     return path
 
 
@@ -208,6 +228,96 @@ def test_pairs_needs_its_header(capsys: pytest.CaptureFixture[str], tmp_path: Pa
     assert_error(*run(capsys, "plan", "--pairs", str(tmp_path / "missing.csv")), "bad_request")
 
 
+@pytest.mark.parametrize(("row", "shown"), [
+    ("13,70", '"13,70",crusher'),  # two columns, each half of a point
+    ("13,70,crusher", '"13,70",crusher'),  # the destination fell into an ignored column
+    ("crusher,13", '"384,384",crusher'),  # one bare number: the general rule
+])
+def test_pairs_file_with_an_unquoted_point_is_refused_naming_the_line(
+        capsys: pytest.CaptureFixture[str], tmp_path: Path, row: str, shown: str) -> None:
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text(f"from,to\nshovel-1,crusher\n# a comment\n{row}\n")
+    rc, out, err = run(capsys, "plan", "--pairs", str(pairs))
+    assert_error(rc, out, err, "bad_request")  # out == "": the good first row is not planned
+    assert f"{pairs} line 4:" in err
+    assert shown in err
+
+
+def test_pairs_file_with_a_short_row_is_refused_naming_the_line(
+        capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    pairs = tmp_path / "pairs.csv"
+    pairs.write_text("to,from\nshovel-1,crusher\nshovel-1\n")
+    rc, out, err = run(capsys, "plan", "--pairs", str(pairs))
+    assert_error(rc, out, err, "bad_request")
+    assert "line 3" in err
+
+
+# -- sites, and what they bring ----------------------------------------------------------
+
+def test_plan_on_a_site_file_uses_its_truck_and_planner_defaults(
+        capsys: pytest.CaptureFixture[str], steep: Path) -> None:
+    site = load_site(steep)
+    obj = run_json(capsys, "plan", "--site", str(steep), *ROUTE)
+    assert obj["algorithm"] == "exact" and obj["optimal"] is True  # the site's [planner]
+    assert obj["profile"]["grade_limit"] == 0.10 and obj["profile"]["payload_kg"] == 100_000.0
+    assert obj["max_grade_pct"] <= 10.0 + 1e-9
+    direct = plan(site.terrain, "shovel-1", "crusher", site.profiles["loaded"],
+                  PlanOptions(algorithm="exact"))
+    assert obj["cost"] == pytest.approx(direct.cost, rel=1e-12)
+    assert obj["eta_s"] == pytest.approx(direct.eta_s, rel=1e-12)
+    flags = run_json(capsys, "plan", "--site", str(steep), *ROUTE, "--algorithm", "improved",
+                     "--grade-limit", "12", "--profile", "empty")
+    assert flags["algorithm"] == "improved"  # a flag beats the site
+    assert flags["profile"]["grade_limit"] == 0.12
+    assert flags["profile"]["payload_kg"] == 100_000.0  # the rest is still the site's truck
+    assert flags["profile"]["name"] == "empty" and flags["profile"]["loaded"] is False
+
+
+def test_the_shipped_demo_site_file_plans_as_the_builtin_demo(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    by_file = run_json(capsys, "plan", "--site", str(DEMO_SITE_FILE), *ROUTE)
+    by_name = run_json(capsys, "plan", "--site", "demo", *ROUTE)
+    assert by_file["terrain_version"] == by_name["terrain_version"]
+    assert by_file["cells"] == by_name["cells"]
+    assert by_file["cost"] == pytest.approx(by_name["cost"], rel=1e-12)
+    rc, out, err = run(capsys, "plan", "--site", str(DEMO_SITE_FILE), *ROUTE)
+    assert rc == 0, err
+    assert out.startswith("shovel-1 -> crusher on demo")
+
+
+def test_matrix_on_a_site_file_uses_its_truck_and_stays_exact(
+        capsys: pytest.CaptureFixture[str], steep: Path, tmp_path: Path) -> None:
+    site = load_site(steep)
+    obj = run_json(capsys, "matrix", "--site", str(steep), "--locations", "crusher,shovel-1")
+    assert obj["algorithm"] == "exact" and obj["optimal"] is True
+    assert obj["profile"]["grade_limit"] == 0.10
+    direct = plan(site.terrain, "crusher", "shovel-1", site.profiles["loaded"],
+                  PlanOptions(algorithm="exact"))
+    assert obj["eta_s"][0][1] == pytest.approx(direct.eta_s, rel=1e-12)
+    improved = tmp_path / "improved.toml"
+    improved.write_text(steep.read_text().replace('"exact"', '"improved"'))
+    assert run_json(capsys, "matrix", "--site", str(improved),
+                    "--locations", "crusher,park")["algorithm"] == "exact"
+
+
+# -- grades are per cent on the command line -------------------------------------------------
+
+@pytest.mark.parametrize("value", ["0.15", "0.5", "0.99"])
+def test_a_grade_limit_below_1_is_refused_as_a_fraction_given_for_per_cent(
+        capsys: pytest.CaptureFixture[str], value: str) -> None:
+    rc, out, err = run(capsys, "plan", "--grade-limit", value, *ROUTE)
+    assert_error(rc, out, err, "bad_request")
+    assert "per cent" in err and f"did you mean {float(value) * 100:g}?" in err
+
+
+def test_grade_limit_help_says_per_cent_and_that_site_files_use_fractions(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    text = help_of("plan")["grade_limit"]
+    assert "PER CENT" in text and "12 = 12 %" in text
+    assert "site file" in text and "fraction" in text
+    assert "default" in text and "15" in text
+
+
 # -- matrix ---------------------------------------------------------------------------
 
 def test_matrix_table(capsys: pytest.CaptureFixture[str], demo: Terrain) -> None:
@@ -277,7 +387,7 @@ def test_travel_matrix_refuses_unknown_or_no_names(demo: Terrain) -> None:
     (["plan", "--cells", "--from", "500,0", "--to", "1,1"], "out_of_bounds"),
     (["plan", "--from", "99999,0", "--to", "crusher"], "out_of_bounds"),
     (["plan", "--from=-5000,-5000", "--to", "crusher"], "out_of_bounds"),
-    (["plan", *ROUTE, "--max-expansions", "1"], "budget_exceeded"),
+    (["plan", *ROUTE, "--max-expansions", "1"], "timeout"),  # planner: budget_exceeded
     (["plan", *ROUTE, "--alpha", "2"], "bad_request"),
     (["plan", *ROUTE, "--alpha", "lots"], "bad_request"),
     (["plan", *ROUTE, "--algorithm", "exact", "--alpha", "0.5"], "bad_request"),
@@ -285,9 +395,13 @@ def test_travel_matrix_refuses_unknown_or_no_names(demo: Terrain) -> None:
     (["plan", *ROUTE, "--efficiency", "0"], "bad_request"),
     (["plan", "--from", "1,2,3", "--to", "crusher"], "bad_request"),
     (["plan", "--cells", "--from", "1.5,2", "--to", "crusher"], "bad_request"),
-    (["plan", "--site", "nowhere", *ROUTE], "bad_terrain"),
-    (["plan", "--terrain", "/nonexistent/pit.npz", "--from", "a", "--to", "b"], "bad_terrain"),
-    (["matrix", "--terrain", "/nonexistent/pit.npz"], "bad_terrain"),
+    (["plan", "--from", "13", "--to", "crusher"], "bad_request"),  # half a point, not a name
+    (["plan", "--grade-limit", "0.15", *ROUTE], "bad_request"),
+    (["plan", "--site", "/nonexistent/pit.toml", *ROUTE], "bad_request"),
+    (["matrix", "--site", "/nonexistent/pit.toml"], "bad_request"),
+    (["plan", "--site", "nowhere", *ROUTE], "bad_request"),
+    (["plan", "--terrain", "/nonexistent/pit.npz", "--from", "a", "--to", "b"], "bad_request"),
+    (["matrix", "--terrain", "/nonexistent/pit.npz"], "bad_request"),  # planner: bad_terrain
     (["matrix", "--locations", "crusher,nowhere"], "unknown_location"),
 ])
 def test_errors_print_one_line_and_exit_1(capsys: pytest.CaptureFixture[str], argv: list[str],
@@ -306,12 +420,14 @@ def test_errors_on_a_terrain_file(capsys: pytest.CaptureFixture[str], walled: Pa
                  code)
 
 
-def test_npy_without_cell_size_is_bad_terrain(capsys: pytest.CaptureFixture[str],
-                                              tmp_path: Path) -> None:
+def test_npy_without_cell_size_is_a_bad_request_naming_the_file(
+        capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     path = tmp_path / "flat.npy"
     np.save(path, np.zeros((4, 4)))
-    assert_error(*run(capsys, "plan", "--terrain", str(path), "--cells", "--from", "0,0",
-                      "--to", "3,3"), "bad_terrain")
+    rc, out, err = run(capsys, "plan", "--terrain", str(path), "--cells", "--from", "0,0",
+                       "--to", "3,3")
+    assert_error(rc, out, err, "bad_request")  # the planner's bad_terrain, on the wire's codes
+    assert str(path) in err and "--cell-size" in err
 
 
 @pytest.mark.parametrize("argv", [
@@ -335,9 +451,117 @@ def test_unknown_exceptions_propagate(monkeypatch: pytest.MonkeyPatch) -> None:
     def broken(*args: object, **kwargs: object) -> PlanResult:
         raise RuntimeError("a bug")
 
-    monkeypatch.setattr(dispatcher.cli, "plan", broken)
+    monkeypatch.setattr(dispatcher.cli.plan, "plan", broken)
     with pytest.raises(RuntimeError, match="a bug"):
         main(["plan", *ROUTE])
+
+
+# -- --help shows every default ---------------------------------------------------------
+
+COMMANDS = ("plan", "matrix", "serve", "sim", "dashboard", "demo")
+NO_DEFAULT = {"start", "goal", "pairs"}  # what to plan: there is nothing to default to
+
+
+def subparser(command: str) -> argparse.ArgumentParser:
+    action = next(a for a in build_parser()._actions
+                  if isinstance(a, argparse._SubParsersAction))
+    return action.choices[command]
+
+
+def help_of(command: str) -> dict[str, str]:
+    """``dest -> help text`` as ``--help`` prints it (whitespace folded)."""
+    p = subparser(command)
+    formatter = p._get_formatter()
+    return {a.dest: " ".join(formatter._expand_help(a).split()) for a in p._actions
+            if a.option_strings and a.help}
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_help_shows_the_default_of_every_option_that_takes_a_value(command: str) -> None:
+    texts = help_of(command)
+    for action in subparser(command)._actions:
+        if action.nargs == 0 or not action.option_strings or action.dest in NO_DEFAULT:
+            continue  # flags (store_true, count, help) and the route itself
+        text = texts[action.dest]
+        assert "default" in text, (command, action.option_strings, text)
+        if action.default is not None:
+            shown = f"{action.default:g}" if isinstance(action.default, float) else \
+                str(action.default)
+            assert shown in text, (command, action.option_strings, text)
+
+
+def test_serve_flags_default_to_none_and_help_reads_service_settings() -> None:
+    def default(name: str) -> Any:
+        return ServiceSettings.model_fields[name].get_default(call_default_factory=True)
+
+    for action in subparser("serve")._actions:
+        if action.dest not in ("help", "verbose"):
+            assert action.default is None, action.dest  # flags > environment > file
+    texts = help_of("serve")
+    assert f"default {default('site')}" in texts["site"]
+    assert f"default {default('prefix')}" in texts["prefix"]
+    assert f"default {default('dispatcher_id')}" in texts["dispatcher_id"]
+    assert f"default {default('zenoh_mode')}" in texts["mode"]
+    assert f"default {default('queue_bound')}" in texts["queue_bound"]
+    assert f"default {default('plan_timeout_s'):g}" in texts["plan_timeout"]
+    assert ", ".join(default("listen")) in texts["listen"]
+    workers = texts["workers"]
+    assert "0 = threads in this process" in workers and "crash isolation" in workers
+    if default("workers") == 0:
+        assert "0 = threads in this process (default)" in workers
+    else:
+        assert f"(default {default('workers')})" in workers
+
+
+# -- sim: checked before a shift starts; one code per failure ----------------------------------
+
+def refuse_to_start(*args: object, **kwargs: object) -> dict:
+    raise AssertionError("the shift must not start")
+
+
+@pytest.mark.parametrize(("flags", "says"), [
+    (["--hours", "0"], "--hours"),
+    (["--hours", "-2"], "--hours"),
+    (["--hours", "nan"], "--hours"),
+    (["--trucks", "99"], "the site has 12 trucks"),
+    (["--trucks", "0"], "--trucks"),
+    (["--speedup", "0"], "--speedup"),
+])
+def test_sim_refuses_flags_no_shift_can_use_before_starting_anything(
+        capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, flags: list[str],
+        says: str) -> None:
+    monkeypatch.setattr(fleet_sim.run, "run_shift", refuse_to_start)
+    rc, out, err = run(capsys, "sim", "--site", "demo", "--embedded", "--no-progress", *flags)
+    assert_error(rc, out, err, "bad_request")  # was: error [timeout]
+    assert says in err
+
+
+class NoBus:
+    """Stands in for the Zenoh client session: the shift is replaced too."""
+
+    def __enter__(self) -> NoBus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+@pytest.mark.parametrize(("exc", "code"), [
+    (ValueError("[shift]: unknown key 'x'"), "bad_request"),
+    (TimeoutError("no dispatcher alive within 10 s"), "timeout"),
+    (DispatcherTimeout("the dispatcher stopped answering"), "timeout"),
+])
+def test_sim_failures_during_the_shift_map_to_one_code_each(
+        capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+        exc: Exception, code: str) -> None:
+    def shift(*args: object, **kwargs: object) -> dict:
+        raise exc
+
+    monkeypatch.setattr(dispatcher.cli.sim, "client_bus", lambda args: NoBus())
+    monkeypatch.setattr(fleet_sim.run, "run_shift", shift)
+    rc, out, err = run(capsys, "sim", "--connect", "tcp/127.0.0.1:1", "--no-progress")
+    assert_error(rc, out, err, code)
+    assert str(exc) in err
 
 
 # -- hillshade (drawn under every plot) -----------------------------------------------
@@ -371,7 +595,17 @@ def test_console_script_runs_without_importing_zenoh() -> None:
                 if line.startswith("import time:")]
     assert "planner.search" in imported, "import profiling did not run"
     assert not [m for m in imported if m.split(".")[0] == "zenoh"]
+    assert not [m for m in imported if m.startswith(("dispatcher.server", "dispatcher.service"))]
     bad = subprocess.run([exe, "plan", "--from", "nowhere", "--to", "crusher"],
                          capture_output=True, text=True, timeout=120, check=False)
     assert bad.returncode == 1
+    assert bad.stderr.startswith("pitdispatch: error [unknown_location]: ")
+
+
+
+def test_python_m_dispatcher_cli_is_the_console_script() -> None:
+    bad = subprocess.run([sys.executable, "-m", "dispatcher.cli", "plan", "--from", "nowhere",
+                          "--to", "crusher"], capture_output=True, text=True, timeout=120,
+                         check=False)
+    assert bad.returncode == 1, bad.stderr
     assert bad.stderr.startswith("pitdispatch: error [unknown_location]: ")

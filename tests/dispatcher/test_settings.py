@@ -35,7 +35,7 @@ def test_defaults() -> None:
     assert s.listen == list(DEFAULT_LISTEN) == ["tcp/127.0.0.1:7447"]
     assert s.connect == []
     assert ServiceSettings().listen is not s.listen  # no shared mutable default
-    assert s.workers == (os.cpu_count() or 1)
+    assert s.workers == 0  # planning threads, one per core
     assert (s.queue_bound, s.cache_entries, s.max_expansions) == (256, 10_000, None)
     assert (s.plan_timeout_s, s.metrics_interval_s) == (2.0, 1.0)
     assert s.metrics_port is None and s.metrics_addr == "127.0.0.1"

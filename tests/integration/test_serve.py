@@ -458,7 +458,7 @@ def open_service(settings_kw: dict[str, Any]) -> tuple[Server, str]:
     for _ in range(3):
         endpoint = f"tcp/127.0.0.1:{pick_port()}"
         try:
-            return Server(ServiceSettings(listen=[endpoint], **settings_kw)), endpoint
+            return Server(ServiceSettings(listen=[endpoint], **settings_kw)).start(), endpoint
         except ConnectionError as exc:
             error = exc
     raise RuntimeError("no in-process Server after 3 ports") from error
@@ -528,7 +528,7 @@ def test_overload_each_request_answered_once_some_overloaded(site: Site, clean_e
                 assert err.code == ErrorCode.OVERLOADED, err
                 overloaded += 1
         assert overloaded >= 1 and ok >= 1, (ok, overloaded)
-        counts = svc.metrics.snapshot(svc.dispatcher.header(), "", 0)
+        counts = svc.metrics.snapshot(svc.dispatcher.headers.next(), "", 0)
         assert counts.requests.get("route:ok") == ok + 1  # and the warm-up
         assert counts.errors.get("overloaded") == overloaded
     finally:
