@@ -4,23 +4,18 @@ Trucks drive the dispatcher's routes under the planner's slope-speed model
 (one physics model for planner and sim), report TruckState and TripReport, and
 a mine control issues HaulTasks from the site's shift plan. See docs/FLEET_SIM.md.
 
-Imports from the dispatcher are limited to ``dispatcher.protocol``, the
-``dispatcher.transport`` seam and ``dispatcher.errors`` (the one error mapping).
+Imports from the project are limited to ``dispatcher.protocol``, the
+``dispatcher.transport`` seam and the planner's physics (``planner.vehicle``,
+and ``planner.hillshade`` for the routes plot): the simulation is a client of
+the dispatcher like any other. To run a shift without a network, put the
+dispatcher itself on an in-memory bus (``dispatcher.server.in_process``).
 """
 
 from fleet_sim.config import DEMO_FEED, Feed, ShiftPlan, StationSpec, TruckSpec, trucks_from_site
-from fleet_sim.direct_link import PlannerLink
 from fleet_sim.kinematics import LegTimes, leg_times
 from fleet_sim.link import BusLink, DispatchLink, RouteIn, StatusIn
-from fleet_sim.model import (
-    DispatcherTimeout,
-    DumpRecord,
-    PathUse,
-    ServiceRecord,
-    SimResult,
-    Simulation,
-    TripRecord,
-)
+from fleet_sim.model import DispatcherTimeout, Simulation
+from fleet_sim.records import DumpRecord, PathUse, ServiceRecord, SimResult, TripRecord
 
 __all__ = [
     "DEMO_FEED",
@@ -31,7 +26,6 @@ __all__ = [
     "Feed",
     "LegTimes",
     "PathUse",
-    "PlannerLink",
     "RouteIn",
     "ServiceRecord",
     "ShiftPlan",

@@ -36,7 +36,6 @@ from typing import Any, Literal, Protocol
 
 import numpy as np
 
-from planner.terrain import Terrain
 from planner.vehicle import VehicleProfile
 
 __all__ = [
@@ -196,11 +195,20 @@ class _TruckEntry(Protocol):
     payload_t: float
 
 
+class TerrainLike(Protocol):
+    """What fleet_sim reads of a ``planner.terrain.Terrain`` (duck-typed: fleet_sim does not
+    import the planner's terrain)."""
+
+    def cell_of_location(self, name: str, *, field: str | None = None) -> tuple[int, int]: ...
+
+    def world(self, col: int, row: int) -> tuple[float, float, float]: ...
+
+
 class SiteLike(Protocol):
     """What :func:`trucks_from_site` reads of a ``dispatcher.site.Site`` (duck-typed)."""
 
     @property
-    def terrain(self) -> Terrain: ...
+    def terrain(self) -> TerrainLike: ...
 
     @property
     def fleet(self) -> Sequence[_TruckEntry]: ...

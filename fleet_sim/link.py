@@ -80,14 +80,18 @@ class DispatchLink(ABC):
 
 
 class BusLink(DispatchLink):
-    """A :class:`DispatchLink` over a :class:`dispatcher.transport.Bus` (InMemoryBus or ZenohBus).
+    """A :class:`DispatchLink` over a :class:`dispatcher.transport.Bus` (in memory or Zenoh).
 
     Payloads that do not decode are logged (with the key and the reason) and dropped.
+    ``periodic_states``: publish every truck's state each ``state_period_s`` (for
+    listeners such as a dashboard); off, states go out on status changes only,
+    which is all a dispatcher reads (in process, nobody else listens).
     """
 
-    def __init__(self, bus: Bus, keys: Keys) -> None:
+    def __init__(self, bus: Bus, keys: Keys, *, periodic_states: bool = True) -> None:
         self.bus = bus
         self.keys = keys
+        self.periodic_states = periodic_states
         self._handles: list[Closeable] = []
 
     def start(self, truck_ids: Iterable[str], deliver: Callable[[Incoming], None]) -> None:

@@ -1,7 +1,8 @@
 """One shift end to end, for the ``pitdispatch sim`` subcommand.
 
-The CLI owns the bus (and, with ``--embedded``, the in-process dispatcher: only
-the CLI may import ``dispatcher.service``); this function owns the simulation::
+The CLI owns the bus (and, with ``--embedded``, the dispatcher in process on an
+in-memory bus: fleet_sim never imports the service); this function owns the
+simulation::
 
     report = run_shift(site, bus, Keys(site=site.name), trucks=12, hours=8, seed=1,
                        out_dir="out/")
@@ -32,14 +33,16 @@ log = logging.getLogger(__name__)
 def run_shift(site: Any, bus: Bus, keys: Keys, *, trucks: int | None, hours: float,
               seed: int | None, out_dir: str | Path | None, speedup: float | None = None,
               run_id: str | None = None, progress: bool = True, plots: bool = True,
-              dispatcher_timeout_s: float = 10.0,
+              dispatcher_timeout_s: float = 10.0, periodic_states: bool = True,
               stop: threading.Event | None = None) -> dict[str, Any]:
     """Run a shift of ``site`` (a ``dispatcher.site.Site``) against the dispatcher on ``bus``.
 
     Waits for a dispatcher's liveliness token, runs ``hours`` of sim time with
     ``trucks`` trucks of the site's fleet (all by default) and the site's
     ``[shift]`` plan, shows a tqdm bar (``progress``) and, with ``out_dir``,
-    writes report.json, trips.csv and plots. Returns the report; its ``run``
+    writes report.json, trips.csv and plots. ``periodic_states``: see
+    :class:`~fleet_sim.link.BusLink` (off for a dispatcher in process, which is the
+    only listener). Returns the report; its ``run``
     section is metadata (the run id is unique per run), the rest is a function
     of the seed and the dispatcher's answers. If ``stop`` is set during the
     run, the shift ends at the sim time reached; the report (and its
@@ -57,7 +60,7 @@ def run_shift(site: Any, bus: Bus, keys: Keys, *, trucks: int | None, hours: flo
     """
     plan = ShiftPlan.from_mapping(site.shift, list(site.terrain.locations))
     specs = trucks_from_site(site, trucks)
-    link = BusLink(bus, keys)
+    link = BusLink(bus, keys, periodic_states=periodic_states)
     dispatcher_id = link.wait_for_dispatcher(dispatcher_timeout_s)
     rid = run_id or f"sim{seed if seed is not None else 'x'}-{int(time.time())}"
     sim = Simulation(specs, plan, link, seed=seed, speedup=speedup, run_id=rid)

@@ -15,6 +15,9 @@ __all__ = ["InMemoryBus"]
 
 log = logging.getLogger(__name__)
 
+_MATCHED_KEYS = 4096
+"""Keys whose matching subscriptions a network remembers at most."""
+
 
 class _Handle:
     def __init__(self, on_close: Callable[[], None]) -> None:
@@ -113,6 +116,7 @@ class InMemoryBus(Bus):
                  InMemoryBus, object]) -> _Handle:
         with self._net.lock:
             table.append(entry)
+            self._net.matched.clear()
         return self._handle_for(table, entry)
 
     def _handle_for(self, table: list[tuple[str, InMemoryBus, object]], entry: tuple[str,
@@ -121,6 +125,7 @@ class InMemoryBus(Bus):
             with self._net.lock:
                 if entry in table:
                     table.remove(entry)
+                    self._net.matched.clear()
 
         handle = _Handle(remove)
         self._handles.append(handle)
@@ -130,7 +135,7 @@ class InMemoryBus(Bus):
     def put(self, key: str, payload: bytes) -> None:
         self._check_open()
         with self._net.lock:  # atomic: once any session has it, every matching one has
-            for _, bus, handler in [e for e in self._net.subs if key_matches(e[0], key)]:
+            for _, bus, handler in self._net.subscribers(key):
                 bus._deliver(lambda h=handler: h(key, payload))  # type: ignore[misc]
 
     def subscribe(self, key_expr: str, handler: Callable[[str, bytes], None]) -> Closeable:
@@ -230,3 +235,14 @@ class _Net:
         self.queryables: list[tuple[str, InMemoryBus, object]] = []
         self.watchers: list[tuple[str, InMemoryBus, object]] = []
         self.tokens: list[str] = []
+        # the subscriptions matching a key, as last computed (cleared when any changes)
+        self.matched: dict[str, list[tuple[str, InMemoryBus, object]]] = {}
+
+    def subscribers(self, key: str) -> list[tuple[str, InMemoryBus, object]]:
+        """The subscriptions matching ``key`` (the caller holds :attr:`lock`)."""
+        found = self.matched.get(key)
+        if found is None:
+            if len(self.matched) >= _MATCHED_KEYS:  # bounded: keys carry task ids
+                self.matched.clear()
+            found = self.matched[key] = [e for e in self.subs if key_matches(e[0], key)]
+        return found

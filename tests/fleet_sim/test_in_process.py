@@ -1,29 +1,29 @@
-"""PlannerLink (the planner called in process) and the run outputs: plots, summary table."""
+"""A shift in process: the real dispatcher on an in-memory bus (``in_process``), and the
+run outputs: plots, summary table."""
 
 from __future__ import annotations
 
 import dataclasses
 import itertools
 import json
-import logging
-from collections.abc import Callable
+import queue
 from pathlib import Path
-from typing import Any
 
 import matplotlib.image
 import pytest
 
 from dispatcher.protocol import HaulTask, Header, Keys, Point, TruckState
+from dispatcher.server import in_process
 from dispatcher.site import Site
 from dispatcher.site import TruckSpec as SiteTruck
-from dispatcher.transport import InMemoryBus
 from fleet_sim.config import Feed, ShiftPlan, StationSpec, trucks_from_site
-from fleet_sim.direct_link import PlannerLink
-from fleet_sim.link import BusLink, RouteIn, StatusIn
+from fleet_sim.link import BusLink, Incoming, RouteIn, StatusIn
 from fleet_sim.model import EPOCH, Simulation
 from fleet_sim.records import SimResult
 from fleet_sim.report import PLOTS, summary_table, write_outputs
 from planner.search import plan as plan_route
+
+WAIT_S = 60.0  # generous: a cold numba compile on a busy machine
 
 
 def demo_plan(site: Site) -> ShiftPlan:
@@ -31,18 +31,20 @@ def demo_plan(site: Site) -> ShiftPlan:
 
 
 def run(site: Site, *, seed: int = 1, trucks: int = 4, hours: float = 1.0,
-        jitter: bool = True, periodic_states: bool = False) -> tuple[SimResult, PlannerLink]:
+        jitter: bool = True, periodic_states: bool = False,
+        plan: ShiftPlan | None = None) -> SimResult:
     base = demo_plan(site)
     stations = {}
     if jitter:
         stations = {f.shovel: StationSpec(f.shovel, "shovel", jitter=0.15) for f in base.feeds}
-    p = ShiftPlan(feeds=base.feeds, stations=stations)
-    link = PlannerLink(site, periodic_states=periodic_states)
-    return Simulation(trucks_from_site(site, trucks), p, link, seed=seed).run(hours * 3600), link
+    p = plan or ShiftPlan(feeds=base.feeds, stations=stations)
+    with in_process(site) as bus:
+        link = BusLink(bus, Keys("mine", site.name), periodic_states=periodic_states)
+        return Simulation(trucks_from_site(site, trucks), p, link, seed=seed).run(hours * 3600)
 
 
 def test_travel_time_equals_eta_and_tonnes_are_trips_times_payload(demo_site: Site) -> None:
-    res, link = run(demo_site, jitter=False)
+    res = run(demo_site, jitter=False)
     assert len(res.dumps) >= 4
     for t in res.trips:
         assert t.replans == 0
@@ -50,60 +52,56 @@ def test_travel_time_equals_eta_and_tonnes_are_trips_times_payload(demo_site: Si
     fleet = res.report()["fleet"]
     assert fleet["eta_error_pct"] < 0.5
     assert fleet["tonnes"] == pytest.approx(fleet["trips"] * 220.0)
-    # a few locations: each distinct leg is planned once, the rest come from the cache
-    assert link.plans == link.cached_routes <= 12
-    assert link.hits > link.plans
 
 
 def test_routes_are_the_planners_own(demo_site: Site) -> None:
-    got: list[Any] = []
-    link = PlannerLink(demo_site)
-    link.start(["truck-1"], got.append)
-    x, y, z = demo_site.terrain.world(*demo_site.terrain.cell_of_location("park"))
-    link.publish_state(TruckState(header=Header(sender="truck-1", seq=1, stamp=EPOCH),
-                                  truck_id="truck-1", x=x, y=y, z=z))
-    for k in range(2):
-        link.send_task(HaulTask(task_id=f"t{k}", origin=Point(location="shovel-1"),
+    got: queue.Queue[Incoming] = queue.Queue()
+    with in_process(demo_site) as bus:
+        link = BusLink(bus, Keys("mine", demo_site.name))
+        link.start(["truck-1"], got.put)
+        x, y, z = demo_site.terrain.world(*demo_site.terrain.cell_of_location("park"))
+        link.publish_state(TruckState(header=Header(sender="truck-1", seq=1, stamp=EPOCH),
+                                      truck_id="truck-1", x=x, y=y, z=z))
+        link.send_task(HaulTask(task_id="t0", origin=Point(location="shovel-1"),
                                 destination=Point(location="crusher"), truck_id="truck-1",
                                 payload_t=220.0))
-    assert [type(m) for m in got] == [RouteIn] * 4
+        routes = []
+        while len(routes) < 2:  # the dispatcher's statuses come too
+            m = got.get(timeout=WAIT_S)
+            if isinstance(m, RouteIn):
+                routes.append(m)
+        link.close()
     opts = demo_site.planner.options()
     expect = {"to_origin": plan_route(demo_site.terrain, "park", "shovel-1",
                                       demo_site.profile("empty"), opts),
               "haul": plan_route(demo_site.terrain, "shovel-1", "crusher",
                                  demo_site.profile("loaded"), opts)}
-    for i, m in enumerate(got):
-        assert isinstance(m, RouteIn)
+    for m in routes:
         r, want = m.route, expect[m.route.leg or ""]
         assert r.waypoints == want.waypoints and r.eta_s == pytest.approx(want.eta_s)
         assert r.profile == want.profile and r.truck_id == "truck-1"
-        assert r.route_id == f"t{i // 2}.{r.leg}" and r.task_id == f"t{i // 2}"
-        assert r.cache_hit == (i >= 2)
-    assert (link.plans, link.hits) == (2, 2)
+        assert r.route_id == f"t0.{r.leg}" and r.task_id == "t0" and r.revision == 1
 
 
-def test_planner_failure_becomes_a_failed_status(demo_site: Site,
-                                                 caplog: pytest.LogCaptureFixture) -> None:
-    got: list[Any] = []
-    link = PlannerLink(demo_site)
-    link.start(["truck-1"], got.append)
-    task = HaulTask(task_id="t1", origin=Point(location="shovel-1"),
-                    destination=Point(location="crusher"), truck_id="truck-1")
-    with caplog.at_level(logging.WARNING, logger="fleet_sim"):
-        link.send_task(task)  # no state published yet: the start is unknown
-        link.publish_state(TruckState(header=Header(sender="truck-1", seq=1, stamp=EPOCH),
-                                      truck_id="truck-1", x=0.0, y=0.0))
-        link.send_task(task.model_copy(update={"origin": Point(location="nowhere")}))
-    codes = [m.status.error.code.value for m in got
-             if isinstance(m, StatusIn) and m.status.error is not None]
-    assert codes == ["bad_request", "unknown_location"]
-    assert all(isinstance(m, StatusIn) and m.status.status == "failed" for m in got)
-    with pytest.raises(ValueError, match="named tasks only"):
-        link.send_task(task.model_copy(update={"truck_id": None}))
+def test_a_task_that_cannot_be_planned_fails_with_the_planners_code(demo_site: Site) -> None:
+    got: queue.Queue[Incoming] = queue.Queue()
+    with in_process(demo_site) as bus:
+        link = BusLink(bus, Keys("mine", demo_site.name))
+        link.start(["truck-1"], got.put)
+        link.send_task(HaulTask(task_id="t1", origin=Point(location="nowhere"),
+                                destination=Point(location="crusher"), truck_id="truck-1"))
+        final = None
+        while final is None:
+            m = got.get(timeout=WAIT_S)
+            if isinstance(m, StatusIn) and m.status.status == "failed":
+                final = m.status
+        link.close()
+    assert final.task_id == "t1" and final.error is not None
+    assert final.error.code.value == "unknown_location" and final.error.field == "origin"
 
 
 def test_same_seed_same_report(demo_site: Site) -> None:
-    reports = [run(demo_site, seed=s)[0].report() for s in (5, 5, 6)]
+    reports = [run(demo_site, seed=s).report() for s in (5, 5, 6)]
     assert reports[0] == reports[1]
     assert reports[0] != reports[2]
 
@@ -111,14 +109,14 @@ def test_same_seed_same_report(demo_site: Site) -> None:
 def test_periodic_states_change_nothing_but_the_number_of_states(
         demo_site: Site, monkeypatch: pytest.MonkeyPatch) -> None:
     states: dict[bool, list[TruckState]] = {False: [], True: []}
-    original = PlannerLink.publish_state
+    original = BusLink.publish_state
 
-    def spy(self: PlannerLink, state: TruckState) -> None:
+    def spy(self: BusLink, state: TruckState) -> None:
         states[self.periodic_states].append(state)
         original(self, state)
 
-    monkeypatch.setattr(PlannerLink, "publish_state", spy)
-    reports = {p: run(demo_site, periodic_states=p)[0].report() for p in (False, True)}
+    monkeypatch.setattr(BusLink, "publish_state", spy)
+    reports = {p: run(demo_site, periodic_states=p).report() for p in (False, True)}
     assert reports[False] == reports[True]
     # without periodic states, a truck's consecutive states always differ in status or task
     for truck in {s.truck_id for s in states[False]}:
@@ -128,18 +126,9 @@ def test_periodic_states_change_nothing_but_the_number_of_states(
     assert len(states[True]) >= len(states[False]) + 4 * int(3600 / period) - 4
 
 
-def test_same_report_as_the_real_dispatcher(demo_site: Site,
-                                            dispatcher_bus: Callable[[], InMemoryBus]) -> None:
-    plan = demo_plan(demo_site)
-    trucks = trucks_from_site(demo_site, 3)
-    direct = Simulation(trucks, plan, PlannerLink(demo_site), seed=2).run(2400).report()
-    served = Simulation(trucks, plan, BusLink(dispatcher_bus(), Keys()), seed=2).run(2400)
-    assert served.report() == direct
-
-
 def test_outputs_are_real_pngs_and_the_summary_names_the_kpis(demo_site: Site,
                                                               tmp_path: Path) -> None:
-    res, _ = run(demo_site, trucks=3, hours=1.0)
+    res = run(demo_site, trucks=3, hours=1.0)
     report = write_outputs(res, tmp_path, meta={"site": "demo"}, terrain=demo_site.terrain)
     assert json.loads((tmp_path / "report.json").read_text()) == json.loads(json.dumps(report))
     for name in PLOTS:
@@ -157,7 +146,7 @@ def test_outputs_are_real_pngs_and_the_summary_names_the_kpis(demo_site: Site,
 
 
 def test_no_terrain_no_routes_plot(demo_site: Site, tmp_path: Path) -> None:
-    res, _ = run(demo_site, trucks=1, hours=0.3)
+    res = run(demo_site, trucks=1, hours=0.3)
     write_outputs(res, tmp_path)
     assert not (tmp_path / "routes.png").exists() and (tmp_path / "cycle.png").exists()
 
@@ -165,8 +154,7 @@ def test_no_terrain_no_routes_plot(demo_site: Site, tmp_path: Path) -> None:
 def test_site_with_more_trucks_than_the_demo(demo_site: Site) -> None:
     big = dataclasses.replace(demo_site, fleet=tuple(
         SiteTruck(f"truck-{i}", "park", 220.0) for i in range(1, 31)))
-    p = ShiftPlan(feeds=(Feed("shovel-3", "dump-1"),))
-    res = Simulation(trucks_from_site(big), p, PlannerLink(big), seed=1).run(1800)
+    res = run(big, trucks=30, hours=0.5, plan=ShiftPlan(feeds=(Feed("shovel-3", "dump-1"),)))
     fleet = res.report()["fleet"]
     assert fleet["trucks"] == 30 and fleet["tonnes"] == pytest.approx(fleet["trips"] * 220.0)
     assert fleet["match_factor"] > 1  # 30 trucks on one shovel
