@@ -3,6 +3,9 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+# pip >= 25 shows build-backend warnings even with -q; this one is setuptools' notice that
+# an editable install is being made, on every install (the filter matches that text only)
+QUIET_EDITABLE := PYTHONWARNINGS='ignore:Editable installation'
 
 .PHONY: demo test lint bench bench-dispatcher bench-sim paper clean
 
@@ -11,7 +14,7 @@ $(BIN)/python:
 
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[dev]'
+	$(QUIET_EDITABLE) $(BIN)/pip install -q -e '.[dev]'
 	touch $(STAMP)
 
 demo: $(STAMP)
@@ -23,9 +26,10 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check planner dispatcher fleet_sim tests bench
 	$(BIN)/mypy
+	$(BIN)/lint-imports --no-cache
 
 bench: $(STAMP)
-	$(BIN)/pip install -q -e '.[dev,bench]'
+	$(QUIET_EDITABLE) $(BIN)/pip install -q -e '.[dev,bench]'
 	$(BIN)/python -m bench.planner
 
 bench-dispatcher: $(STAMP)
