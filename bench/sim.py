@@ -6,22 +6,20 @@
 In one run, the same shift (the demo pit, 100 trucks starting at ``park``, the
 default shift plan: three shovels, 180 s loads, 60 s dumps, seed 1) is simulated
 
-(a) in process, with :class:`fleet_sim.direct_link.PlannerLink` calling
-    ``planner.plan`` directly (routes cached by start cell, goal cell and
-    profile), no dispatcher and no bus; and
+(a) in process: the dispatcher itself on an in-memory bus
+    (``dispatcher.server.in_process``), with :class:`fleet_sim.link.BusLink`; and
 (b) through a real ``pitdispatch serve`` subprocess over Zenoh on loopback
     (``--listen tcp/127.0.0.1:<free port>``, multicast scouting off, a fresh
     server per run), with :class:`fleet_sim.link.BusLink` on a
     :class:`dispatcher.transport.zenoh_bus.ZenohBus` client session. The served site is a
     temporary site TOML naming the same 100 trucks (``[fleet] count = 100``).
 
-Both run in virtual time; the sim waits for every dispatcher answer, so (b)
-measures the round trips as well as the model. Trucks publish a TruckState on
-every status change and, on a bus, every ``state_period_s`` of sim time: (b)
-uses 60 s (a dispatcher needs a truck's position when it plans its next leg,
-which a status change publishes anyway); (a) uses the 5 s default, where
-PlannerLink, which has no listener between status changes, has the
-simulation build no periodic state, and is also timed building them anyway.
+Both run in virtual time; the sim waits for every dispatcher answer, so both
+measure the round trips as well as the model. Trucks publish a TruckState on
+every status change and, with periodic states, every ``state_period_s`` of sim
+time: (b) uses 60 s (a dispatcher needs a truck's position when it plans its
+next leg, which a status change publishes anyway); (a) publishes none between
+status changes (the dispatcher is its only listener).
 The numbers of simpy events, messages, trips and tonnes come from an untimed
 twin of each (a) run (the model is deterministic: same seed, same run).
 
@@ -94,42 +92,47 @@ def _plan(site: Any) -> Any:
     return ShiftPlan.from_mapping(site.shift, list(site.terrain.locations))
 
 
-def run_inprocess(site: Any, hours: float, *, count: bool = False,
-                  periodic_states: bool = False) -> dict[str, Any]:
+def run_inprocess(site: Any, hours: float, *, count: bool = False) -> dict[str, Any]:
+    """One shift against the dispatcher itself on an in-memory bus (``in_process``).
+
+    Timed from the simulation's construction to its end (the dispatcher is
+    started before, as a server is before (b)).
+    """
+    from dispatcher.protocol import Keys
+    from dispatcher.server import in_process
     from fleet_sim.config import trucks_from_site
-    from fleet_sim.direct_link import PlannerLink
+    from fleet_sim.link import BusLink
     from fleet_sim.model import Simulation
 
-    link = PlannerLink(site, periodic_states=periodic_states)
     counts = {"events": 0, "states": 0, "trips": 0, "tasks": 0}
-    if count:
-        ps, pt, st = link.publish_state, link.publish_trip, link.send_task
+    with in_process(site) as bus:
+        link = BusLink(bus, Keys("mine", site.name), periodic_states=False)
+        if count:
+            ps, pt, st = link.publish_state, link.publish_trip, link.send_task
 
-        def state(s: Any) -> None:
-            counts["states"] += 1
-            ps(s)
+            def state(s: Any) -> None:
+                counts["states"] += 1
+                ps(s)
 
-        def trip(t: Any) -> None:
-            counts["trips"] += 1
-            pt(t)
+            def trip(t: Any) -> None:
+                counts["trips"] += 1
+                pt(t)
 
-        def task(t: Any) -> None:
-            counts["tasks"] += 1
-            st(t)
+            def task(t: Any) -> None:
+                counts["tasks"] += 1
+                st(t)
 
-        link.publish_state, link.publish_trip, link.send_task = (  # type: ignore[method-assign]
-            state, trip, task)
-    t0 = time.perf_counter()
-    sim = Simulation(trucks_from_site(site), _plan(site), link, seed=SEED, run_id="bench")
+            link.publish_state, link.publish_trip, link.send_task = (  # type: ignore[method-assign]
+                state, trip, task)
+        t0 = time.perf_counter()
+        sim = Simulation(trucks_from_site(site), _plan(site), link, seed=SEED, run_id="bench")
 
-    def tick(_: float) -> None:
-        counts["events"] += 1
+        def tick(_: float) -> None:
+            counts["events"] += 1
 
-    res = sim.run(hours * 3600, progress=tick if count else None)
-    wall = time.perf_counter() - t0
-    rep = res.report()
-    out = {"wall_s": wall, "plans": link.plans, "route_cache_hits": link.hits,
-           "report": rep}
+        res = sim.run(hours * 3600, progress=tick if count else None)
+        wall = time.perf_counter() - t0
+    out: dict[str, Any] = {"wall_s": wall, "report": res.report()}
     if count:
         out["counts"] = counts
     return out
@@ -295,22 +298,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         warm, _ = load_bench_site(tmp, 2, STATE_PERIOD_S)
         run_inprocess(warm, 0.5)
         site, _ = load_bench_site(tmp, TRUCKS, DEFAULT_PERIOD_S)
-        for periodic in (False, True):
-            walls = []
-            for i in range(args.reps):
-                r = run_inprocess(site, args.hours, periodic_states=periodic)
-                walls.append(r["wall_s"])
-                log.info("(a) in process, periodic states %s, run %d: %.2f s", periodic, i + 1,
-                         r["wall_s"])
-            twin = run_inprocess(site, args.hours, count=True, periodic_states=periodic)
-            assert twin["report"] == r["report"], "the counting twin differs"
-            label = ("(a) in process, PlannerLink" if not periodic else
-                     "(a) in process, PlannerLink, periodic states built anyway")
-            res["runs"].append({"label": label, "state_period_s": DEFAULT_PERIOD_S,
-                                "walls_s": walls, "wall_median_s": median(walls),
-                                "counts": twin["counts"], "plans": r["plans"],
-                                "route_cache_hits": r["route_cache_hits"],
-                                "fleet": _fleet_line(r["report"]), "report": r["report"]})
+        walls = []
+        for i in range(args.reps):
+            r = run_inprocess(site, args.hours)
+            walls.append(r["wall_s"])
+            log.info("(a) in process, run %d: %.2f s", i + 1, r["wall_s"])
+        twin = run_inprocess(site, args.hours, count=True)
+        assert twin["report"] == r["report"], "the counting twin differs"
+        res["runs"].append({"label": "(a) in process: the dispatcher on an in-memory bus",
+                            "state_period_s": DEFAULT_PERIOD_S, "walls_s": walls,
+                            "wall_median_s": median(walls), "counts": twin["counts"],
+                            "fleet": _fleet_line(r["report"]), "report": r["report"]})
         if not args.no_served:
             site, path = load_bench_site(tmp, TRUCKS, STATE_PERIOD_S)
             b = run_served(site, path, args.hours, tmp, args.workers)
@@ -337,20 +335,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{a['fleet']['tonnes']:,.0f} t, match factor {fmt(a['fleet']['match_factor'], '.2f')} "
         f"(100 trucks on 3 shovels is heavily over-trucked: the shovels set the pace, "
         f"most truck time is queueing; utilisation {a['fleet']['utilisation_pct']:.1f} %).",
-        f"(a) planned {a['plans']} distinct routes and answered {a['route_cache_hits']} legs "
-        f"from its route cache; the wall time includes that planning (kernels warmed first "
-        f"by a 2-truck, 0.5 h run).",
+        "(a) runs the dispatcher itself (`dispatcher.server.in_process`: the service, a "
+        "thread pool, the in-memory bus) with `fleet_sim.link.BusLink`; every task, state, "
+        "trip, status and route is a protocol message, encoded and decoded. Its route "
+        "cache and in-flight coalescing plan each distinct leg once; the wall time "
+        "includes that planning (kernels warmed first by a 2-truck, 0.5 h run).",
         "simpy events and TruckStates are counted in an untimed twin of each (a) run "
         "(a progress callback per event); its report is asserted equal to the timed run's.",
         f"TruckStates: one per truck on every status change, plus, on a bus, one per truck "
         f"every state period; at the default {DEFAULT_PERIOD_S:g} s that is "
         f"{TRUCKS * args.hours * 3600 / DEFAULT_PERIOD_S:,.0f} periodic states, each a "
-        f"validated pydantic message (~5 µs) built from the truck's interpolated position. "
-        f"PlannerLink has no listener between status changes, so by default the simulation "
-        f"builds none of them (`periodic_states=False`); the second row builds them anyway "
-        f"to show their cost. Reports are identical either way (asserted in "
-        f"tests/fleet_sim/test_direct_link.py). (b) uses a {STATE_PERIOD_S:g} s period: "
-        f"864,000 states over Zenoh would time the bus, not the simulation.",
+        f"validated pydantic message built from the truck's interpolated position. In "
+        f"process the dispatcher is the only listener and reads states on status changes "
+        f"only, so (a) publishes none of them (`BusLink(periodic_states=False)`); reports "
+        f"are identical either way (asserted in tests/fleet_sim/test_in_process.py). (b) "
+        f"uses a {STATE_PERIOD_S:g} s period: 864,000 states over Zenoh would time the "
+        f"bus, not the simulation.",
     ]
     served = [r for r in res["runs"] if r["label"].startswith("(b)")]
     if served:

@@ -30,6 +30,7 @@ from dispatcher.protocol import (
     decode,
     encode,
 )
+from dispatcher.protocol.route_body import RouteReader
 from dispatcher.transport import Bus, Closeable
 
 __all__ = ["BusLink", "DispatchLink", "Incoming", "RouteIn", "StatusIn"]
@@ -93,6 +94,7 @@ class BusLink(DispatchLink):
         self.keys = keys
         self.periodic_states = periodic_states
         self._handles: list[Closeable] = []
+        self._routes = RouteReader()  # on the bus's delivery thread only
 
     def start(self, truck_ids: Iterable[str], deliver: Callable[[Incoming], None]) -> None:
         k = self.keys
@@ -101,7 +103,7 @@ class BusLink(DispatchLink):
         def on_route(key: str, payload: bytes) -> None:
             truck_id = k.chunk(key, 1)
             try:
-                route = decode(Route, payload)
+                route = self._routes.decode(payload)
             except ValidationError as exc:
                 log.warning("route on %s ignored: invalid route: %s", key,
                             "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}"

@@ -299,7 +299,7 @@ class Simulation:
         self.run_id = run_id
         self.reply_timeout_s = reply_timeout_s
         self.start_time = start_time
-        self.inbox: queue.Queue[Incoming] = queue.Queue()
+        self.inbox: queue.SimpleQueue[Incoming] = queue.SimpleQueue()
         self._stamp_at, self._stamp = 0.0, start_time
         self.stations: dict[str, _Station] = {}
         self.tasks: dict[str, _TaskInfo] = {}
@@ -307,8 +307,8 @@ class Simulation:
         self.dumps: list[DumpRecord] = []
         self.services: list[ServiceRecord] = []
         self._paths: dict[tuple[Any, Any, bool], list[Any]] = {}
-        self._legs: dict[tuple[int, tuple[float, float, float], VehicleProfile],
-                         tuple[tuple[tuple[float, float, float], ...], LegTimes]] = {}
+        self._legs: dict[tuple[tuple[tuple[float, float, float], ...],
+                               tuple[float, float, float], VehicleProfile], LegTimes] = {}
         self.failed_tasks = 0
         self._awaiting_routes: set[str] = set()
         self._done_events: dict[str, simpy.Event] = {}
@@ -333,24 +333,24 @@ class Simulation:
         """:func:`~fleet_sim.kinematics.leg_times` of driving from ``pos`` along ``waypoints``.
 
         A connector step from ``pos`` to the first waypoint is prepended when
-        they differ (by more than 1 nm on an axis). Results are memoised per
-        waypoints object (a cached route's Route copies share their tuple),
-        start point and profile; the waypoints tuple is kept alive with the
-        entry, so its ``id`` is never reused while the entry exists.
+        they differ (by more than 1 nm on an axis). Results are memoised by the
+        waypoints (their values: a route from the bus is a new object each time,
+        and a shift drives the same few routes again and again), start point and
+        profile, at most 256 of them.
         """
-        key = (id(waypoints), pos, profile)
+        key = (waypoints, pos, profile)
         hit = self._legs.get(key)
-        if hit is not None and hit[0] is waypoints:
-            return hit[1]
+        if hit is not None:
+            return hit
         first = waypoints[0]
         if any(abs(float(a) - b) > 1e-9 for a, b in zip(first, pos, strict=True)):
             pts: Sequence[Sequence[float]] = (pos, *waypoints)  # drive to the route's start
         else:
             pts = waypoints
         lt = leg_times(pts, profile)
-        if len(self._legs) >= 256:  # routes from the bus are all distinct: keep it small
+        if len(self._legs) >= 256:  # bounded: a long shift with re-plans sees many routes
             self._legs.clear()
-        self._legs[key] = (waypoints, lt)
+        self._legs[key] = lt
         return lt
 
     def path_used(self, waypoints: tuple[tuple[float, float, float], ...], loaded: bool) -> None:

@@ -1,4 +1,5 @@
-"""The one encoder of a :class:`~dispatcher.protocol.Route`: its JSON built from two parts.
+"""The one encoder of a :class:`~dispatcher.protocol.Route` (its JSON built from two parts),
+and a decoder that validates each distinct planned part once (:class:`RouteReader`).
 
 A Route is mostly its planned part (``algorithm`` ... ``plan_ms``, the
 waypoints above all), which is the same for every message that one plan
@@ -16,11 +17,14 @@ terrain version (hex digits), which JSON needs no escaping for.
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import pydantic_core
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-__all__ = ["PlannedRoute", "planned_part", "route_json", "stamp_json"]
+from dispatcher.protocol.messages import Header, Id, Leg, Route, decode
+
+__all__ = ["PlannedRoute", "RouteReader", "planned_part", "route_json", "stamp_json"]
 
 
 class PlannedRoute(Protocol):
@@ -108,3 +112,62 @@ def route_json(*, sender: str, seq: int, stamp: datetime, route_id: str, revisio
             f'{ids}"terrain_version":"{terrain_version}",')
     return b"".join((head.encode(), planned,
                      b',"cache_hit":true}' if cache_hit else b',"cache_hit":false}'))
+
+
+class _RouteHead(BaseModel):
+    """The per-message fields of a Route (everything before ``terrain_version``)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    schema_version: Literal[1]
+    header: Header
+    route_id: Id
+    revision: int = Field(ge=1)
+    request_id: Id | None = None
+    task_id: Id | None = None
+    truck_id: Id | None = None
+    leg: Leg | None = None
+
+
+class RouteReader:
+    """Decode Routes, validating each distinct planned part once.
+
+    A fleet receives the same few routes again and again, each with its own
+    header and ids. :meth:`decode` validates a message in full the first time
+    its part from ``terrain_version`` on is seen, and afterwards only its
+    head (header, ids, revision) against that validated template: the same
+    :class:`~dispatcher.protocol.Route` as ``decode(Route, payload)``, for a
+    fraction of the cost (the waypoints are most of a route). A payload laid
+    out otherwise (another encoder's field order), or whose head does not
+    validate on its own, is decoded in full, so the outcome is always
+    ``decode``'s.
+    At most ``max_entries`` templates are kept.
+
+    Raises
+    ------
+    pydantic.ValidationError
+        From :meth:`decode`, as ``decode(Route, payload)`` would.
+    """
+
+    def __init__(self, max_entries: int = 256) -> None:
+        self.max_entries = max_entries
+        self._templates: dict[bytes, Route] = {}
+
+    def decode(self, payload: bytes) -> Route:
+        cut = payload.find(b',"terrain_version":')
+        if cut < 0:
+            return decode(Route, payload)
+        tail = payload[cut:]
+        template = self._templates.get(tail)
+        if template is None:
+            route = decode(Route, payload)
+            if len(self._templates) >= self.max_entries:
+                self._templates.clear()
+            self._templates[tail] = route
+            return route
+        try:
+            head = _RouteHead.model_validate_json(payload[:cut] + b"}")
+        except ValidationError:  # decoded in full: the same error (or none) as pydantic's
+            return decode(Route, payload)
+        return template.model_copy(update={name: getattr(head, name)
+                                           for name in _RouteHead.model_fields})

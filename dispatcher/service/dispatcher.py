@@ -97,7 +97,7 @@ class Dispatcher:
         self.book = TaskBook(dispatcher_id=dispatcher_id, bus=bus, keys=keys,
                              planning=self.planning, terrains=self.terrains, cache=cache,
                              metrics=metrics, headers=self.headers, post=self._post)
-        self._inbox: queue.Queue[tuple[str, tuple[Any, ...]] | None] = queue.Queue()
+        self._inbox: queue.SimpleQueue[tuple[str, tuple[Any, ...]] | None] = queue.SimpleQueue()
         self._handles: list[Closeable] = []
         self._stopping = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -194,7 +194,7 @@ class Dispatcher:
             return
         self.metrics.request("terrain", "applied")
         self.book.replan_crossing(swap.touched)
-        self.terrains.release(self.book.used_versions())
+        self.book.release_versions()
 
     # -- the metrics thread ------------------------------------------------------------------
     def _metrics_loop(self) -> None:

@@ -45,7 +45,7 @@ from dispatcher.protocol import (
     encode,
 )
 from dispatcher.protocol.route_body import planned_part, route_json
-from dispatcher.route_cache import RouteCache
+from dispatcher.route_cache import CacheKey, RouteCache
 from dispatcher.service import assign
 from dispatcher.service.ownership import task_owner, truck_owner
 from dispatcher.service.planning import Headers, Planning
@@ -77,7 +77,7 @@ class _Leg:
     revision: int = 0  # of the latest published (or ready) route; 0: none yet
     eta_s: float = 0.0
     terrain_version: str = ""
-    cells: NDArray[np.int64] | None = None
+    cells: tuple[Cell, ...] = ()  # of the latest route
     done: bool = False
     start: Cell | None = None  # where its latest plan started
     message: bytes = b""  # the latest Route, encoded
@@ -135,6 +135,7 @@ class TaskBook:
         self._trucks = {t.truck_id: _Truck(t.truck_id, t.start) for t in self.site.fleet}
         self._dispatchers: set[str] = {dispatcher_id}
         self._foreign_tasks: dict[str, str] = {}  # task id -> the other dispatcher holding it
+        self._planning_legs: dict[CacheKey, list[_Leg]] = {}  # legs waiting for one plan
 
     # -- what the metrics read --------------------------------------------------------------
     def trucks_alive(self) -> int:
@@ -143,10 +144,11 @@ class TaskBook:
     def tasks_active(self) -> int:
         return sum(r.status in ("accepted", *_LIVE) for r in list(self._tasks.values()))
 
-    def used_versions(self) -> set[str]:
-        """Terrain versions that the routes of live tasks name."""
-        return {leg.terrain_version for rec in self._tasks.values() if rec.status in _LIVE
-                for leg in rec.legs if leg.revision}
+    def release_versions(self) -> None:
+        """Let go of the older terrain versions that no live task's route names."""
+        if len(self.terrains.held) > 1:
+            self.terrains.release({leg.terrain_version for rec in self._tasks.values()
+                                   if rec.status in _LIVE for leg in rec.legs if leg.revision})
 
     # -- ownership ------------------------------------------------------------------------
     def _owns_truck(self, truck_id: str) -> bool:
@@ -295,23 +297,46 @@ class TaskBook:
 
     # -- legs -----------------------------------------------------------------------------
     def _plan_leg(self, leg: _Leg, start: Cell) -> None:
-        """Plan ``leg`` from ``start`` on the current terrain: from the cache, or by the pool."""
+        """Plan ``leg`` from ``start`` on the current terrain.
+
+        From the cache when it has the route; else by the pool, once for every
+        leg that asks for the same route while it is being planned (a shift
+        starts with many trucks sent the same way at once).
+        """
         terrain = self.terrains.current
         leg.start = start
-        options = self.planning.options()
-        key = RouteCache.key(terrain.version, start, leg.goal, leg.profile, options)
+        key = RouteCache.key(terrain.version, start, leg.goal, leg.profile,
+                             self.planning.options())
         cached = self.cache.lookup(key)
         if cached is not None:
             result, planned = cached
-            self.on_planned(leg, terrain, PlanOutcome(
+            self._leg_planned(leg, terrain, PlanOutcome(
                 0, result, None, 0.0, 0.0, "cache",
                 planned if planned is not None else planned_part(result)), cached=True)
             return
-        self.planning.submit(terrain, start, leg.goal, leg.profile, options,
-                             lambda outcome: self.post("planned", (leg, terrain, outcome)))
+        waiting = self._planning_legs.get(key)
+        if waiting is not None:
+            waiting.append(leg)
+            return
+        self._planning_legs[key] = [leg]
+        try:
+            self.planning.submit(terrain, start, leg.goal, leg.profile, self.planning.options(),
+                                 lambda outcome: self.post("planned", (key, terrain, outcome)))
+        except BaseException:
+            del self._planning_legs[key]
+            raise
 
-    def on_planned(self, leg: _Leg, terrain: Terrain, outcome: PlanOutcome,
-                   cached: bool = False) -> None:
+    def on_planned(self, key: CacheKey, terrain: Terrain, outcome: PlanOutcome) -> None:
+        """A leg's route came from the pool: for every leg that waited for it."""
+        legs = self._planning_legs.pop(key, [])
+        if outcome.result is not None and outcome.planned_json is not None:
+            self.metrics.plan_done(outcome.result.plan_ms, outcome.result.nodes_expanded)
+            self.cache.put(key, outcome.result, outcome.planned_json)
+        for i, leg in enumerate(legs):
+            self._leg_planned(leg, terrain, outcome, cached=i > 0)
+
+    def _leg_planned(self, leg: _Leg, terrain: Terrain, outcome: PlanOutcome,
+                     cached: bool) -> None:
         rec = self._tasks.get(leg.task_id)
         if rec is None or rec.status in ("failed", "done") or rec.truck_id != leg.truck_id:
             return
@@ -322,15 +347,9 @@ class TaskBook:
         if outcome.error is not None or result is None or outcome.planned_json is None:
             self._fail(rec, outcome.error or Error(code=ErrorCode.INTERNAL, message="no result"))
             return
-        if not cached:
-            self.metrics.plan_done(result.plan_ms, result.nodes_expanded)
-            assert leg.start is not None
-            self.cache.put(RouteCache.key(terrain.version, leg.start, leg.goal, leg.profile,
-                                          self.planning.options()),
-                           result, outcome.planned_json)
         leg.revision += 1
         leg.eta_s, leg.terrain_version = result.eta_s, terrain.version
-        leg.cells = np.asarray(result.cells, dtype=np.int64)
+        leg.cells = result.cells
         sender, seq, stamp = self.headers.next_fields()
         leg.message = route_json(
             sender=sender, seq=seq, stamp=stamp, route_id=leg.route_id, revision=leg.revision,
@@ -347,7 +366,7 @@ class TaskBook:
                 self._publish_route(each)
             rec.status = "assigned"
             self._publish_status(rec)
-        self.terrains.release(self.used_versions())
+        self.release_versions()
 
     def replan_crossing(self, touched: NDArray[np.bool_]) -> None:
         """Plan again every unfinished leg whose route passes a ``touched`` cell."""
@@ -356,7 +375,7 @@ class TaskBook:
                 continue
             truck = self._trucks[rec.truck_id]
             for i, leg in enumerate(rec.legs):
-                if leg.done or leg.cells is None or not crosses(leg.cells, touched):
+                if leg.done or not leg.cells or not crosses(leg.cells, touched):
                     continue
                 on_it = truck.state is not None and truck.state.route_id == leg.route_id
                 start = self._truck_cell(truck) if on_it or i == 0 else rec.legs[i - 1].goal
@@ -415,6 +434,8 @@ class TaskBook:
     # -- other dispatchers ------------------------------------------------------------------
     def on_status(self, key: str, payload: bytes) -> None:
         """Another dispatcher's task status: which truck it gave a task, and when that ended."""
+        if self.keys.chunk(key, 1) in self._tasks:  # one of ours (the key names the task)
+            return
         try:
             status = decode(TaskStatus, payload)
         except ValidationError:  # not ours to refuse: whoever sent it is no dispatcher
@@ -468,7 +489,7 @@ class TaskBook:
         rec.status = "done"
         self._release_truck(rec)
         self._publish_status(rec)
-        self.terrains.release(self.used_versions())
+        self.release_versions()
         self.dispatch_pending()
 
     def _fail(self, rec: _Task, error: Error) -> None:

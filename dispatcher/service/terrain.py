@@ -10,7 +10,7 @@ of cells whose routes must be planned again (:func:`touching`).
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -20,7 +20,7 @@ from dispatcher.pool import PlannerPool
 from dispatcher.protocol import TerrainUpdate
 from dispatcher.route_cache import RouteCache
 from dispatcher.terrain_edit import apply_update
-from planner.terrain import Terrain
+from planner.terrain import Cell, Terrain
 
 __all__ = ["Swap", "TerrainVersions", "crosses", "swap_in", "touching"]
 
@@ -113,6 +113,7 @@ def touching(changed: NDArray[np.bool_]) -> NDArray[np.bool_]:
     return out2
 
 
-def crosses(cells: NDArray[np.int64], touched: NDArray[np.bool_]) -> bool:
-    """Whether a route through ``cells`` (``(col, row)`` rows) passes a touched cell."""
-    return bool(touched[cells[:, 1], cells[:, 0]].any())
+def crosses(cells: Sequence[Cell], touched: NDArray[np.bool_]) -> bool:
+    """Whether a route through ``cells`` (``(col, row)`` pairs) passes a touched cell."""
+    at = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    return bool(touched[at[:, 1], at[:, 0]].any())

@@ -15,7 +15,9 @@ chunk, ``**`` matches zero or more chunks.
 
 from __future__ import annotations
 
+import functools
 import logging
+import re
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -117,16 +119,15 @@ def key_matches(key_expr: str, key: str) -> bool:
     True
     >>> key_matches("mine/**", "mine/demo/a/b"), key_matches("mine/*", "mine/demo/a")
     (True, False)
+    >>> key_matches("a/**/b", "a/b"), key_matches("a/**/b", "a/x/y/b")
+    (True, True)
     """
-    return _match(key_expr.split("/"), key.split("/"))
+    return _pattern(key_expr).fullmatch("/" + key) is not None
 
 
-def _match(pattern: list[str], chunks: list[str]) -> bool:
-    if not pattern:
-        return not chunks
-    head, rest = pattern[0], pattern[1:]
-    if head == "**":
-        return any(_match(rest, chunks[i:]) for i in range(len(chunks) + 1))
-    if not chunks:
-        return False
-    return (head == "*" or head == chunks[0]) and _match(rest, chunks[1:])
+@functools.lru_cache(maxsize=1024)
+def _pattern(key_expr: str) -> re.Pattern[str]:
+    """``key_expr`` as a regular expression over ``"/" + key`` (each chunk with its slash)."""
+    return re.compile("".join(
+        "(?:/[^/]+)*" if chunk == "**" else "/[^/]+" if chunk == "*" else "/" + re.escape(chunk)
+        for chunk in key_expr.split("/")))

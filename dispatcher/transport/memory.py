@@ -80,7 +80,7 @@ class InMemoryBus(Bus):
 
     def __init__(self, _net: _Net | None = None) -> None:
         self._net = _net or _Net()
-        self._inbox: queue.Queue[Callable[[], None] | None] = queue.Queue()
+        self._inbox: queue.SimpleQueue[Callable[[], None] | None] = queue.SimpleQueue()
         self._handles: list[_Handle] = []
         self._queries: weakref.WeakSet[_MemoryQuery] = weakref.WeakSet()
         self._closed = False
@@ -244,5 +244,7 @@ class _Net:
         if found is None:
             if len(self.matched) >= _MATCHED_KEYS:  # bounded: keys carry task ids
                 self.matched.clear()
-            found = self.matched[key] = [e for e in self.subs if key_matches(e[0], key)]
+            found = self.matched[key] = [
+                e for e in self.subs
+                if (e[0] == key if "*" not in e[0] else key_matches(e[0], key))]
         return found

@@ -10,9 +10,10 @@ from dataclasses import replace
 from datetime import UTC, datetime, timedelta, timezone
 
 import pytest
+from pydantic import ValidationError
 
 from dispatcher.protocol import Header, Route, decode, encode
-from dispatcher.protocol.route_body import planned_part, route_json, stamp_json
+from dispatcher.protocol.route_body import RouteReader, planned_part, route_json, stamp_json
 from dispatcher.site import builtin_site
 from planner import PlanResult, plan
 
@@ -85,3 +86,43 @@ def test_planned_part_refuses_what_json_cannot_carry() -> None:
         planned_part(replace(r, eta_s=float("inf")))
     with pytest.raises(ValueError, match="at least one waypoint"):
         planned_part(replace(r, waypoints=()))
+
+
+def test_the_reader_decodes_what_pydantic_decodes() -> None:
+    t = SITE.terrain
+    r = plan(t, t.locations["shovel-1"], t.locations["crusher"], SITE.profile("loaded"),
+             SITE.planner.options())
+    reader = RouteReader(max_entries=2)
+    planned = planned_part(r)
+    for seq, (task, truck, revision, hit) in enumerate([
+            ("t1", "truck-1", 1, False), ("t2", "truck-2", 1, False), ("t1", "truck-1", 2, True),
+            ("t3", "truck-9", 5, False), ("t1", "truck-1", 1, False)]):
+        body = route_json(sender="d1", seq=seq, stamp=datetime(2026, 1, 2, tzinfo=UTC),
+                          route_id=f"{task}.haul", revision=revision, task_id=task,
+                          truck_id=truck, leg="haul", terrain_version=t.version,
+                          planned=planned, cache_hit=hit)
+        assert reader.decode(body) == decode(Route, body)
+    # another encoder's field order: decoded in full, the same
+    other = encode(decode(Route, body)).replace(b'"schema_version":1,', b"")[:-1] \
+        + b',"schema_version":1}'
+    assert reader.decode(other) == decode(Route, other)
+
+
+def test_the_reader_on_a_bad_head_of_a_known_route_does_what_pydantic_does() -> None:
+    t = SITE.terrain
+    r = plan(t, t.locations["park"], t.locations["crusher"], SITE.profile("loaded"),
+             SITE.planner.options())
+    reader = RouteReader()
+    good = route_json(sender="d1", seq=1, stamp=datetime(2026, 1, 2, tzinfo=UTC),
+                      route_id="t1.haul", revision=1, task_id="t1", leg="haul",
+                      terrain_version=t.version, planned=planned_part(r), cache_hit=False)
+    reader.decode(good)
+    for bad in (good.replace(b'"revision":1', b'"revision":0'),
+                good.replace(b'"task_id":"t1"', b'"task_id":"t 1"')):
+        with pytest.raises(ValidationError):
+            decode(Route, bad)  # the oracle refuses it
+        with pytest.raises(ValidationError):
+            reader.decode(bad)
+    # a key repeated from the tail: pydantic keeps the last one, and so does the reader
+    odd = good.replace(b'"leg":"haul"', b'"leg":"haul","waypoints":[]')
+    assert reader.decode(odd) == decode(Route, odd)
