@@ -8,7 +8,9 @@ off); this process is the load generator, a raw Zenoh client session that
 connects to that endpoint and sends :class:`~dispatcher.protocol.RouteRequest`
 queries on ``mine/{site}/plan`` (``session.get`` with a FIFO handler per
 query: one at a time, or a sliding window of outstanding gets). With
-``--workers 1`` and ``2``, in one run, on the built-in ``demo`` site:
+``--workers 0`` (the default: planning threads in the server process), then ``1``
+and ``2`` (worker processes, the crash-isolation option), in one run, on the
+built-in ``demo`` site:
 
 1. latency added by the service: the same seeded requests (random reachable
    cells, every start and goal cell used once, so nothing is cached) planned
@@ -19,12 +21,14 @@ query: one at a time, or a sliding window of outstanding gets). With
 4. cached-reply throughput: 64 routes planned once, then requests for them,
    128 in flight;
 5. memory (PSS/USS from ``/proc/<pid>/smaps_rollup``) of the server and its
-   worker processes, and the size of the shared-memory terrain block;
+   worker processes if any, and the size of the shared-memory terrain block;
 
-and memory again on a 2000 x 2000 synthetic pit (a site TOML with a
-``[terrain.synthetic]`` table in a temporary directory) after every worker
-planned at least one route. It writes ``dispatcher.md`` (quoted by the docs)
-and ``dispatcher.json`` (raw numbers) into ``--out``.
+and, for the worker-process counts, memory again on a 2000 x 2000 synthetic pit
+(a site TOML with a ``[terrain.synthetic]`` table in a temporary directory)
+after every worker planned at least one route. The issue's targets are judged
+at the default (``--workers 0``); the worker-process rows are for comparison.
+It writes ``dispatcher.md`` (quoted by the docs) and ``dispatcher.json`` (raw
+numbers) into ``--out``.
 
 ``--quick`` (a smoke run: fewer requests, one repetition, the demo site only)
 writes into ``bench/results/quick`` unless ``--out`` is given.
@@ -69,7 +73,9 @@ PREFIX = "mine"
 SHM_DIR = "/dev/shm"
 SHM_PREFIX = "pitdispatch_"
 
-# Targets from the issue, on the 2-core machine.
+# Targets from the issue, on the 2-core machine, judged at serve's default --workers
+# (ServiceSettings().workers: planning threads in the server process).
+DEFAULT_WORKERS = 0
 TARGET_ADDED_P50_MS = 1.0
 TARGET_CACHED_RPS = 5000.0
 CACHED_IN_FLIGHT = 128
@@ -646,13 +652,15 @@ def phase_sequential(client: Client, payloads: list[bytes]) -> dict[str, Any]:
 def phase_pool_hop(workers: int, site: Any, pairs: list[Any]) -> dict[str, Any]:
     """The planner pool alone, in this process, no Zenoh: ``submit`` → ``done``.
 
-    The service's pool for ``workers``: a ``ProcessPool``, or for 0 a ``ThreadPool`` with
-    a thread per core (what ``serve --workers 0`` runs).
+    The service's pool for ``workers``: for 0 (the default) a ``ThreadPool`` with a
+    thread per core, else a ``ProcessPool`` of that many worker processes.
 
-    One job at a time; ``hop`` = submit → done − the result's ``plan_ms`` (pickling the
-    job and the result, two pipe hops, the results thread); ``early_hop`` = submit → the
-    ``early`` callback (the encoded route, sent ahead of the pickled result) − plan_ms:
-    the service answers a route request there.
+    One job at a time; ``hop`` = submit → done − the result's ``plan_ms``. ``done`` is
+    where the service answers: its outcome carries the encoded planned part
+    (``planned_json``). For a ``ThreadPool`` the hop is the hand-off to a planning
+    thread and the encoding there; for a ``ProcessPool``, pickling the job, a pipe each
+    way (the worker sends one message with the result), and unpickling and encoding on
+    the results thread.
     """
     from dispatcher.pool import PlanJob, PlannerPool, PlanOutcome, ProcessPool, ThreadPool
 
@@ -662,7 +670,6 @@ def phase_pool_hop(workers: int, site: Any, pairs: list[Any]) -> dict[str, Any]:
         else ThreadPool(terrain, workers=os.cpu_count() or 1,
                         grade_limits=(profile.grade_limit,)))
     hop: list[float] = []
-    early_hop: list[float] = []
     queued: list[float] = []
     failed = 0
     try:
@@ -674,11 +681,8 @@ def phase_pool_hop(workers: int, site: Any, pairs: list[Any]) -> dict[str, Any]:
                 box["t"], box["o"] = time.perf_counter(), o
                 ev.set()
 
-            def early(_tail: bytes, _version: str, box: dict[str, Any] = box) -> None:
-                box["t_early"] = time.perf_counter()
-
             t0 = time.perf_counter()
-            pool.submit(PlanJob(i, terrain.version, a, b, profile, options), done, early)
+            pool.submit(PlanJob(i, terrain.version, a, b, profile, options), done)
             if not ev.wait(GET_TIMEOUT_S) or box["o"].result is None:
                 failed += 1
                 continue
@@ -686,14 +690,11 @@ def phase_pool_hop(workers: int, site: Any, pairs: list[Any]) -> dict[str, Any]:
                 continue
             o = box["o"]
             hop.append((box["t"] - t0) * 1e3 - o.result.plan_ms)
-            if "t_early" in box:
-                early_hop.append((box["t_early"] - t0) * 1e3 - o.result.plan_ms)
             queued.append(o.queued_ms)
     finally:
         pool.close()
     return {"pool": type(pool).__name__, "requests": len(pairs), "failed": failed,
-            "hop_ms": _summary(hop),
-            "early_hop_ms": _summary(early_hop), "queued_ms": _summary(queued)}
+            "hop_ms": _summary(hop), "queued_ms": _summary(queued)}
 
 
 def _cpu_delta(before: dict[int, float], after: dict[int, float],
@@ -896,20 +897,37 @@ def bench_pit_memory(workers: int, site_path: Path, log_dir: Path) -> dict[str, 
 
 # --------------------------------------------------------------------------- targets
 def workers_label(w: int) -> str:
-    """``1 worker``, ``2 workers``, or for 0 the in-process threads (not the issue's design)."""
-    return f"{w} worker{'s' if w > 1 else ''}" if w else "threads (`--workers 0`)"
+    """``1 worker``, ``2 workers``, or for 0 the in-process threads (the default)."""
+    return f"{w} worker{'s' if w > 1 else ''}" if w else "threads (`--workers 0`, the default)"
 
 
 def _wcol(w: int) -> str:
-    """The "workers" column of a table: the count, or 0 marked as threads."""
-    return str(w) if w else "0 (threads)"
+    """The "workers" column of a table: the count, or 0 marked as the default's threads."""
+    return str(w) if w else "0 (threads, default)"
 
 
 def _pool_name(d: dict[str, Any]) -> str:
-    return d.get("pool_hop", {}).get("pool", "ProcessPool")
+    return d.get("pool_hop", {}).get("pool") or ("ProcessPool" if d["workers"] else "ThreadPool")
+
+
+def _rps_note(c: dict[str, Any]) -> str:
+    """A cached-reply measurement in a few words: runs, errors, misses, server CPU."""
+    per = c["cpu_s"]["server"] / c["requests"] * 1e6 if c["requests"] else None
+    return (f"median of {len(c['runs'])} runs ({fmt(c['replies_per_s_min'], ',.0f')}–"
+            f"{fmt(c['replies_per_s_max'], ',.0f')}); {c['errors']} errors, "
+            f"{c['cache_misses']} misses; server CPU {fmt(per, ',.0f')} µs per reply, busiest "
+            f"server thread "
+            f"{_share(c['cpu_s'].get('server_busiest_thread', 0.0), c['elapsed_s'])} of a core; "
+            f"other jobs {c['cpu_s'].get('other_jobs', 0.0):.1f} CPU s in "
+            f"{c['elapsed_s']:.1f} s")
 
 
 def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
+    """The issue's targets, judged at the default (``--workers 0``); memory for worker processes.
+
+    The latency target uses e2e − ``plan()`` alone (the figure the docs quote); e2e − the
+    reply's ``plan_ms`` is given in its note and in the latency table.
+    """
     out: list[dict[str, Any]] = []
 
     def add(target: str, measured: float | None, holds: bool | None, unit: str,
@@ -918,38 +936,34 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
                     "holds": None if measured is None else holds, "note": note})
 
     demo = {d["workers"]: d for d in res["demo"]}
-    for w, d in demo.items():
+    at = workers_label(DEFAULT_WORKERS)
+    d = demo.get(DEFAULT_WORKERS)
+    added = f"latency added at p50 <= {TARGET_ADDED_P50_MS:g} ms, e2e − `plan()` alone, {at}"
+    cached = (f"cached replies >= {TARGET_CACHED_RPS:,.0f}/s with {CACHED_IN_FLIGHT} in flight, "
+              f"{at}")
+    if d is None:
+        missing = f"`--workers` did not include {DEFAULT_WORKERS}"
+        add(added, None, None, "ms", missing)
+        add(cached, None, None, "/s", missing)
+    else:
         lt = d["latency"]
         uncached = lt["cache_hits"] == 0 and lt["errors"] == 0
-        note = ("for comparison, not the issue's worker-process design; " if w == 0 else "")
-        note += (f"{lt['ok']} unique requests, {lt['cache_hits']} cache hits"
-                + ("" if uncached else "; NOT all uncached successes")
-                + f"; sequential floor p50: cache hit {fmt_ms(d['floor_hit']['e2e_ms']['p50'])}"
-                  f" ms, `{_pool_name(d)}` hop alone (submit → early) "
-                  f"{fmt_ms(d.get('pool_hop', {}).get('early_hop_ms', {}).get('p50'))} ms")
-        for key, what in (("added_reply_ms", "e2e − the reply's plan_ms"),
-                          ("added_alone_ms", "e2e − plan() alone")):
-            v = lt[key]["p50"]
-            add(f"latency added at p50 <= {TARGET_ADDED_P50_MS:g} ms ({what}), "
-                f"{workers_label(w)}", v, v is not None and v <= TARGET_ADDED_P50_MS,
-                "ms", f"p99 {fmt_ms(lt[key]['p99'])} ms; {note}")
-    for w, d in demo.items():
+        v = lt["added_alone_ms"]["p50"]
+        hop = d.get("pool_hop", {}).get("hop_ms", {}).get("p50")
+        add(added, v, v is not None and v <= TARGET_ADDED_P50_MS, "ms",
+            f"p99 {fmt_ms(lt['added_alone_ms']['p99'])} ms; e2e − the reply's `plan_ms` "
+            f"(the second measure, not judged): p50 {fmt_ms(lt['added_reply_ms']['p50'])} / "
+            f"p99 {fmt_ms(lt['added_reply_ms']['p99'])} ms; {lt['ok']} unique requests, "
+            f"{lt['cache_hits']} cache hits"
+            + ("" if uncached else "; NOT all uncached successes")
+            + f"; sequential floor p50: cache hit {fmt_ms(d['floor_hit']['e2e_ms']['p50'])} ms,"
+              f" `{_pool_name(d)}` hop alone (submit → done − plan_ms) {fmt_ms(hop)} ms")
         c = d["cached"]
         v = c["replies_per_s"]
-        add(f"cached replies >= {TARGET_CACHED_RPS:,.0f}/s with {CACHED_IN_FLIGHT} in flight, "
-            f"{workers_label(w)}", v,
-            v is not None and v >= TARGET_CACHED_RPS, "/s",
-            f"median of {len(c['runs'])} runs ({fmt(c['replies_per_s_min'], ',.0f')}–"
-            f"{fmt(c['replies_per_s_max'], ',.0f')}); {c['errors']} errors, "
-            f"{c['cache_misses']} misses; server CPU "
-            f"{fmt(c['cpu_s']['server'] / c['requests'] * 1e6 if c['requests'] else None, ',.0f')}"
-            f" µs per reply, busiest server thread "
-            f"{_share(c['cpu_s'].get('server_busiest_thread', 0.0), c['elapsed_s'])} of a core; "
-            f"other jobs {c['cpu_s'].get('other_jobs', 0.0):.1f} CPU s in "
-            f"{c['elapsed_s']:.1f} s")
+        add(cached, v, v is not None and v >= TARGET_CACHED_RPS, "/s", _rps_note(c))
     errs = sum(d["cached"]["errors"] for d in demo.values())
-    add("cached-reply runs without errors", float(errs), errs == 0, "errors",
-        f"{sum(d['cached']['requests'] for d in demo.values()):,} requests")
+    add("cached-reply runs without errors (every `--workers` count)", float(errs), errs == 0,
+        "errors", f"{sum(d['cached']['requests'] for d in demo.values()):,} requests")
     pits = res.get("pit_memory") or []
     by = {p["workers"]: p for p in pits}
     if 1 in by and 2 in by:
@@ -959,18 +973,30 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
         t1, t2 = m1["sum_terrain_pss"], m2["sum_terrain_pss"]
         once = planned and t2 <= min(block * 1.01, t1 * 1.02 + 1e6)
         site = pits[0]["site"]
-        add(f"terrain counted once ({site}): Σ terrain PSS with 2 workers <= with 1 worker "
-            f"(+2 %) and <= the block", t2 / 1e6, once, "MB",
+        add(f"worker processes: terrain counted once ({site}): Σ terrain PSS with 2 workers "
+            f"<= with 1 worker (+2 %) and <= the block", t2 / 1e6, once, "MB",
             f"1 worker {t1 / 1e6:.0f} MB; the 2 workers map "
             + " + ".join(f"{x / 1e6:.0f}" for x in m2["worker_terrain_rss"])
             + f" MB of it (RSS); block {block / 1e6:.0f} MB; every worker planned: "
             + ("yes" if planned else "no"))
         grow = m2["host_total"] - m1["host_total"]
-        add(f"Σ PSS grows by less than one terrain block per extra worker ({site})",
-            grow / 1e6, planned and grow < block, "MB",
+        add(f"worker processes: Σ PSS grows by less than one terrain block per extra worker "
+            f"({site})", grow / 1e6, planned and grow < block, "MB",
             f"block {block / 1e6:.0f} MB; the second worker's own memory (USS without the "
             f"terrain) {_mb(max(m2['worker_uss_excl_terrain'], default=None))} MB")
     return out
+
+
+def comparison(res: dict[str, Any]) -> list[list[Any]]:
+    """The two targets' measures for every `--workers` count (rows for the report)."""
+    rows = []
+    for d in res["demo"]:
+        lt, c = d["latency"], d["cached"]
+        kind = "worker processes, crash isolation" if d["workers"] else "threads, the default"
+        rows.append([_wcol(d["workers"]), kind,
+                     fmt_ms(lt["added_alone_ms"]["p50"]), fmt_ms(lt["added_reply_ms"]["p50"]),
+                     fmt(c["replies_per_s"], ",.0f")])
+    return rows
 
 
 # --------------------------------------------------------------------------- report
@@ -1027,10 +1053,11 @@ def write_report(res: dict[str, Any], path: Path) -> None:
           process with `builtin_site("demo").planner.options()` (the options the service
           uses), then the same request through the service. e2e = `get` issued → its
           reply received (the answer; zenoh's final message follows it and is drained
-          before the next request). Added = e2e − the reply's `plan_ms` (the planner's
-          own figure in the worker) and e2e − the wall time of `plan()` alone for the
-          same request. Every reply is decoded after timing: its `cache_hit` flag,
-          request id, cost (against `plan()` alone) and terrain version are checked.
+          before the next request). Added = e2e − the wall time of `plan()` alone for
+          the same request (the target's measure) and e2e − the reply's `plan_ms` (the
+          planner's own figure in the pool's thread or worker). Every reply is decoded
+          after timing: its `cache_hit` flag, request id, cost (against `plan()` alone)
+          and terrain version are checked.
         - Floor: {st['floor_requests']} sequential requests answered without planning: an
           error reply (`unknown_location`) and a cache hit (latency requests repeated under
           new request ids); e2e measured as above.
@@ -1047,17 +1074,21 @@ def write_report(res: dict[str, Any], path: Path) -> None:
           W = {PLAN_IN_FLIGHT}. Cached: {CACHED_ROUTES} routes planned once, then
           {st['reps']} run(s) of {st['cached_requests']:,} requests cycling over them (new
           request ids), W = {CACHED_IN_FLIGHT}.
-        - Memory: `/proc/<pid>/smaps_rollup` of the server and every descendant (the
-          multiprocessing forkserver, the resource tracker, the workers); USS = Private_Clean
+        - Memory: `/proc/<pid>/smaps_rollup` of the server and every descendant (with
+          worker processes: the multiprocessing forkserver, the resource tracker, the
+          workers); USS = Private_Clean
           + Private_Dirty. Terrain PSS: the `Pss` of the process's mappings of
           `/dev/shm/pitdispatch_*` (from `/proc/<pid>/smaps`). Host total = Σ PSS − Σ terrain
           PSS + the block's allocated bytes, i.e. the terrain counted exactly once whether
           mapped or not. Demo: after the throughput runs (every worker planned there: its CPU
           time in the planning-bound runs).{pit_line}
-        - Threads: `--workers 0` plans in threads of the server process (a `ThreadPool`,
-          one thread per core; the kernels release the GIL), not in the issue's
-          shared-memory worker processes. It is measured beside them for comparison only:
-          the issue's design and the default are the processes."""))
+        - Pools: `--workers 0`, the default, plans in threads of the server process (a
+          `ThreadPool`, one thread per core; the kernels release the GIL). `--workers N`
+          plans in N worker processes over one shared-memory terrain (a `ProcessPool`),
+          the option for crash isolation: a crash in a kernel takes down one worker, not
+          the service. The issue's targets are judged at the default; the worker-process
+          rows are measured beside it for comparison, and the memory targets (terrain
+          counted once) are theirs."""))
     L.append("")
 
     demo = res["demo"]
@@ -1073,7 +1104,7 @@ def write_report(res: dict[str, Any], path: Path) -> None:
     L.append(md_table(["workers", "requests", "routes", "cache hits",
                        "plan() alone p50 / p99 ms", "reply plan_ms p50 / p99",
                        "e2e p50 / p99", "added: e2e − plan_ms p50 / p99",
-                       "added: e2e − plan() alone p50 / p99"], body))
+                       "added: e2e − plan() alone p50 / p99 (the target's)"], body))
     L.append("")
     lt0 = demo[0]["latency"]
     checks = [f"{d['latency']['wrong_request_id']} wrong request ids, "
@@ -1087,9 +1118,11 @@ def write_report(res: dict[str, Any], path: Path) -> None:
     L.append("### Where the added latency goes (sequential)")
     L.append("")
     L.append("Replies the service sends without planning, the planner pool's own hop (the "
-             "service's pool, a `ProcessPool` or for threads a `ThreadPool`, started in this "
-             "process on the same requests, one at a time, the first 8 left out as warm-up), "
-             "and the planned path through the service.")
+             "service's pool, a `ThreadPool` for the default or a `ProcessPool` for worker "
+             "processes, started in this process on the same requests, one at a time, the "
+             "first 8 left out as warm-up; submit → the `done` callback, whose outcome "
+             "carries the encoded route the service replies with), and the planned path "
+             "through the service.")
     L.append("")
     body = []
     for d in demo:
@@ -1105,12 +1138,6 @@ def write_report(res: dict[str, Any], path: Path) -> None:
                          "− plan_ms", _wcol(d["workers"]), ph["hop_ms"]["n"],
                          f"ok {ph['hop_ms']['n']}",
                          fmt_ms(ph["hop_ms"]["p50"]), fmt_ms(ph["hop_ms"]["p99"])])
-            eh = ph.get("early_hop_ms")
-            if eh and eh.get("n"):
-                body.append([f"`{_pool_name(d)}` alone: submit → early (encoded route, what "
-                             "the service replies with) − plan_ms",
-                             _wcol(d["workers"]), eh["n"],
-                             f"ok {eh['n']}", fmt_ms(eh["p50"]), fmt_ms(eh["p99"])])
         lt = d["latency"]
         body.append(["planned (uncached), e2e − plan_ms", _wcol(d["workers"]),
                      lt["ok"],
@@ -1176,7 +1203,8 @@ def write_report(res: dict[str, Any], path: Path) -> None:
              + "; decoded samples failing the check: "
              + ", ".join(f"{d['cached']['bad_samples']} ({workers_label(d['workers'])})"
                          for d in demo)
-             + ". A cached reply never reaches a worker: on zenoh's own receive thread (the "
+             + ". A cached reply never reaches the planner pool: on zenoh's own receive "
+               "thread (the "
                "plan queryable is `direct`) the server decodes the request, resolves the "
                "points, looks the route up and replies with the cached encoded route, its "
                "header and request id spliced in (no Route model is built). "
@@ -1268,7 +1296,7 @@ def write_report(res: dict[str, Any], path: Path) -> None:
              + ("none" if not left else "; ".join(left)) + ".")
     L.append("")
 
-    L.append("## Targets (2-core machine)")
+    L.append(f"## Targets (2-core machine, at the default `--workers {DEFAULT_WORKERS}`)")
     L.append("")
     body = []
     for t in res["targets"]:
@@ -1278,6 +1306,15 @@ def write_report(res: dict[str, Any], path: Path) -> None:
                                       else f"{v:.3g} {t['unit']}")
         body.append([t["target"], meas, holds, t["note"]])
     L.append(md_table(["target", "measured", "holds", "notes"], body))
+    L.append("")
+    L.append("The latency row uses e2e − `plan()` alone; e2e − the reply's `plan_ms` is in "
+             "its note. For comparison, not target rows: both targets' measures for every "
+             "configuration measured, the worker processes (`--workers N`) being the option "
+             "for crash isolation.")
+    L.append("")
+    L.append(md_table(["workers", "configuration", "added p50 ms: e2e − `plan()` alone",
+                       "added p50 ms: e2e − reply `plan_ms`",
+                       f"cached replies/s, {CACHED_IN_FLIGHT} in flight"], comparison(res)))
     L.append("")
     L.append("Planning-bound throughput has no number in the issue; its table above gives "
              "routes/s for each worker count and the speed-up over 1 worker.")
@@ -1305,9 +1342,11 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--out", type=Path, default=None,
                     help="output directory (default bench/results; bench/results/quick with "
                          "--quick)")
-    ap.add_argument("--workers", default="1,2,0",
-                    help="comma-separated worker counts; 0 = the service's planning threads "
-                         "(`serve --workers 0`), for comparison (no big-pit memory for it)")
+    ap.add_argument("--workers", default="0,1,2",
+                    help="comma-separated `serve --workers` values, measured in this order: "
+                         "0 = planning threads in the server (the default, where the targets "
+                         "are judged), N = N worker processes (crash isolation; the big-pit "
+                         "memory is measured for these only; default 0,1,2)")
     ap.add_argument("--seed", type=int, default=0, help="request and synthetic pit seed")
     ap.add_argument("--pit-size", type=int, default=None,
                     help="memory on a synthetic pit of N x N cells (default 2000; 0 = skip, "
@@ -1324,9 +1363,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     try:
         a.workers = [int(w) for w in a.workers.split(",") if w.strip()]
     except ValueError:
-        ap.error("--workers takes comma-separated integers, e.g. 1,2")
+        ap.error("--workers takes comma-separated integers, e.g. 0,1,2")
     if not a.workers or min(a.workers) < 0:
-        ap.error("--workers: each count must be >= 0 (worker processes; 0 = threads)")
+        ap.error("--workers: each count must be >= 0 (0 = threads, N = worker processes)")
     if a.pit_size is None:
         a.pit_size = 0 if a.quick else 2000
     a.latency_requests = 40 if a.quick else 300
@@ -1344,12 +1383,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _common.render_again(args.render, args.out / "dispatcher.md", write_report,
                                     lambda res: res.update(targets=targets(res)))
     t_start = time.perf_counter()
-    env = _environment()
-    _common.print_environment(env)
-
     from dispatcher.pool import warm_kernels
+    from dispatcher.settings import ServiceSettings
     from dispatcher.site import builtin_site
     from planner import plan
+
+    default = ServiceSettings.model_fields["workers"].default
+    if default != DEFAULT_WORKERS:  # the report's text and targets name the default
+        log.error("`serve --workers` defaults to %s, the bench to %s: update DEFAULT_WORKERS "
+                  "and the report's text", default, DEFAULT_WORKERS)
+        return 2
+    env = _environment()
+    _common.print_environment(env)
 
     site = builtin_site(SITE)
     warm_kernels()

@@ -267,7 +267,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                     help="smoke run: 1 h shift, one repetition; writes bench/results/quick")
     ap.add_argument("--reps", type=int, default=None, help="timed in-process runs (default 3)")
     ap.add_argument("--out", type=Path, default=None, help="output directory")
-    ap.add_argument("--workers", type=int, default=1, help="planning workers of the server")
+    ap.add_argument("--workers", type=int, default=0,
+                    help="planning workers of the server (default 0: threads, as serve)")
     ap.add_argument("--no-served", action="store_true", help="skip (b), the served run")
     ap.add_argument("--openmines-python", default=os.environ.get("OPENMINES_PYTHON"),
                     help="an interpreter that imports openmines (a throwaway venv); "
@@ -314,8 +315,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             b = run_served(site, path, args.hours, tmp, args.workers)
             log.info("(b) served over Zenoh: %.2f s", b["wall_s"])
             a_rep = res["runs"][0]["report"]  # reports do not depend on the state period
-            res["runs"].append({"label": f"(b) pitdispatch serve over Zenoh ({args.workers} "
-                                         f"worker)", "state_period_s": STATE_PERIOD_S,
+            pool = (f"{args.workers} worker process{'es' if args.workers > 1 else ''}"
+                    if args.workers else "planning threads")
+            res["runs"].append({"label": f"(b) pitdispatch serve over Zenoh ({pool})",
+                                "state_period_s": STATE_PERIOD_S,
                                 "walls_s": [b["wall_s"]], "wall_median_s": b["wall_s"],
                                 "counts": None,  # its states go over the bus
                                 "fleet": _fleet_line(b["report"]), "report": b["report"],

@@ -5,8 +5,7 @@
     DispatchError                 code (ErrorCode)
     ├── BadRequest                bad_request
     ├── Overloaded                overloaded
-    ├── Conflict                  conflict
-    └── PlanTimeout               timeout
+    └── Conflict                  conflict
 
 ``to_error`` maps these, the planner's exception tree, pydantic validation
 errors and undecodable payloads; anything else becomes ``internal`` and is
@@ -23,7 +22,7 @@ from pydantic import ValidationError
 from dispatcher.protocol import Error, ErrorCode
 from planner.errors import PlannerError
 
-__all__ = ["BadRequest", "Conflict", "DispatchError", "Overloaded", "PlanTimeout", "to_error"]
+__all__ = ["BadRequest", "Conflict", "DispatchError", "Overloaded", "to_error"]
 
 log = logging.getLogger(__name__)
 
@@ -49,10 +48,6 @@ class Overloaded(DispatchError):
 
 class Conflict(DispatchError):
     code = ErrorCode.CONFLICT
-
-
-class PlanTimeout(DispatchError):
-    code = ErrorCode.TIMEOUT
 
 
 _PLANNER_CODES: dict[str, ErrorCode] = {

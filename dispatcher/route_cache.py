@@ -59,8 +59,9 @@ class CacheKey(NamedTuple):
 class _Entry:
     result: PlanResult
     body: bytes | None  # the result's encoded Route part, if the caller gave it
-    cols: NDArray[np.int64]  # the route's cells: the spatial index
-    rows: NDArray[np.int64]
+    # the route's cells and tiles: the spatial index (None until built, see RouteCache.index)
+    cols: NDArray[np.int64] | None
+    rows: NDArray[np.int64] | None
     tiles: frozenset[tuple[int, int]]
 
 
@@ -96,6 +97,7 @@ class RouteCache:
         self._entries: OrderedDict[CacheKey, _Entry] = OrderedDict()
         self._by_tile: dict[tuple[int, int], set[CacheKey]] = {}
         self._by_version: dict[str, set[CacheKey]] = {}
+        self._unindexed: set[CacheKey] = set()  # entries put with index=False, not yet indexed
         self._hits = 0
         self._misses = 0
         self._evictions = 0
@@ -134,30 +136,67 @@ class RouteCache:
             self._hits += 1
             return entry.result, entry.body
 
-    def put(self, key: CacheKey, result: PlanResult, body: bytes | None = None) -> None:
+    def put(self, key: CacheKey, result: PlanResult, body: bytes | None = None, *,
+            index: bool = True) -> None:
         """Store ``result`` under ``key`` (replacing any), evicting the least recently used.
 
         ``body`` is kept beside it for :meth:`lookup`: the service stores the
         result's encoded Route part (:func:`dispatcher.protocol.route_body.planned_part`),
         so a hit is answered without encoding the waypoints again.
+
+        ``index=False`` stores the entry at once without its spatial index (about
+        0.15 ms for a route of 300 cells): a caller that answers first builds it
+        afterwards with :meth:`index`. Until then any invalidation of its version
+        drops it (dropping is always safe).
         """
         if self.max_entries == 0:
             return
-        cells = np.asarray(result.cells, dtype=np.int64).reshape(-1, 2)
-        cols, rows = cells[:, 0].copy(), cells[:, 1].copy()
-        tiles = frozenset(zip((cols // self.tile).tolist(), (rows // self.tile).tolist(),
-                              strict=True))
-        entry = _Entry(result, body, cols, rows, tiles)
+        entry = _Entry(result, body, None, None, frozenset())
+        if index:
+            entry = self._indexed(entry)
         with self._lock:
             if key in self._entries:
                 self._remove(key)
             self._entries[key] = entry
-            for t in tiles:
-                self._by_tile.setdefault(t, set()).add(key)
+            self._add_index(key, entry)
             self._by_version.setdefault(key.terrain_version, set()).add(key)
             while len(self._entries) > self.max_entries:
                 self._remove(next(iter(self._entries)))
                 self._evictions += 1
+
+    def index(self, key: CacheKey) -> None:
+        """Build the spatial index of an entry stored with ``index=False`` (if still there)."""
+        with self._lock:
+            entry = self._entries.get(key)
+        if entry is None or entry.cols is not None:
+            return
+        built = self._indexed(entry)
+        with self._lock:
+            if self._entries.get(key) is entry:  # not replaced or dropped meanwhile
+                self._entries[key] = built
+                self._add_index(key, built)
+
+    def _indexed(self, entry: _Entry) -> _Entry:
+        cells = np.asarray(entry.result.cells, dtype=np.int64).reshape(-1, 2)
+        cols, rows = cells[:, 0].copy(), cells[:, 1].copy()
+        tiles = frozenset(zip((cols // self.tile).tolist(), (rows // self.tile).tolist(),
+                              strict=True))
+        return _Entry(entry.result, entry.body, cols, rows, tiles)
+
+    def _add_index(self, key: CacheKey, entry: _Entry) -> None:
+        if entry.cols is None:
+            self._unindexed.add(key)
+            return
+        self._unindexed.discard(key)
+        for t in entry.tiles:
+            self._by_tile.setdefault(t, set()).add(key)
+
+    def _drop_unindexed(self, version: str | None) -> int:
+        """Drop the entries without a spatial index (of ``version``, or all); how many."""
+        keys = [k for k in self._unindexed if version is None or k.terrain_version == version]
+        for k in keys:
+            self._remove(k)
+        return len(keys)
 
     # -- invalidation ------------------------------------------------------------------
     def drop_crossing(self, changed: NDArray[np.bool_], *, version: str | None = None) -> int:
@@ -185,8 +224,8 @@ class RouteCache:
             return 0
         tiles = set(zip((cs // self.tile).tolist(), (rs // self.tile).tolist(), strict=True))
         n_rows, n_cols = changed.shape
-        dropped = 0
         with self._lock:
+            dropped = self._drop_unindexed(version)
             candidates: set[CacheKey] = set()
             for t in tiles:
                 candidates |= self._by_tile.get(t, set())
@@ -194,6 +233,7 @@ class RouteCache:
                 if version is not None and key.terrain_version != version:
                     continue
                 e = self._entries[key]
+                assert e.cols is not None and e.rows is not None  # listed in _by_tile
                 ok = (e.cols < n_cols) & (e.rows < n_rows) & (e.cols >= 0) & (e.rows >= 0)
                 if changed[e.rows[ok], e.cols[ok]].any():
                     self._remove(key)
@@ -220,8 +260,7 @@ class RouteCache:
             new_key = k._replace(terrain_version=new_version)
             with self._lock:
                 self._entries[new_key] = entry
-                for t in entry.tiles:
-                    self._by_tile.setdefault(t, set()).add(new_key)
+                self._add_index(new_key, entry)
                 self._by_version.setdefault(new_version, set()).add(new_key)
         return len(moved), dropped
 
@@ -239,9 +278,11 @@ class RouteCache:
             self._entries.clear()
             self._by_tile.clear()
             self._by_version.clear()
+            self._unindexed.clear()
 
     def _remove(self, key: CacheKey) -> None:
         entry = self._entries.pop(key)
+        self._unindexed.discard(key)
         for t in entry.tiles:
             keys = self._by_tile[t]
             keys.discard(key)

@@ -42,7 +42,8 @@ def add(subparsers: Subparsers) -> None:
                    help="run without the dashboard (default: with it)")
     p.add_argument("--metrics-port", type=int, default=9464, metavar="PORT",
                    help="dispatcher Prometheus /metrics port (default %(default)s)")
-    p.add_argument("--workers", type=int, default=1, metavar="N", help=workers_help(1))
+    p.add_argument("--workers", type=int, default=setting_default("workers"), metavar="N",
+                   help=workers_help(setting_default("workers")))
     add_shift_args(p, speedup=20.0)
     add_verbose(p)
     p.set_defaults(handler=_cmd_demo)

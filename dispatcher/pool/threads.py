@@ -25,8 +25,8 @@ class ThreadPool(PlannerPool):
     Notes
     -----
     A crash in a kernel (a segfault) takes the whole server down with it; worker
-    processes (``--workers N``) isolate that, at some added latency
-    more per route (compared in bench/results/dispatcher.md).
+    processes (``--workers N``) isolate that, at the cost of more latency per
+    route (the two are compared in bench/results/dispatcher.md).
     """
 
     def __init__(self, terrain: Terrain, workers: int = 2,

@@ -17,12 +17,12 @@ terrain version (hex digits), which JSON needs no escaping for.
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 import pydantic_core
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import ConfigDict, ValidationError, create_model
 
-from dispatcher.protocol.messages import Header, Id, Leg, Route, decode
+from dispatcher.protocol.messages import Route, decode
 
 __all__ = ["PlannedRoute", "RouteReader", "planned_part", "route_json", "stamp_json"]
 
@@ -114,19 +114,12 @@ def route_json(*, sender: str, seq: int, stamp: datetime, route_id: str, revisio
                      b',"cache_hit":true}' if cache_hit else b',"cache_hit":false}'))
 
 
-class _RouteHead(BaseModel):
-    """The per-message fields of a Route (everything before ``terrain_version``)."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    schema_version: Literal[1]
-    header: Header
-    route_id: Id
-    revision: int = Field(ge=1)
-    request_id: Id | None = None
-    task_id: Id | None = None
-    truck_id: Id | None = None
-    leg: Leg | None = None
+_HEAD = ("schema_version", "header", "route_id", "revision", "request_id", "task_id",
+         "truck_id", "leg")
+_RouteHead = create_model(  # the per-message fields of a Route, as Route declares them
+    "_RouteHead", __config__=ConfigDict(frozen=True, extra="forbid"),
+    **{name: (Route.model_fields[name].annotation, Route.model_fields[name])  # type: ignore[call-overload]
+       for name in _HEAD})
 
 
 class RouteReader:
@@ -169,5 +162,4 @@ class RouteReader:
             head = _RouteHead.model_validate_json(payload[:cut] + b"}")
         except ValidationError:  # decoded in full: the same error (or none) as pydantic's
             return decode(Route, payload)
-        return template.model_copy(update={name: getattr(head, name)
-                                           for name in _RouteHead.model_fields})
+        return template.model_copy(update={name: getattr(head, name) for name in _HEAD})

@@ -72,9 +72,11 @@ class RouteDesk:
 
             def done(outcome: PlanOutcome) -> None:
                 if outcome.result is not None and outcome.planned_json is not None:
-                    self.cache.put(key, outcome.result, outcome.planned_json)  # repeats hit
+                    # stored before the reply (a repeat sent on receipt hits), indexed after it
+                    self.cache.put(key, outcome.result, outcome.planned_json, index=False)
                     self._answer(query, req.request_id, outcome.result.terrain_version,
                                  outcome.planned_json, False, t0)
+                    self.cache.index(key)
                     self.metrics.plan_done(outcome.result.plan_ms, outcome.result.nodes_expanded)
                 elif outcome.error is not None and outcome.error.code == ErrorCode.CONFLICT \
                         and not retried:

@@ -6,7 +6,7 @@ import pytest
 from pydantic import ValidationError
 
 from dispatcher.cli.output import error_of, fail
-from dispatcher.errors import BadRequest, Overloaded, PlanTimeout
+from dispatcher.errors import BadRequest, Overloaded
 from dispatcher.protocol import ErrorCode
 from dispatcher.settings import ServiceSettings, SettingsFileError
 from dispatcher.site import SiteError
@@ -36,7 +36,6 @@ def validation_error() -> ValidationError:
     (BudgetExceeded("search budget spent", reason="time", nodes_expanded=9), ErrorCode.TIMEOUT),
     (BadRequest("--hours must be > 0"), ErrorCode.BAD_REQUEST),
     (Overloaded("256 plans in flight"), ErrorCode.OVERLOADED),
-    (PlanTimeout("plan timed out"), ErrorCode.TIMEOUT),
     (SiteError("site.toml: [truck] power_w: must be a number"), ErrorCode.BAD_REQUEST),
     (SettingsFileError("s.toml: unknown key 'wrokers'"), ErrorCode.BAD_REQUEST),
     (ValueError("bad [shift] table"), ErrorCode.BAD_REQUEST),

@@ -251,3 +251,21 @@ def test_carried_entries_stay_indexed() -> None:
     changed[7, 7] = True
     assert cache.drop_crossing(changed, version="v2") == 1  # the carried entry is indexed
     assert key(5, "v2") not in cache
+
+
+def test_an_entry_stored_before_its_index_is_found_and_dropped_by_any_invalidation() -> None:
+    shape = (10, 10)
+    far = np.zeros(shape, bool)
+    far[9, 9] = True  # crosses none of the routes below
+    cache = RouteCache(10)
+    cache.put(key(1), fake_result([(0, 0), (1, 0)]), b"a", index=False)
+    assert cache.lookup(key(1)) is not None  # found at once
+    assert cache.drop_crossing(far) == 1  # its route is not indexed yet: dropped, safely
+    cache.put(key(1), fake_result([(0, 0), (1, 0)]), b"a", index=False)
+    cache.index(key(1))  # now indexed: only a change on its route drops it
+    assert cache.drop_crossing(far) == 0 and key(1) in cache
+    cache.put(key(2), fake_result([(5, 5)]), b"b", index=False)
+    kept, dropped = cache.carry_over("v1", "v2", far)
+    assert (kept, dropped) == (1, 1) and key(1, "v2") in cache and key(2, "v2") not in cache
+    cache.index(key(2))  # gone meanwhile: nothing to do
+    assert key(2) not in cache and len(cache) == 1

@@ -764,6 +764,31 @@ def test_named_task_goes_accepted_planned_assigned_in_progress_done(rig: Rig) ->
     assert_matches(rig.rec.wait_route("t2.haul"), oracle("shovel-2", "dump-1", "loaded"))
 
 
+def test_legs_asking_for_one_route_share_one_plan_and_later_ones_come_from_the_cache(
+        make_rig: MakeRig) -> None:
+    rig = make_rig(pool=HeldPool)
+    rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-1")  # both trucks start at park
+    rig.put_task("t2", "shovel-1", "crusher", truck_id="truck-2")
+    rig.barrier("t2")  # both tasks handled: every leg has asked for its route
+    jobs = rig.held.wait_held(2)
+    assert len(rig.held.submitted) == 2  # park -> shovel-1 empty, shovel-1 -> crusher loaded
+    assert {(j.start, j.goal) for j in jobs} == {(LOC["park"], LOC["shovel-1"]),
+                                                 (LOC["shovel-1"], LOC["crusher"])}
+    rig.held.pass_through()
+    for t in ("t1", "t2"):
+        rig.rec.wait_status(t, "assigned")
+    rig.put_task("t3", "shovel-1", "crusher", truck_id="truck-3")
+    rig.rec.wait_status("t3", "assigned")
+    assert len(rig.held.submitted) == 2  # t3's legs came from the cache
+    for leg, want in (("to_origin", oracle("park", "shovel-1", "empty")),
+                      ("haul", oracle("shovel-1", "crusher", "loaded"))):
+        routes = [rig.rec.wait_route(f"{t}.{leg}") for t in ("t1", "t2", "t3")]
+        for r in routes:
+            assert_matches(r, want)
+        assert [r.cache_hit for r in routes] == [False, True, True]
+        assert len({r.truck_id for r in routes}) == 3
+
+
 def test_to_origin_starts_at_the_trucks_reported_position(rig: Rig) -> None:
     rig.report("truck-4", "shovel-3", "idle")
     rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-4")
