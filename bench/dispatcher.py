@@ -309,9 +309,10 @@ class Server:
         self.site, self.workers = site, workers
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.cmd = [*_serve_cmd(), "serve", "--site", site, "--listen", self.endpoint,
-                    "--workers", str(workers)]
         self.log_path = log_dir / f"serve_{Path(site).stem}_w{workers}_{self.port}.log"
+        self.cmd = [*_serve_cmd(), "serve", "--site", site, "--listen", self.endpoint,
+                    "--workers", str(workers),
+                    "--data-dir", str(self.log_path.with_suffix(".data"))]  # a fresh store
         self.proc: subprocess.Popen[str] | None = None
         self.banner = ""
         self.startup_s = math.nan
@@ -320,7 +321,7 @@ class Server:
         self.shm_left: list[str] = []
 
     def start(self) -> Server:
-        log.info("   starting: %s", " ".join(self.cmd[-7:]))
+        log.info("   starting: %s", " ".join(self.cmd[-9:-2]))
         err = self.log_path.open("w")
         t0 = time.perf_counter()
         self.proc = subprocess.Popen(self.cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=err,

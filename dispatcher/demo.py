@@ -16,6 +16,7 @@ current sim time and writes its report, then the dashboard, then the service
 from __future__ import annotations
 
 import logging
+import tempfile
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -66,10 +67,12 @@ def run_demo(opts: DemoOptions, stop: threading.Event,
     from dispatcher.transport.zenoh_bus import ZenohBus, client_config  # the transport, at the edge
     from fleet_sim.run import run_shift
 
+    data = tempfile.TemporaryDirectory(prefix="pitdispatch-demo-")  # each demo starts afresh
     settings = build_settings({"site": opts.site, "listen": [opts.listen],
                                "metrics_port": opts.metrics_port, "workers": opts.workers,
-                               "metrics_addr": opts.host, "dispatcher_id": "dispatcher-1"})
-    with Server(settings) as service:
+                               "metrics_addr": opts.host, "dispatcher_id": "dispatcher-1",
+                               "data_dir": data.name})
+    with data, Server(settings) as service:
         site, keys = service.site, service.keys
         assert site is not None and keys is not None  # started
         dashboard = None

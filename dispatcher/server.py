@@ -24,6 +24,7 @@ from dispatcher.route_cache import RouteCache
 from dispatcher.service import Dispatcher
 from dispatcher.settings import ServiceSettings, zenoh_config_json
 from dispatcher.site import Site, load_site
+from dispatcher.store import TaskStore, open_url
 from dispatcher.transport import Bus, InMemoryBus
 
 __all__ = ["Server", "in_process"]
@@ -53,6 +54,7 @@ class Server:
         self.bus: Bus | None = None
         self.pool: PlannerPool | None = None
         self.dispatcher: Dispatcher | None = None
+        self.store: TaskStore | None = None
         self.metrics_server: MetricsServer | None = None
 
     def start(self) -> Server:
@@ -62,6 +64,8 @@ class Server:
         ------
         dispatcher.site.SiteError
             A bad site.
+        dispatcher.store.StoreError
+            The task store cannot be opened, or belongs to another site's terrain.
         ConnectionError
             A Zenoh endpoint or the metrics port cannot be used.
         ValueError
@@ -75,6 +79,7 @@ class Server:
             self.keys = Keys(s.prefix, site.name)
             metrics = self.metrics
             self.bus = ZenohBus(zenoh_config_json(s), base_file=s.zenoh_config)
+            self.store = open_url(s.store, s.data_dir)
             warm_kernels()  # load the compiled kernels once, before any request or worker
             self.pool = (ThreadPool(site.terrain, workers=os.cpu_count() or 1,
                                     grade_limits=_grade_limits(site))
@@ -86,7 +91,7 @@ class Server:
                 site, self.bus, self.pool, keys=self.keys, dispatcher_id=s.dispatcher_id,
                 cache=RouteCache(s.cache_entries), metrics=metrics, queue_bound=s.queue_bound,
                 max_expansions_cap=s.max_expansions, plan_timeout_s=s.plan_timeout_s,
-                metrics_interval_s=s.metrics_interval_s)
+                metrics_interval_s=s.metrics_interval_s, store=self.store)
             self.dispatcher.start()
             if s.metrics_port is not None:
                 try:
@@ -116,6 +121,9 @@ class Server:
         if self.bus is not None:
             self.bus.close()
             self.bus = None
+        if self.store is not None:
+            self.store.close()
+            self.store = None
 
     def __enter__(self) -> Server:
         return self.start()
@@ -127,18 +135,20 @@ class Server:
 
 @contextmanager
 def in_process(site: Site, *, prefix: str = "mine", dispatcher_id: str = "embedded",
-               threads: int = 2, cache_entries: int = 10_000) -> Iterator[Bus]:
+               threads: int = 2, cache_entries: int = 10_000,
+               store: TaskStore | None = None) -> Iterator[Bus]:
     """A dispatcher on an in-memory bus in this process; yields a client session of that bus.
 
     For ``pitdispatch sim --embedded``, benchmarks and tests: the same service,
-    pool (threads) and protocol, without a network.
+    pool (threads) and protocol, without a network. ``store`` (owned by the
+    caller): as for :class:`~dispatcher.service.Dispatcher`; none by default.
     """
     bus = InMemoryBus()
     client = bus.connect()
     pool = ThreadPool(site.terrain, workers=threads, grade_limits=_grade_limits(site))
     dispatcher = Dispatcher(site, bus, pool, keys=Keys(prefix, site.name),
                             dispatcher_id=dispatcher_id, cache=RouteCache(cache_entries),
-                            metrics=DispatcherMetrics(dispatcher_id))
+                            metrics=DispatcherMetrics(dispatcher_id), store=store)
     dispatcher.start()
     try:
         yield client

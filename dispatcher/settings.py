@@ -133,6 +133,14 @@ class ServiceSettings(BaseSettings):
         description="0 = planning threads in this process, one per core (the default: the "
                     "lowest latency); N = N worker processes on a shared-memory terrain, "
                     "for crash isolation")
+    data_dir: Path = Field(
+        default=Path("var"),
+        description="where the task store lives (pitdispatch.sqlite3); a relative path is "
+                    "from the working directory")
+    store: str | None = Field(
+        default=None,
+        description="task store URL instead of data_dir: sqlite:///PATH (PostgreSQL is not "
+                    "built yet)")
     queue_bound: int = Field(default=256, ge=1, description="plans in flight before 'overloaded'")
     cache_entries: int = Field(default=10_000, ge=0, description="route cache size; 0 = off")
     max_expansions: int | None = Field(

@@ -22,16 +22,21 @@ PITDISPATCH = Path(__file__).resolve().parents[1] / ".venv" / "bin" / "pitdispat
 class CliProcess:
     """One ``pitdispatch ARGS`` child; a thread reads its stdout lines into a queue.
 
-    Its environment has no ``PITDISPATCH_*`` variables, stdin is closed and
-    stderr goes to ``stderr_path``.
+    Its environment has no ``PITDISPATCH_*`` variables but ``PITDISPATCH_DATA_DIR``:
+    ``data_dir``, by default a directory of its own beside ``stderr_path`` (so a
+    ``serve`` child starts with an empty task store; pass the same one to restart
+    on it). stdin is closed and stderr goes to ``stderr_path``.
     """
 
-    def __init__(self, args: Sequence[str], stderr_path: Path) -> None:
+    def __init__(self, args: Sequence[str], stderr_path: Path,
+                 data_dir: Path | None = None) -> None:
         self.args = [str(PITDISPATCH), *args]
         self.stderr_path = stderr_path
         self.lines: list[str] = []
         self._lines: queue.Queue[str | None] = queue.Queue()
         env = {k: v for k, v in os.environ.items() if not k.upper().startswith("PITDISPATCH_")}
+        self.data_dir = data_dir or stderr_path.with_name(stderr_path.name + ".data")
+        env["PITDISPATCH_DATA_DIR"] = str(self.data_dir)
         self._stderr = stderr_path.open("wb")
         self.proc = subprocess.Popen(self.args, stdout=subprocess.PIPE, stderr=self._stderr,
                                      stdin=subprocess.DEVNULL, env=env, text=True)

@@ -13,6 +13,7 @@ dispatcher's wire errors; :func:`error_of` maps an exception to that code::
     TimeoutError, DispatcherTimeout       timeout (fleet_sim: no dispatcher answered)
     ValueError (SiteError,                bad_request
       SettingsFileError, bad arguments),
+    dispatcher.store.StoreError
     ConnectionError
     anything else                         internal, logged with its traceback
 
@@ -79,6 +80,7 @@ def error_of(exc: BaseException) -> tuple[ErrorCode, str]:
     """
     from pydantic import ValidationError
 
+    from dispatcher.store import StoreError
     from fleet_sim.model import DispatcherTimeout  # only on the way out: not a cost of plan
 
     if isinstance(exc, DispatchError | PlannerError | ValidationError):
@@ -86,7 +88,7 @@ def error_of(exc: BaseException) -> tuple[ErrorCode, str]:
         return err.code, one_line(err.message)
     if isinstance(exc, TimeoutError | DispatcherTimeout):
         return ErrorCode.TIMEOUT, one_line(str(exc) or "timed out")
-    if isinstance(exc, ValueError | ConnectionError):
+    if isinstance(exc, ValueError | ConnectionError | StoreError):
         return ErrorCode.BAD_REQUEST, one_line(str(exc) or type(exc).__name__)
     err = to_error(exc, context="pitdispatch")
     return err.code, one_line(err.message)

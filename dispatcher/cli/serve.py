@@ -24,6 +24,7 @@ from dispatcher.cli.output import error_of, fail, out
 from dispatcher.cli.signals import stop_on_signals
 from dispatcher.settings import SettingsFileError, build_settings
 from dispatcher.site import SiteError, load_site
+from dispatcher.store import StoreError
 
 __all__ = ["add"]
 
@@ -56,6 +57,12 @@ def add(subparsers: Subparsers) -> None:
                    help="Zenoh router to connect to, repeatable (default: none)")
     add_zenoh_config(p)
     p.add_argument("--workers", type=int, metavar="N", help=workers_help(d("workers")))
+    p.add_argument("--data-dir", metavar="DIR",
+                   help=f"task store directory: tasks, statuses, routes and terrain edits "
+                        f"survive a restart there (default {d('data_dir')})")
+    p.add_argument("--store", metavar="URL",
+                   help="task store URL instead of --data-dir: sqlite:///PATH (default: "
+                        "SQLite in --data-dir)")
     p.add_argument("--queue-bound", type=int, metavar="N",
                    help=f"plans in flight before 'overloaded' (default {d('queue_bound')})")
     p.add_argument("--plan-timeout", type=float, metavar="S",
@@ -75,7 +82,8 @@ def _cmd_serve(args: argparse.Namespace) -> int:
              "zenoh_mode": args.mode, "listen": args.listen, "connect": args.connect,
              "workers": args.workers, "queue_bound": args.queue_bound,
              "metrics_port": args.metrics_port, "plan_timeout_s": args.plan_timeout,
-             "zenoh_config": args.zenoh_config}
+             "zenoh_config": args.zenoh_config, "data_dir": args.data_dir,
+             "store": args.store}
     try:
         settings = build_settings(flags, settings_file=args.settings)
     except (ValidationError, SettingsFileError) as exc:
@@ -86,7 +94,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         try:
             site = load_site(settings.site)
             service = stack.enter_context(Server(settings, site))
-        except (SiteError, ConnectionError, ValueError) as exc:
+        except (SiteError, StoreError, ConnectionError, ValueError) as exc:
             return fail(*error_of(exc))
         where = ", ".join(settings.listen or settings.connect)
         workers = service.pool.workers if service.pool is not None else 0

@@ -14,6 +14,7 @@ class ErrorCode(StrEnum):
 
     BAD_REQUEST = "bad_request"
     UNKNOWN_LOCATION = "unknown_location"
+    UNKNOWN_TASK = "unknown_task"
     OUT_OF_BOUNDS = "out_of_bounds"
     START_BLOCKED = "start_blocked"
     GOAL_BLOCKED = "goal_blocked"

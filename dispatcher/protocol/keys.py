@@ -53,6 +53,10 @@ class Keys:
     def task_status(self, task_id: str) -> str:
         return f"{self.root}/tasks/{check_id(task_id, 'task_id')}/status"
 
+    def task_refused(self, task_id: str) -> str:
+        """Where a repeat of a task with other content is refused (the original stands)."""
+        return f"{self.root}/tasks/{check_id(task_id, 'task_id')}/refused"
+
     def task_status_all(self) -> str:
         return f"{self.root}/tasks/*/status"
 

@@ -31,14 +31,15 @@ from typing import Any
 from dispatcher.errors import to_error
 from dispatcher.metrics import DispatcherMetrics
 from dispatcher.pool import PlannerPool
-from dispatcher.protocol import Keys, TerrainUpdate, decode, encode
+from dispatcher.protocol import Error, ErrorCode, Keys, TerrainUpdate, decode, encode
 from dispatcher.route_cache import RouteCache
 from dispatcher.service.planning import Headers, Planning
 from dispatcher.service.routes import RouteDesk
 from dispatcher.service.tasks import TaskBook
 from dispatcher.service.terrain import TerrainVersions, swap_in
 from dispatcher.site import Site
-from dispatcher.transport import Bus, Closeable
+from dispatcher.store import StoreError, TaskStore
+from dispatcher.transport import Bus, Closeable, Query
 
 __all__ = ["Dispatcher"]
 
@@ -68,6 +69,10 @@ class Dispatcher:
         :meth:`~dispatcher.site.PlannerDefaults.expansion_budget` (then clamped).
     clock
         UTC clock for headers (injected for tests).
+    store
+        Where tasks, their statuses and legs and the terrain edit log are written
+        before they are published, and read back by :meth:`start` after a
+        restart (owned by the caller). None: nothing survives the process.
 
     The constructor only wires the parts; :meth:`start` declares everything on
     the bus and starts the threads.
@@ -77,7 +82,7 @@ class Dispatcher:
                  dispatcher_id: str, cache: RouteCache, metrics: DispatcherMetrics,
                  queue_bound: int = 256, max_expansions_cap: int | None = None,
                  plan_timeout_s: float = 2.0, metrics_interval_s: float = 1.0,
-                 clock: Callable[[], datetime] = utc_now) -> None:
+                 clock: Callable[[], datetime] = utc_now, store: TaskStore | None = None) -> None:
         self.site = site
         self.bus = bus
         self.pool = pool
@@ -85,6 +90,7 @@ class Dispatcher:
         self.dispatcher_id = dispatcher_id
         self.metrics = metrics
         self.metrics_interval_s = metrics_interval_s
+        self.store = store
         self.headers = Headers(dispatcher_id, clock)
         self.terrains = TerrainVersions(site.terrain)
         self.cache = cache
@@ -96,7 +102,8 @@ class Dispatcher:
                                 retry=lambda q, t0: self._post("retry_plan", (q, t0)))
         self.book = TaskBook(dispatcher_id=dispatcher_id, bus=bus, keys=keys,
                              planning=self.planning, terrains=self.terrains, cache=cache,
-                             metrics=metrics, headers=self.headers, post=self._post)
+                             metrics=metrics, headers=self.headers, post=self._post,
+                             store=store)
         self._inbox: queue.SimpleQueue[tuple[str, tuple[Any, ...]] | None] = queue.SimpleQueue()
         self._handles: list[Closeable] = []
         self._stopping = threading.Event()
@@ -104,14 +111,21 @@ class Dispatcher:
 
     # -- lifecycle ---------------------------------------------------------------------------
     def start(self) -> None:
-        """Declare everything on the bus and start the control and metrics threads."""
+        """Catch up with the store, declare everything on the bus, start the threads.
+
+        With a store, the terrain edit log is replayed first (so no request is
+        answered on an older version than the newest stored edit), and the open
+        tasks are taken up again on the control thread before any message.
+        """
         k = self.keys
+        self._replay_terrain()
         self._threads = [threading.Thread(target=self._control_loop, name="dispatch-control",
                                           daemon=True),
                          threading.Thread(target=self._metrics_loop, name="dispatch-metrics",
                                           daemon=True)]
         for t in self._threads:
             t.start()
+        self._post("resume", ())  # before any subscription: the first thing handled
 
         def post(kind: str) -> Callable[..., None]:
             return lambda *args: self._post(kind, args)
@@ -124,6 +138,7 @@ class Dispatcher:
             self.bus.subscribe(k.truck_trips_all(), post("trip")),
             self.bus.subscribe(k.terrain_updates(), post("terrain")),
             self.bus.subscribe(k.task_status_all(), post("status")),
+            self.bus.queryable(k.task_status_all(), self._on_status_query),
             self.bus.queryable(k.plan(), self.routes.on_query, direct=True),
             self.bus.token(k.alive_dispatcher(self.dispatcher_id)),
         ]
@@ -166,7 +181,7 @@ class Dispatcher:
             "task": b.on_task, "state": b.on_state, "trip": b.on_trip, "status": b.on_status,
             "truck_alive": b.on_truck_alive, "dispatcher_alive": b.on_dispatcher_alive,
             "planned": b.on_planned, "candidates": b.on_candidates,
-            "terrain": self._on_terrain,
+            "terrain": self._on_terrain, "resume": b.resume,
             "retry_plan": lambda query, t0: self.routes.on_query(query, t0, retried=True),
         }
         while True:
@@ -192,9 +207,51 @@ class Dispatcher:
         if swap is None:
             self.metrics.request("terrain", "unchanged")
             return
+        if self.store is not None:  # logged before anything is planned on it
+            self.store.add_terrain_update(swap.update, swap.old.version, swap.new.version)
         self.metrics.request("terrain", "applied")
         self.book.replan_crossing(swap.touched)
         self.book.release_versions()
+
+    def _replay_terrain(self) -> None:
+        """Apply the stored terrain edits to the site's terrain, in order (start only)."""
+        if self.store is None:
+            return
+        for edit in self.store.terrain_updates():
+            if edit.version_before != self.terrains.current.version:
+                raise StoreError(f"terrain edit {edit.seq} was made on version "
+                                 f"{edit.version_before}, the replay is at "
+                                 f"{self.terrains.current.version}: the store belongs to "
+                                 f"another site or terrain")
+            swap = swap_in(self.terrains, edit.update, self.pool, self.cache)
+            version = swap.new.version if swap is not None else self.terrains.current.version
+            if version != edit.version_after:
+                raise StoreError(f"terrain edit {edit.seq} gave version {version}, the store "
+                                 f"says {edit.version_after}")
+        self.terrains.release(())
+        log.info("dispatcher %s: terrain %s after the stored edits", self.dispatcher_id,
+                 self.terrains.current.version)
+
+    def _on_status_query(self, query: Query) -> None:
+        """``get .../tasks/{id}/status``: the latest TaskStatus, or ``unknown_task``.
+
+        A task this dispatcher does not know is answered ``unknown_task`` by the
+        one dispatcher that would handle its id (``ownership.task_owner``); the
+        others end the query without an answer, so a querier gets one reply.
+        """
+        try:
+            task_id = self.keys.chunk(query.key, 1)
+            status = self.book.status_of(task_id)
+        except Exception as exc:
+            query.reply_err(encode(to_error(exc, context="status query")))
+            return
+        if status is not None:
+            query.reply(self.keys.task_status(status.task_id), encode(status))
+        elif self.book.answers_unknown(task_id):
+            query.reply_err(encode(Error(code=ErrorCode.UNKNOWN_TASK,
+                                         message=f"no task {task_id!r}", field="task_id")))
+        else:
+            query.finalize()
 
     # -- the metrics thread ------------------------------------------------------------------
     def _metrics_loop(self) -> None:

@@ -21,7 +21,6 @@ from __future__ import annotations
 import logging
 import threading
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -50,9 +49,11 @@ from dispatcher.service import assign
 from dispatcher.service.ownership import task_owner, truck_owner
 from dispatcher.service.planning import Headers, Planning
 from dispatcher.service.points import cell_of_point
+from dispatcher.service.records import Leg, TaskRecord, TruckRecord, resumed_task, stored_leg
 from dispatcher.service.terrain import TerrainVersions, crosses
+from dispatcher.store import StoredTask, TaskStore
 from dispatcher.transport import Bus
-from planner import Cell, Terrain, VehicleProfile
+from planner import Cell, Terrain
 
 __all__ = ["TaskBook"]
 
@@ -64,62 +65,12 @@ Post = Callable[[str, tuple[Any, ...]], None]
 _LIVE: tuple[TaskState, ...] = ("planned", "assigned", "in_progress")
 
 
-@dataclass(eq=False)
-class _Leg:
-    """One route of a task, kept to re-plan it when the terrain changes."""
-
-    route_id: str
-    task_id: str
-    truck_id: str
-    leg: str
-    goal: Cell
-    profile: VehicleProfile
-    revision: int = 0  # of the latest published (or ready) route; 0: none yet
-    eta_s: float = 0.0
-    terrain_version: str = ""
-    cells: tuple[Cell, ...] = ()  # of the latest route
-    done: bool = False
-    start: Cell | None = None  # where its latest plan started
-    message: bytes = b""  # the latest Route, encoded
-
-
-@dataclass(eq=False)
-class _Task:
-    task: HaulTask
-    content: str
-    status: TaskState = "accepted"
-    truck_id: str | None = None
-    legs: list[_Leg] = field(default_factory=list)
-    error: Error | None = None
-    eta_s: float | None = None
-    hauled: bool = False  # the haul leg's TripReport came: done once the truck is idle again
-
-
-@dataclass(eq=False)
-class _Truck:
-    truck_id: str
-    start: str
-    alive: bool = False
-    was_alive: bool = False
-    state: TruckState | None = None
-    task_id: str | None = None  # a task of this dispatcher (or a candidate reservation)
-    # a task another dispatcher gave it (seen in its statuses or in the truck's own state);
-    # ``foreign_started``: the truck has reported working on it, so an idle report ends it
-    foreign_task: str | None = None
-    foreign_started: bool = False
-
-    @property
-    def offline(self) -> bool:
-        """Seen alive once, and its token has gone since."""
-        return self.was_alive and not self.alive
-
-
 class TaskBook:
     """Tasks, legs and trucks of one dispatcher; every method runs on the control thread."""
 
     def __init__(self, *, dispatcher_id: str, bus: Bus, keys: Keys, planning: Planning,
                  terrains: TerrainVersions, cache: RouteCache, metrics: DispatcherMetrics,
-                 headers: Headers, post: Post) -> None:
+                 headers: Headers, post: Post, store: TaskStore | None = None) -> None:
         self.me = dispatcher_id
         self.bus = bus
         self.keys = keys
@@ -130,12 +81,14 @@ class TaskBook:
         self.metrics = metrics
         self.headers = headers
         self.post = post
-        self._tasks: dict[str, _Task] = {}
+        self.store = store
+        self._tasks: dict[str, TaskRecord] = {}
         self._pending: list[str] = []  # tasks waiting for a free truck, oldest first
-        self._trucks = {t.truck_id: _Truck(t.truck_id, t.start) for t in self.site.fleet}
+        self._trucks = {t.truck_id: TruckRecord(t.truck_id, t.start) for t in self.site.fleet}
         self._dispatchers: set[str] = {dispatcher_id}
         self._foreign_tasks: dict[str, str] = {}  # task id -> the other dispatcher holding it
-        self._planning_legs: dict[CacheKey, list[_Leg]] = {}  # legs waiting for one plan
+        self._planning_legs: dict[CacheKey, list[Leg]] = {}  # legs waiting for one plan
+        self._resume_on_state: dict[str, str] = {}  # truck -> accepted task to plan once it reports
 
     # -- what the metrics read --------------------------------------------------------------
     def trucks_alive(self) -> int:
@@ -153,6 +106,41 @@ class TaskBook:
     # -- ownership ------------------------------------------------------------------------
     def _owns_truck(self, truck_id: str) -> bool:
         return truck_owner(truck_id, self._dispatchers) == self.me
+
+    def answers_unknown(self, key_id: str) -> bool:
+        """Whether this dispatcher is the one to say a task id is unknown (any thread)."""
+        return task_owner(key_id, None, self._trucks, set(self._dispatchers)) == self.me
+
+    # -- after a restart ------------------------------------------------------------------
+    def resume(self) -> None:
+        """Take up the store's open tasks again, as they were last written.
+
+        A task with both legs published has its truck again; its status and
+        routes are published once more when the truck's token is seen (same
+        route ids and revisions: a truck that has them ignores them). A named
+        task not yet planned is planned once its truck reports where it is; an
+        unnamed one waits for a free truck.
+        """
+        if self.store is None:
+            return
+        for stored in self.store.open_tasks():
+            rec = resumed_task(stored, lambda t, loaded: self.site.profile_for(t, loaded=loaded))
+            task_id = rec.task.task_id
+            self._tasks[task_id] = rec
+            truck = self._trucks.get(rec.truck_id or rec.task.truck_id or "")
+            if rec.status in _LIVE and truck is not None and rec.legs \
+                    and all(leg.revision for leg in rec.legs):
+                truck.task_id = task_id  # its status and routes go out when the truck is seen
+                rec.status = "assigned" if rec.status == "planned" else rec.status
+            elif rec.task.truck_id is None:
+                rec.status, rec.truck_id, rec.legs = "accepted", None, []
+                self._pending.append(task_id)
+            elif truck is not None:
+                rec.status, rec.truck_id, rec.legs = "accepted", None, []
+                truck.task_id = task_id  # reserved: planned once the truck reports
+                self._resume_on_state[truck.truck_id] = task_id
+            log.info("task %s resumed (%s, truck %s)", task_id, rec.status,
+                     rec.truck_id or rec.task.truck_id or "none yet")
 
     # -- haul tasks -----------------------------------------------------------------------
     def on_task(self, key: str, payload: bytes) -> None:
@@ -183,17 +171,17 @@ class TaskBook:
             assert problem is not None
             self._refuse(key_id, to_error(problem))
             return
-        known = self._tasks.get(task.task_id)
-        if known is not None:
+        known: TaskRecord | StoredTask | None = self._tasks.get(task.task_id)
+        if known is None and self.store is not None:
+            known = self.store.add_task(task)  # None: new, and now stored
+        if known is not None:  # a repeat: in memory, or finished before a restart
             if known.content == task.content_key():
                 self.metrics.request("task", "repeat")
             else:
-                self._refuse(task.task_id, to_error(Conflict(
-                    f"task {task.task_id!r} exists with different content; the original "
-                    f"stands (status {known.status})", field="task_id")))
-            self._publish_status(known)
+                self._refuse_conflict(task.task_id, known)
+            self._republish(known)
             return
-        rec = _Task(task=task, content=task.content_key())
+        rec = TaskRecord(task=task, content=task.content_key())
         self._tasks[task.task_id] = rec
         self.metrics.request("task", "accepted")
         self._publish_status(rec)
@@ -277,7 +265,7 @@ class TaskBook:
                 self._fail(rec, to_error(exc, context=f"task {task_id}"))
         self.dispatch_pending()
 
-    def _assign(self, rec: _Task, truck: _Truck) -> None:
+    def _assign(self, rec: TaskRecord, truck: TruckRecord) -> None:
         """Plan both legs for ``truck``: its position to the origin (empty), then the haul."""
         self.planning.admit(2)
         task = rec.task
@@ -287,16 +275,16 @@ class TaskBook:
         origin = cell_of_point(terrain, task.origin, field="origin")
         destination = cell_of_point(terrain, task.destination, field="destination")
         rec.legs = [
-            _Leg(f"{task.task_id}.to_origin", task.task_id, truck.truck_id, "to_origin", origin,
+            Leg(f"{task.task_id}.to_origin", task.task_id, truck.truck_id, "to_origin", origin,
                  self.site.profile_for(truck.truck_id, loaded=False)),
-            _Leg(f"{task.task_id}.haul", task.task_id, truck.truck_id, "haul", destination,
+            Leg(f"{task.task_id}.haul", task.task_id, truck.truck_id, "haul", destination,
                  self.site.profile_for(truck.truck_id, loaded=True)),
         ]
         for leg, start in zip(rec.legs, [self._truck_cell(truck), origin], strict=True):
             self._plan_leg(leg, start)
 
     # -- legs -----------------------------------------------------------------------------
-    def _plan_leg(self, leg: _Leg, start: Cell) -> None:
+    def _plan_leg(self, leg: Leg, start: Cell) -> None:
         """Plan ``leg`` from ``start`` on the current terrain.
 
         From the cache when it has the route; else by the pool, once for every
@@ -335,7 +323,7 @@ class TaskBook:
         for i, leg in enumerate(legs):
             self._leg_planned(leg, terrain, outcome, cached=i > 0)
 
-    def _leg_planned(self, leg: _Leg, terrain: Terrain, outcome: PlanOutcome,
+    def _leg_planned(self, leg: Leg, terrain: Terrain, outcome: PlanOutcome,
                      cached: bool) -> None:
         rec = self._tasks.get(leg.task_id)
         if rec is None or rec.status in ("failed", "done") or rec.truck_id != leg.truck_id:
@@ -355,6 +343,8 @@ class TaskBook:
             sender=sender, seq=seq, stamp=stamp, route_id=leg.route_id, revision=leg.revision,
             task_id=leg.task_id, truck_id=leg.truck_id, leg=leg.leg,
             terrain_version=terrain.version, planned=outcome.planned_json, cache_hit=cached)
+        if self.store is not None:
+            self.store.put_leg(leg.task_id, stored_leg(leg))
         self.terrains.hold(terrain)
         if leg.revision > 1:
             self._publish_route(leg)
@@ -398,6 +388,13 @@ class TaskBook:
                 and state.status != "idle"):
             rec.status = "in_progress"
             self._publish_status(rec)
+        waiting = self._resume_on_state.pop(truck.truck_id, None)
+        if waiting is not None and self._tasks[waiting].status == "accepted":
+            try:
+                self._assign(self._tasks[waiting], truck)
+            except Exception as exc:
+                self._fail(self._tasks[waiting], to_error(exc, context=f"task {waiting}"))
+            return
         mine = self._tasks.get(truck.task_id) if truck.task_id else None
         if mine is not None and mine.hauled and state.done_with(mine.task.task_id):
             self._finish(mine)
@@ -411,8 +408,10 @@ class TaskBook:
             self.metrics.request("trip", "unknown_task")
             return
         for leg in rec.legs:
-            if leg.route_id == trip.route_id:
+            if leg.route_id == trip.route_id and not leg.done:
                 leg.done = True
+                if self.store is not None:
+                    self.store.leg_done(leg.route_id)
         if trip.leg == "haul" and rec.status not in ("failed", "done"):
             rec.hauled = True  # at the dump: done once the truck reports it has dumped
             truck = self._trucks[trip.truck_id]
@@ -427,9 +426,22 @@ class TaskBook:
         truck.alive = alive
         truck.was_alive |= alive
         if alive:
+            self._send_again(truck)
             self.dispatch_pending()
         else:
             log.info("truck %s offline", truck.truck_id)
+
+    def _send_again(self, truck: TruckRecord) -> None:
+        """A truck (re)appeared: its task's status and routes once more, in case it missed
+        them (a restart of this dispatcher, a cut of the truck's link)."""
+        rec = self._tasks.get(truck.task_id) if truck.task_id else None
+        if rec is None or rec.status not in ("assigned", "in_progress") \
+                or not all(leg.revision for leg in rec.legs):
+            return
+        self._publish_status(rec)
+        for leg in rec.legs:
+            if not leg.done:
+                self._publish_route(leg)
 
     # -- other dispatchers ------------------------------------------------------------------
     def on_status(self, key: str, payload: bytes) -> None:
@@ -472,7 +484,7 @@ class TaskBook:
                 self._publish_status(rec)
         self.dispatch_pending()  # trucks it has just taken over may be free
 
-    def _note_foreign_state(self, truck: _Truck, state: TruckState) -> bool:
+    def _note_foreign_state(self, truck: TruckRecord, state: TruckState) -> bool:
         """Track a task another dispatcher gave ``truck`` from its state; True once it ended."""
         if state.task_id is not None and state.task_id not in self._tasks:
             truck.foreign_task, truck.foreign_started = state.task_id, True
@@ -484,7 +496,7 @@ class TaskBook:
         return False
 
     # -- outcomes -------------------------------------------------------------------------
-    def _finish(self, rec: _Task) -> None:
+    def _finish(self, rec: TaskRecord) -> None:
         """The task's load is dumped: ``done``, and its truck is free."""
         rec.status = "done"
         self._release_truck(rec)
@@ -492,12 +504,39 @@ class TaskBook:
         self.release_versions()
         self.dispatch_pending()
 
-    def _fail(self, rec: _Task, error: Error) -> None:
+    def _fail(self, rec: TaskRecord, error: Error) -> None:
         rec.status, rec.error = "failed", error
         self._count_error(error)
         self._release_truck(rec)
         self._publish_status(rec)
         log.info("task %s failed: %s %s", rec.task.task_id, error.code.value, error.message)
+
+    def _refuse_conflict(self, task_id: str, known: TaskRecord | StoredTask) -> None:
+        """A repeat with other content: refused on the task's ``refused`` key; the original's
+        status key is left alone."""
+        state = known.status if isinstance(known, TaskRecord) else (
+            known.status.status if known.status is not None else "accepted")
+        error = to_error(Conflict(f"task {task_id!r} exists with different content; the "
+                                  f"original stands (status {state})", field="task_id"))
+        self._count_error(error)
+        self.bus.put(self.keys.task_refused(task_id), encode(TaskStatus(
+            header=self.headers.next(), task_id=task_id, status="failed", error=error)))
+
+    def _republish(self, known: TaskRecord | StoredTask) -> None:
+        """Publish a known task's latest status again (for a repeat), with a new header."""
+        if isinstance(known, TaskRecord):
+            self._publish_status(known)
+        elif known.status is not None:
+            self.bus.put(self.keys.task_status(known.task.task_id), encode(
+                known.status.model_copy(update={"header": self.headers.next()})))
+
+    def status_of(self, task_id: str) -> TaskStatus | None:
+        """The latest status of a task this dispatcher holds or stored; any thread may ask."""
+        rec = self._tasks.get(task_id)
+        if rec is not None and rec.last_status is not None:
+            return rec.last_status
+        stored = self.store.task(task_id) if self.store is not None else None
+        return stored.status if stored is not None else None
 
     def _refuse(self, task_id: str, error: Error) -> None:
         """A failed status for a task message that was not taken (no task record)."""
@@ -505,7 +544,7 @@ class TaskBook:
         self.bus.put(self.keys.task_status(task_id), encode(TaskStatus(
             header=self.headers.next(), task_id=task_id, status="failed", error=error)))
 
-    def _release_truck(self, rec: _Task) -> None:
+    def _release_truck(self, rec: TaskRecord) -> None:
         truck = self._trucks.get(rec.truck_id) if rec.truck_id is not None else None
         if truck is not None and truck.task_id == rec.task.task_id:
             truck.task_id = None
@@ -514,20 +553,23 @@ class TaskBook:
         self.metrics.request("task", error.code.value)
         self.metrics.error(error.code.value)
 
-    def _publish_status(self, rec: _Task) -> None:
+    def _publish_status(self, rec: TaskRecord) -> None:
         status = TaskStatus(header=self.headers.next(), task_id=rec.task.task_id,
                             status=rec.status, truck_id=rec.truck_id,
                             route_ids=tuple(leg.route_id for leg in rec.legs if leg.revision),
                             eta_s=rec.eta_s, error=rec.error)
+        if self.store is not None:  # written before it is published
+            self.store.record_status(status)
+        rec.last_status = status
         self.bus.put(self.keys.task_status(rec.task.task_id), encode(status))
 
-    def _publish_route(self, leg: _Leg) -> None:
+    def _publish_route(self, leg: Leg) -> None:
         self.bus.put(self.keys.truck_route(leg.truck_id), leg.message)
         self.metrics.route_published()
         log.info("route %s rev %d -> %s (task %s, terrain %s)", leg.route_id, leg.revision,
                  leg.truck_id, leg.task_id, leg.terrain_version)
 
-    def _truck_cell(self, truck: _Truck) -> Cell:
+    def _truck_cell(self, truck: TruckRecord) -> Cell:
         terrain = self.terrains.current
         if truck.state is not None:
             return terrain.cell_of_world(truck.state.x, truck.state.y, field="truck")

@@ -53,6 +53,7 @@ class TerrainVersions:
 class Swap:
     """What a terrain update did: the two versions and the cells whose routes it touches."""
 
+    update: TerrainUpdate
     old: Terrain
     new: Terrain
     touched: NDArray[np.bool_]
@@ -92,7 +93,7 @@ def swap_in(versions: TerrainVersions, update: TerrainUpdate, pool: PlannerPool,
     log.info("terrain update %s: %s -> %s, %d cells changed; cached routes: %d kept, "
              "%d dropped", update.update_id, old.version, edit.terrain.version,
              int(edit.changed.sum()), kept, dropped)
-    return Swap(old, edit.terrain, touched, int(edit.changed.sum()), kept, dropped)
+    return Swap(update, old, edit.terrain, touched, int(edit.changed.sum()), kept, dropped)
 
 
 def touching(changed: NDArray[np.bool_]) -> NDArray[np.bool_]:

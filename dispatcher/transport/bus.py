@@ -52,6 +52,11 @@ class Query(ABC):
     @abstractmethod
     def reply_err(self, payload: bytes) -> None: ...
 
+    @abstractmethod
+    def finalize(self) -> object:
+        """End the query without an answer (a queryable that is not the one to answer):
+        its querier stops waiting for this queryable at once."""
+
 
 @dataclass(frozen=True)
 class Reply:

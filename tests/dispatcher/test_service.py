@@ -60,6 +60,7 @@ from dispatcher.protocol import (
 from dispatcher.route_cache import RouteCache
 from dispatcher.service import Dispatcher
 from dispatcher.site import MIN_EXPANSION_BUDGET, PlannerDefaults, Site, builtin_site
+from dispatcher.store import open_store
 from dispatcher.terrain_edit import apply_update
 from dispatcher.transport import Closeable, InMemoryBus, key_matches
 from planner import Cell, PlanResult, Terrain, plan
@@ -862,10 +863,15 @@ def test_a_repeat_with_other_content_is_refused_and_the_original_stands(rig: Rig
     rig.rec.wait_status("t1", "assigned")
     n = len(rig.rec.statuses("t1"))
     rig.put_task("t1", destination="dump-1", truck_id="truck-1")
-    refused, original = rig.rec.wait_n_statuses("t1", n + 2)[n:]
+    (original,) = rig.rec.wait_n_statuses("t1", n + 1)[n:]
+    # refused on its own key: the task's status key carries only the original's statuses
+    refused = rig.rec.wait(lambda: rig.rec.messages(KEYS.task_refused("t1"), TaskStatus),
+                           "the refusal")[0]
     assert refused.status == "failed" and refused.error is not None
     assert refused.error.code == ErrorCode.CONFLICT and refused.error.field == "task_id"
     assert original.status == "assigned" and original.truck_id == "truck-1"
+    assert [s.status for s in rig.rec.statuses("t1")] == ["accepted", "planned", "assigned",
+                                                          "assigned"]
     assert len(rig.rec.routes()) == 2
     # still the original: the haul goes to the crusher
     haul = rig.rec.wait_route("t1.haul")
@@ -1335,3 +1341,133 @@ def test_a_truck_reporting_off_the_map_does_not_block_dispatch(rig: Rig) -> None
                                   if s.status in ("assigned", "failed")], "t2 decided")[0]
     assert (outcome.status, outcome.truck_id) == ("assigned", "truck-1"), outcome
     assert other.status == "failed"  # truck-1 is busy with t1
+
+
+# -- a dispatcher that restarts on its store -------------------------------------------------
+def status_get(rig: Rig, task_id: str) -> TaskStatus | Error:
+    """``get .../tasks/{id}/status``: exactly one answer."""
+    replies = rig.client.get(KEYS.task_status(task_id), b"", timeout_s=TIMEOUT)
+    assert len(replies) == 1, replies
+    (reply,) = replies
+    return decode(TaskStatus, reply.payload) if reply.ok else decode(Error, reply.payload)
+
+
+def test_a_restarted_dispatcher_takes_up_its_tasks_where_the_store_has_them(
+        make_rig: MakeRig, tmp_path: Any) -> None:
+    first_store = open_store(tmp_path)
+    rig = make_rig(store=first_store)
+    rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-1")
+    rig.put_task("t2", "shovel-2", "dump-1", truck_id="truck-2")
+    rig.rec.wait_status("t1", "assigned")
+    rig.rec.wait_status("t2", "assigned")
+    to_origin, haul = rig.rec.wait_route("t1.to_origin"), rig.rec.wait_route("t1.haul")
+    rig.report("truck-1", "park", "to_origin", task_id="t1", route_id="t1.to_origin",
+               revision=1)
+    rig.rec.wait_status("t1", "in_progress")
+    rig.trip(to_origin)
+    rig.barrier("t1")  # the trip is handled (and stored)
+    rig.close()  # the first dispatcher is gone; its store file stays
+    first_store.close()
+
+    store = open_store(tmp_path)
+    again = make_rig(store=store)  # a new dispatcher, a new bus: it knows only the store
+    assert status_get(again, "t1").status == "in_progress"  # type: ignore[union-attr]
+    assert not again.rec.routes()  # nothing is sent before the trucks are seen
+    again.alive("truck-1")
+    again.alive("truck-2")
+    resumed = again.rec.wait_status("t1", "in_progress")
+    assert resumed.truck_id == "truck-1" and resumed.header.sender == "d1"
+    assert again.rec.wait_status("t2", "assigned").truck_id == "truck-2"
+    # the routes not yet driven again, the same ids and revisions (a truck that has them
+    # ignores them); the first leg's trip was stored: it is not sent again
+    assert again.rec.wait_route("t1.haul").model_dump(exclude={"header"}) == \
+        haul.model_dump(exclude={"header"})
+    again.rec.wait_route("t2.to_origin")
+    assert {r.route_id for r in again.rec.routes("truck-1")} == {"t1.haul"}
+    got = status_get(again, "t1")
+    assert isinstance(got, TaskStatus) and got.status == "in_progress"
+    # a harmless repeat is not planned again; a changed one is refused, the original stands
+    again.put_task("t1", "shovel-1", "crusher", truck_id="truck-1")
+    again.put_task("t1", "shovel-3", "crusher", truck_id="truck-1")
+    refusal = again.rec.wait(lambda: again.rec.messages(KEYS.task_refused("t1"), TaskStatus),
+                             "the refusal")[0]
+    assert refusal.error is not None and refusal.error.code == ErrorCode.CONFLICT
+    assert {s.status for s in again.rec.statuses("t1")} == {"in_progress"}
+    assert all(r.revision == 1 for r in again.rec.routes())
+    # the truck finishes: done, as if nothing had happened (the first leg's trip was stored)
+    again.trip(haul)
+    again.report("truck-1", "crusher", "idle")
+    assert again.rec.wait_status("t1", "done").truck_id == "truck-1"
+    assert [s.status for s in store.history("t1")][-1] == "done"
+    # and truck-1 is free for new work on the new dispatcher
+    again.put_task("t3", "shovel-2", "crusher", truck_id="truck-1")
+    assert again.rec.wait_status("t3", "assigned").truck_id == "truck-1"
+    again.close()
+    store.close()
+
+
+def test_a_task_accepted_but_not_planned_is_planned_when_its_truck_reports(
+        make_rig: MakeRig, tmp_path: Any) -> None:
+    first_store = open_store(tmp_path)
+    rig = make_rig(store=first_store, pool=HeldPool)  # its plans never come
+    rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-4")
+    rig.held.wait_held(2)
+    rig.close()
+    first_store.close()
+
+    with open_store(tmp_path) as store:
+        again = make_rig(store=store)
+        assert status_get(again, "t1").status == "accepted"  # type: ignore[union-attr]
+        again.put_task("t2", "shovel-2", "crusher", truck_id="truck-4")  # reserved for t1
+        assert again.rec.wait_status("t2", "failed").error.code == ErrorCode.CONFLICT  # type: ignore[union-attr]
+        again.report("truck-4", "shovel-3", "idle")
+        again.rec.wait_status("t1", "assigned")
+        assert_matches(again.rec.wait_route("t1.to_origin"), oracle("shovel-3", "shovel-1",
+                                                                    "empty"))
+        again.close()
+
+
+def test_status_get_answers_the_latest_status_or_unknown_task(rig: Rig) -> None:
+    rig.put_task("t1", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    got = status_get(rig, "t1")
+    assert isinstance(got, TaskStatus) and got == rig.rec.statuses("t1")[-1]
+    err = status_get(rig, "nope")
+    assert isinstance(err, Error) and err.code == ErrorCode.UNKNOWN_TASK
+
+
+def test_stored_terrain_edits_are_replayed_before_anything_is_answered(
+        make_rig: MakeRig, tmp_path: Any) -> None:
+    c, r = LOC["shovel-3"]
+    ring = [(c - 4, r - 4, c + 4, r - 3), (c - 4, r + 3, c + 4, r + 4),
+            (c - 4, r - 4, c - 3, r + 4), (c + 3, r - 4, c + 4, r + 4)]
+    update = block("wall", *ring)
+    walled = edited(update)
+    with open_store(tmp_path) as store:
+        rig = make_rig(store=store)
+        rig.update_terrain(update)
+        rig.wait_terrain(walled.version)
+        rig.close()
+    with open_store(tmp_path) as store:
+        again = make_rig(store=store)
+        # the very first request is answered on the edited terrain
+        assert again.error(route_request("park", "shovel-3", "first")).code == \
+            ErrorCode.UNREACHABLE
+        assert again.rec.wait_metrics(lambda m: True, "metrics").terrain_version == \
+            walled.version
+        again.close()
+
+
+def test_a_truck_that_reappears_gets_its_status_and_routes_again(rig: Rig) -> None:
+    token = rig.alive("truck-1")
+    rig.put_task("t1", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    first = [rig.rec.wait_route("t1.to_origin"), rig.rec.wait_route("t1.haul")]
+    rig.trip(first[0])
+    token.close()  # its link is cut: the token goes
+    rig.rec.wait_alive(KEYS.alive_truck("truck-1"), False)
+    rig.alive("truck-1")  # and comes back
+    rig.rec.wait_status("t1", "assigned", count=2)
+    routes = rig.rec.wait(lambda: (r := rig.rec.routes("truck-1"))[2:] and r, "the haul again")
+    assert [r.route_id for r in routes] == ["t1.to_origin", "t1.haul", "t1.haul"]
+    assert routes[2].model_dump(exclude={"header"}) == first[1].model_dump(exclude={"header"})

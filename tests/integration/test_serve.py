@@ -423,7 +423,7 @@ def test_sigterm_withdraws_the_token_answers_in_flight_and_exits_0(
 
 
 @pytest.mark.parametrize("taken", ["listen", "metrics", "connect"])
-def test_serve_that_cannot_start_exits_1_with_one_line(taken: str) -> None:
+def test_serve_that_cannot_start_exits_1_with_one_line(taken: str, tmp_path: Path) -> None:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
@@ -433,7 +433,8 @@ def test_serve_that_cannot_start_exits_1_with_one_line(taken: str) -> None:
                 "metrics": ["--listen", f"tcp/127.0.0.1:{free}", "--metrics-port", str(port)],
                 "connect": ["--connect", f"tcp/127.0.0.1:{free}"]}[taken]
         env = {k: v for k, v in os.environ.items() if not k.upper().startswith("PITDISPATCH_")}
-        done = subprocess.run([str(PITDISPATCH), "serve", "--workers", "0", *args], env=env,
+        done = subprocess.run([str(PITDISPATCH), "serve", "--workers", "0", *args,
+                               "--data-dir", str(tmp_path)], env=env,
                               capture_output=True, text=True, timeout=START_S,
                               stdin=subprocess.DEVNULL)
     assert done.returncode == 1, done
@@ -458,7 +459,8 @@ def open_service(settings_kw: dict[str, Any]) -> tuple[Server, str]:
     for _ in range(3):
         endpoint = f"tcp/127.0.0.1:{pick_port()}"
         try:
-            return Server(ServiceSettings(listen=[endpoint], **settings_kw)).start(), endpoint
+            settings = ServiceSettings(listen=[endpoint], **settings_kw)
+            return Server(settings).start(), endpoint
         except ConnectionError as exc:
             error = exc
     raise RuntimeError("no in-process Server after 3 ports") from error
@@ -489,9 +491,9 @@ def free_cell_pairs(site: Site, n: int) -> list[tuple[tuple[int, int], tuple[int
     return pairs
 
 
-def test_overload_each_request_answered_once_some_overloaded(site: Site, clean_env: None
-                                                            ) -> None:
-    svc, endpoint = open_service({"workers": 0, "queue_bound": 1})
+def test_overload_each_request_answered_once_some_overloaded(site: Site, clean_env: None,
+                                                            tmp_path: Path) -> None:
+    svc, endpoint = open_service({"workers": 0, "queue_bound": 1, "data_dir": tmp_path})
     try:
         pairs = free_cell_pairs(site, 40)
         with ZenohBus(client_config([endpoint])) as bus:
@@ -535,8 +537,9 @@ def test_overload_each_request_answered_once_some_overloaded(site: Site, clean_e
         svc.close()
 
 
-def test_terrain_update_reroutes_the_haul_leg(site: Site, clean_env: None) -> None:
-    svc, endpoint = open_service({"workers": 0})
+def test_terrain_update_reroutes_the_haul_leg(site: Site, clean_env: None,
+                                              tmp_path: Path) -> None:
+    svc, endpoint = open_service({"workers": 0, "data_dir": tmp_path})
     try:
         with ZenohBus(client_config([endpoint])) as bus:
             routes, statuses = Collector(), Collector()
@@ -749,3 +752,60 @@ def test_two_dispatchers_split_tasks_and_publish_each_route_once(
     finally:
         codes = [p.stop() for p in procs]
     assert codes == [0] * len(procs), [p.stderr() for p in procs]
+
+
+# -- 6. kill -9 and a restart on the same store -------------------------------------------
+def test_kill_9_then_a_restart_on_the_same_store_resumes_the_task(tmp_path: Path) -> None:
+    data, port = tmp_path / "data", pick_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    wait_s = 30.0  # a cold start of a busy machine
+
+    def serve(name: str) -> CliProcess:
+        sp = CliProcess(["serve", "--listen", endpoint], tmp_path / f"{name}.stderr",
+                        data_dir=data)
+        assert sp.wait_line("serving", START_S) is not None, sp.stderr()
+        return sp
+
+    first = serve("first")
+    bus = ZenohBus(client_config([endpoint]))
+    try:
+        statuses, routes = Collector(), Collector()
+        bus.subscribe(KEYS.task_status("t1"), statuses.on_put)
+        bus.subscribe(KEYS.truck_route("truck-1"), routes.on_put)
+        bus.token(KEYS.alive_truck("truck-1"))
+        settle(bus, probe="test/settle/restart")
+        x, y, z = builtin_site("demo").terrain.world(
+            *builtin_site("demo").terrain.cell_of_location("park"))
+        bus.put(KEYS.truck_state("truck-1"), encode(TruckState(
+            header=Header(sender="truck-1", seq=1, stamp=datetime.now(UTC)),
+            truck_id="truck-1", x=x, y=y, z=z)))
+        task = encode(HaulTask(task_id="t1", origin=Point(location="shovel-1"),
+                               destination=Point(location="crusher"), truck_id="truck-1"))
+        bus.put(KEYS.task("t1"), task)
+
+        def states(items: list[Any]) -> list[str]:
+            return [decode(TaskStatus, p).status for _, p in items]
+
+        statuses.wait_for(lambda i: "assigned" in states(i), wait_s, "t1 assigned")
+        routes.wait_for(lambda i: len(i) == 2, wait_s, "the two legs")
+        first.proc.kill()  # kill -9: no shutdown of any kind
+        assert first.stop(timeout=wait_s) == -signal.SIGKILL
+
+        second = serve("second")  # same port, same store; the client reconnects by itself
+        try:
+            statuses.wait_for(lambda i: states(i).count("assigned") >= 2, wait_s,
+                              "the task taken up again")
+            items = routes.wait_for(lambda i: len(i) == 4, wait_s, "its routes again")
+            before = [decode(Route, p) for _, p in items[:2]]
+            after = [decode(Route, p) for _, p in items[2:]]
+            assert [r.model_dump(exclude={"header"}) for r in after] == \
+                [r.model_dump(exclude={"header"}) for r in before]
+            got = one_reply(bus.get(KEYS.task_status("t1"), b"", timeout_s=GET_S))
+            assert got.ok and decode(TaskStatus, got.payload).status == "assigned"
+            bus.put(KEYS.task("t1"), task)  # the same task id again: not planned again
+            statuses.wait_for(lambda i: states(i).count("assigned") >= 3, wait_s, "the repeat")
+            assert len(routes.items) == 4
+        finally:
+            assert second.stop() == 0, second.stderr()
+    finally:
+        bus.close()

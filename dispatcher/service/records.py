@@ -1,0 +1,103 @@
+"""The task book's records: a task, its legs and a truck, and how they are stored.
+
+Owned by the control thread (:mod:`dispatcher.service.tasks`). A leg's
+``message`` is the Route last published for it; with a store, every change
+to a record is written there before it is published
+(:mod:`dispatcher.store`), and :func:`resumed` rebuilds the records of the
+open tasks after a restart.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from dispatcher.protocol import Error, HaulTask, TaskState, TaskStatus, TruckState
+from dispatcher.store import StoredLeg, StoredTask
+from planner import Cell, VehicleProfile
+
+__all__ = ["Leg", "TaskRecord", "TruckRecord", "resumed_task", "stored_leg"]
+
+
+@dataclass(eq=False)
+class Leg:
+    """One route of a task, kept to re-plan it when the terrain changes."""
+
+    route_id: str
+    task_id: str
+    truck_id: str
+    leg: str
+    goal: Cell
+    profile: VehicleProfile
+    revision: int = 0  # of the latest published (or ready) route; 0: none yet
+    eta_s: float = 0.0
+    terrain_version: str = ""
+    cells: tuple[Cell, ...] = ()  # of the latest route
+    done: bool = False
+    start: Cell | None = None  # where its latest plan started
+    message: bytes = b""  # the latest Route, encoded
+
+
+@dataclass(eq=False)
+class TaskRecord:
+    task: HaulTask
+    content: str
+    status: TaskState = "accepted"
+    truck_id: str | None = None
+    legs: list[Leg] = field(default_factory=list)
+    error: Error | None = None
+    eta_s: float | None = None
+    hauled: bool = False  # the haul leg's TripReport came: done once the truck is idle again
+    last_status: TaskStatus | None = None  # the latest published
+
+
+@dataclass(eq=False)
+class TruckRecord:
+    truck_id: str
+    start: str
+    alive: bool = False
+    was_alive: bool = False
+    state: TruckState | None = None
+    task_id: str | None = None  # a task of this dispatcher (or a candidate reservation)
+    # a task another dispatcher gave it (seen in its statuses or in the truck's own state);
+    # ``foreign_started``: the truck has reported working on it, so an idle report ends it
+    foreign_task: str | None = None
+    foreign_started: bool = False
+
+    @property
+    def offline(self) -> bool:
+        """Seen alive once, and its token has gone since."""
+        return self.was_alive and not self.alive
+
+
+def stored_leg(leg: Leg) -> StoredLeg:
+    """What the store keeps of a published leg."""
+    assert leg.start is not None and leg.revision > 0
+    return StoredLeg(route_id=leg.route_id, leg=leg.leg, revision=leg.revision,
+                     terrain_version=leg.terrain_version, goal=leg.goal, start=leg.start,
+                     profile=leg.profile.name, eta_s=leg.eta_s, cells=leg.cells,
+                     message=leg.message, done=leg.done)
+
+
+def resumed_task(stored: StoredTask, profile_for: Callable[[str, bool], VehicleProfile]
+                 ) -> TaskRecord:
+    """The record of a stored task, as it was when it was last written.
+
+    ``profile_for(truck_id, loaded)`` gives a leg's vehicle profile (the site's
+    for the truck). A task whose haul leg was driven is ``hauled``.
+    """
+    status = stored.status
+    rec = TaskRecord(task=stored.task, content=stored.content,
+                     status=status.status if status is not None else "accepted",
+                     truck_id=status.truck_id if status is not None else None,
+                     error=status.error if status is not None else None,
+                     eta_s=status.eta_s if status is not None else None)
+    rec.last_status = status
+    for s in stored.legs:
+        assert rec.truck_id is not None, f"task {stored.task.task_id}: legs without a truck"
+        rec.legs.append(Leg(s.route_id, stored.task.task_id, rec.truck_id, s.leg, s.goal,
+                            profile_for(rec.truck_id, s.leg == "haul"), revision=s.revision,
+                            eta_s=s.eta_s, terrain_version=s.terrain_version, cells=s.cells,
+                            done=s.done, start=s.start, message=s.message))
+    rec.hauled = any(leg.leg == "haul" and leg.done for leg in rec.legs)
+    return rec
