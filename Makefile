@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # an editable install is being made, on every install (the filter matches that text only)
 QUIET_EDITABLE := PYTHONWARNINGS='ignore:Editable installation'
 
-.PHONY: demo test lint bench bench-dispatcher bench-sim paper clean
+.PHONY: demo test lint bench bench-dispatcher bench-sim bench-memory paper clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -37,6 +37,9 @@ bench-dispatcher: $(STAMP)
 
 bench-sim: $(STAMP)
 	$(BIN)/python -m bench.sim
+
+bench-memory: $(STAMP)
+	$(BIN)/python -m bench.memory
 
 paper: $(STAMP)
 	$(BIN)/python -m bench.paper

@@ -65,6 +65,14 @@ class _Entry:
     tiles: frozenset[tuple[int, int]]
 
 
+BYTES_PER_CELL = 250
+"""Estimated memory of a cached route per cell, beyond its encoded body (see RouteCache)."""
+
+
+def _size(entry: _Entry) -> int:
+    return len(entry.body or b"") + BYTES_PER_CELL * len(entry.result.cells)
+
+
 class RouteCache:
     """LRU cache of :class:`~planner.search.PlanResult` by :class:`CacheKey`; thread-safe.
 
@@ -73,6 +81,12 @@ class RouteCache:
     max_entries
         Capacity; the least recently used entry goes first. ``0`` disables the
         cache (``put`` stores nothing, ``get`` always misses).
+    max_bytes
+        Capacity in (estimated) bytes, None for none: the least recently used
+        entries go until the total fits. An entry counts its encoded body plus
+        :data:`BYTES_PER_CELL` for each cell of its route (the result's cells
+        and waypoints and the spatial index, measured with tracemalloc on the
+        demo site: 210 + 37 bytes a cell).
     tile
         Side, in cells, of the tiles of the spatial index used by
         :meth:`drop_crossing`.
@@ -86,13 +100,17 @@ class RouteCache:
     (((0, 0), (1, 0), (2, 0), (3, 0)), 1, 1)
     """
 
-    def __init__(self, max_entries: int, *, tile: int = 16) -> None:
+    def __init__(self, max_entries: int, *, max_bytes: int | None = None, tile: int = 16) -> None:
         if isinstance(max_entries, bool) or not isinstance(max_entries, int) or max_entries < 0:
             raise ValueError(f"max_entries must be an integer >= 0, got {max_entries!r}")
         if isinstance(tile, bool) or not isinstance(tile, int) or tile < 1:
             raise ValueError(f"tile must be a positive integer, got {tile!r}")
+        if max_bytes is not None and (isinstance(max_bytes, bool) or max_bytes < 0):
+            raise ValueError(f"max_bytes must be None or an integer >= 0, got {max_bytes!r}")
         self.max_entries = max_entries
+        self.max_bytes = max_bytes
         self.tile = tile
+        self._bytes = 0
         self._lock = threading.Lock()
         self._entries: OrderedDict[CacheKey, _Entry] = OrderedDict()
         self._by_tile: dict[tuple[int, int], set[CacheKey]] = {}
@@ -160,7 +178,9 @@ class RouteCache:
             self._entries[key] = entry
             self._add_index(key, entry)
             self._by_version.setdefault(key.terrain_version, set()).add(key)
-            while len(self._entries) > self.max_entries:
+            self._bytes += _size(entry)
+            while len(self._entries) > self.max_entries or (
+                    self.max_bytes is not None and self._bytes > self.max_bytes):
                 self._remove(next(iter(self._entries)))
                 self._evictions += 1
 
@@ -260,6 +280,7 @@ class RouteCache:
             new_key = k._replace(terrain_version=new_version)
             with self._lock:
                 self._entries[new_key] = entry
+                self._bytes += _size(entry)
                 self._add_index(new_key, entry)
                 self._by_version.setdefault(new_version, set()).add(new_key)
         return len(moved), dropped
@@ -279,9 +300,11 @@ class RouteCache:
             self._by_tile.clear()
             self._by_version.clear()
             self._unindexed.clear()
+            self._bytes = 0
 
     def _remove(self, key: CacheKey) -> None:
         entry = self._entries.pop(key)
+        self._bytes -= _size(entry)
         self._unindexed.discard(key)
         for t in entry.tiles:
             keys = self._by_tile[t]
@@ -309,6 +332,12 @@ class RouteCache:
         """Entries dropped to make room (not by invalidation)."""
         with self._lock:
             return self._evictions
+
+    @property
+    def nbytes(self) -> int:
+        """The estimated bytes held (see ``max_bytes``)."""
+        with self._lock:
+            return self._bytes
 
     def __len__(self) -> int:
         with self._lock:

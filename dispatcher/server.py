@@ -89,7 +89,9 @@ class Server:
             metrics.set_workers(self.pool.workers)
             self.dispatcher = Dispatcher(
                 site, self.bus, self.pool, keys=self.keys, dispatcher_id=s.dispatcher_id,
-                cache=RouteCache(s.cache_entries), metrics=metrics, queue_bound=s.queue_bound,
+                cache=RouteCache(s.cache_entries, max_bytes=int(s.cache_mb * 1e6)),
+                metrics=metrics, queue_bound=s.queue_bound,
+                finished_tasks_kept=s.finished_tasks_kept,
                 max_expansions_cap=s.max_expansions, plan_timeout_s=s.plan_timeout_s,
                 metrics_interval_s=s.metrics_interval_s, store=self.store)
             self.dispatcher.start()
@@ -135,20 +137,24 @@ class Server:
 
 @contextmanager
 def in_process(site: Site, *, prefix: str = "mine", dispatcher_id: str = "embedded",
-               threads: int = 2, cache_entries: int = 10_000,
+               threads: int = 2, cache_entries: int = 10_000, cache_mb: float = 256.0,
+               finished_tasks_kept: int = 1000,
                store: TaskStore | None = None) -> Iterator[Bus]:
     """A dispatcher on an in-memory bus in this process; yields a client session of that bus.
 
     For ``pitdispatch sim --embedded``, benchmarks and tests: the same service,
     pool (threads) and protocol, without a network. ``store`` (owned by the
-    caller): as for :class:`~dispatcher.service.Dispatcher`; none by default.
+    caller) and the limits: as for :class:`~dispatcher.service.Dispatcher` and
+    :class:`~dispatcher.route_cache.RouteCache`; no store by default.
     """
     bus = InMemoryBus()
     client = bus.connect()
     pool = ThreadPool(site.terrain, workers=threads, grade_limits=_grade_limits(site))
     dispatcher = Dispatcher(site, bus, pool, keys=Keys(prefix, site.name),
-                            dispatcher_id=dispatcher_id, cache=RouteCache(cache_entries),
-                            metrics=DispatcherMetrics(dispatcher_id), store=store)
+                            dispatcher_id=dispatcher_id,
+                            cache=RouteCache(cache_entries, max_bytes=int(cache_mb * 1e6)),
+                            metrics=DispatcherMetrics(dispatcher_id), store=store,
+                            finished_tasks_kept=finished_tasks_kept)
     dispatcher.start()
     try:
         yield client

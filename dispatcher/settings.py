@@ -32,6 +32,7 @@ unreadable or malformed settings file is a :class:`SettingsFileError`
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import tomllib
@@ -123,6 +124,11 @@ class ServiceSettings(BaseSettings):
                               description="endpoints to listen on")
     connect: list[str] = Field(default_factory=list,
                                description="endpoints (routers) to connect to")
+    connect_timeout_s: float = Field(
+        default=60.0, ge=0, allow_inf_nan=False,
+        description="client mode: how long start waits for a router to accept the session "
+                    "(Zenoh connect/timeout_ms; a zenoh_config file that sets it wins); 0 = "
+                    "fail at once")
     zenoh_config: Path | None = Field(
         default=None,
         description="Zenoh config file (JSON5/YAML: TLS, auth, access control) under the "
@@ -143,6 +149,11 @@ class ServiceSettings(BaseSettings):
                     "built yet)")
     queue_bound: int = Field(default=256, ge=1, description="plans in flight before 'overloaded'")
     cache_entries: int = Field(default=10_000, ge=0, description="route cache size; 0 = off")
+    cache_mb: float = Field(default=256.0, gt=0, allow_inf_nan=False,
+                            description="route cache memory cap, MB (estimated per route)")
+    finished_tasks_kept: int = Field(
+        default=1000, ge=0,
+        description="finished tasks kept in memory; older ones are answered from the store")
     max_expansions: int | None = Field(
         default=None, ge=1,
         description="cap on request budgets; None = the site's budget is the only limit")
@@ -246,16 +257,20 @@ def zenoh_config_json(settings: ServiceSettings) -> dict[str, Any]:
 
     Always sets the listen and connect endpoints explicitly (so Zenoh's own
     defaults, which listen on all interfaces, never apply) and turns multicast
-    scouting off. Use it as ``zenoh.Config.from_json5(json.dumps(d))``.
+    scouting off; a client waits ``connect_timeout_s`` for its router. Use it as
+    ``zenoh.Config.from_json5(json.dumps(d))``.
 
     >>> d = zenoh_config_json(ServiceSettings(connect=["tcp/127.0.0.1:7447"], workers=0))
-    >>> d["mode"], d["connect"], d["scouting"]
-    ('client', {'endpoints': ['tcp/127.0.0.1:7447']}, {'multicast': {'enabled': False}})
+    >>> d["mode"], d["connect"], d["scouting"]["multicast"]
+    ('client', {'endpoints': ['tcp/127.0.0.1:7447'], 'timeout_ms': 60000}, {'enabled': False})
     """
+    connect: dict[str, Any] = {"endpoints": list(settings.connect)}
+    if settings.zenoh_mode == "client":
+        connect["timeout_ms"] = math.ceil(settings.connect_timeout_s * 1000)
     return {
         "mode": settings.zenoh_mode,
         "listen": {"endpoints": list(settings.listen)},
-        "connect": {"endpoints": list(settings.connect)},
+        "connect": connect,
         "scouting": {"multicast": {"enabled": False}},
     }
 

@@ -11,7 +11,8 @@ through a thread-safe queue; only the driver thread (the one in
 the dispatcher is outstanding (a task whose routes have not come, a finished
 task whose ``done`` status has not come) the clock does not advance: the driver
 blocks on the queue (at most ``reply_timeout_s`` of wall time per wait,
-else :class:`DispatcherTimeout`), so results do not depend on wall speed.
+else :class:`DispatcherTimeout`; a ``stop`` event ends the wait), so results do
+not depend on wall speed.
 
 Every random draw comes from one seeded ``numpy.random.Generator``, drawn in
 event order: the same seed and the same dispatcher answers give the same
@@ -54,7 +55,8 @@ __all__ = ["DispatcherTimeout", "Simulation"]
 log = logging.getLogger(__name__)
 
 STOP_POLL_S = 0.2
-"""Real-time driver: wall seconds between looks at the ``stop`` event."""
+"""Wall seconds between looks at the ``stop`` event while the driver waits (the real-time
+clock, an answer from the dispatcher)."""
 
 EPOCH = datetime(2026, 1, 1, tzinfo=UTC)
 """Default wall-clock stamp of sim time 0 (headers carry ``start_time + now``)."""
@@ -478,8 +480,9 @@ class Simulation:
         """Run the shift for ``duration_s`` sim seconds; ``progress(now)`` after each event.
 
         If ``stop`` is set during the run, the shift ends at the sim time
-        reached (checked between events; in real time at least every
-        ``STOP_POLL_S`` of wall time) and the result covers ``[0, that time]``.
+        reached (checked between events, and at least every ``STOP_POLL_S`` of
+        wall time in real time or while waiting for the dispatcher) and the
+        result covers ``[0, that time]``.
         """
         if duration_s <= 0:
             raise ValueError("duration_s must be > 0")
@@ -516,20 +519,40 @@ class Simulation:
                 return float(env.now)
             self._drain()
             if self.outstanding:
-                try:
-                    msg = self.inbox.get(timeout=self.reply_timeout_s)
-                except queue.Empty:
-                    raise DispatcherTimeout(
-                        f"no answer from the dispatcher within {self.reply_timeout_s:g} s: "
-                        f"tasks without routes {sorted(self._awaiting_routes)}, without "
-                        f"'done' {sorted(self._done_events)} (sim t={env.now:.1f} s)") from None
-                self.handle(msg)
+                msg = self._answer(stop)
+                if msg is not None:
+                    self.handle(msg)
                 continue
             if env.peek() > until:
                 return until
             env.step()
             if progress is not None:
                 progress(float(env.now))
+
+    def _answer(self, stop: threading.Event | None) -> Incoming | None:
+        """The next message from the dispatcher; None once ``stop`` is set (looked at every
+        ``STOP_POLL_S``).
+
+        Raises
+        ------
+        DispatcherTimeout
+            Nothing came within ``reply_timeout_s``.
+        """
+        deadline = time.monotonic() + self.reply_timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            try:
+                return self.inbox.get(timeout=max(0.0, left if stop is None
+                                                  else min(left, STOP_POLL_S)))
+            except queue.Empty:
+                if stop is not None and stop.is_set():
+                    return None
+                if time.monotonic() >= deadline:
+                    raise DispatcherTimeout(
+                        f"no answer from the dispatcher within {self.reply_timeout_s:g} s: "
+                        f"tasks without routes {sorted(self._awaiting_routes)}, without "
+                        f"'done' {sorted(self._done_events)} (sim t={self.env.now:.1f} s)"
+                    ) from None
 
     def _run_realtime(self, until: float, progress: Callable[[float], None] | None,
                       stop: threading.Event | None) -> float:

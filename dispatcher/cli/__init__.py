@@ -8,11 +8,13 @@ Usage::
     pitdispatch plan [terrain, search and truck options] --pairs PAIRS.csv [--plot OUT.png]
     pitdispatch matrix [--site NAME|FILE.toml | --terrain FILE [--cell-size M]]
                        [--locations A,B,...] [search and truck options] [--json]
-    pitdispatch serve [--site S] [--settings F] [--listen EP | --connect EP]
+    pitdispatch serve [--site S] [--settings F] [--listen EP | --connect EP [--connect-timeout S]]
                       [--zenoh-config F] [--workers N] [--metrics-port P]
-    pitdispatch sim [--site S] [--embedded | --connect EP [--zenoh-config F]] [--trucks N]
-                    [--hours H] [--seed S] [--speedup N] [--out DIR]
-    pitdispatch dashboard [--connect EP] [--zenoh-config F] [--port N] [--site S]
+    pitdispatch sim [--site S] [--embedded | --connect EP [--connect-timeout S]
+                    [--zenoh-config F]] [--trucks N] [--hours H] [--seed S] [--speedup N]
+                    [--out DIR]
+    pitdispatch dashboard [--connect EP] [--connect-timeout S] [--zenoh-config F] [--port N]
+                          [--site S]
     pitdispatch demo [--listen EP] [--port N] [--metrics-port P] [--speedup N] [--out DIR]
 
 ``pitdispatch COMMAND --help`` lists every option with its default.
@@ -47,7 +49,9 @@ map, blocked, no route, search budget).
 
 Exit status:
 
-- 0: done; ``serve``, ``dashboard`` and ``demo`` stopped by SIGINT or SIGTERM.
+- 0: done; ``serve``, ``dashboard`` and ``demo`` stopped by SIGINT or SIGTERM
+  (also while waiting for their router); ``sim`` stopped by one, its report
+  covering the shift so far (``run.stopped``).
   With ``--pairs``, 0 once every pair has its line, including pairs that
   failed (their failure is in their line, not in the status);
 - 1: the command failed. One line goes to stderr:
@@ -55,12 +59,13 @@ Exit status:
   :class:`dispatcher.protocol.ErrorCode` as on the dispatcher's wire:
   ``unknown_location``, ``out_of_bounds``, ``start_blocked``,
   ``goal_blocked``, ``unreachable``; ``timeout`` for a spent search budget
-  or a dispatcher that does not answer; ``bad_request`` for everything the
+  or a dispatcher that does not answer; ``unavailable`` for a Zenoh router
+  that did not accept the session within ``--connect-timeout`` or a port in
+  use (the same command can work later); ``bad_request`` for everything the
   user can fix in the arguments or files: an option or truck value, a terrain,
-  site, settings, Zenoh config or pairs file, an unreachable Zenoh router or
-  a port in use. The planner's own ``bad_terrain`` and ``budget_exceeded``
-  print as ``bad_request`` and ``timeout``, as the dispatcher sends them.
-  :mod:`dispatcher.cli.output` holds the map;
+  site, settings, Zenoh config or pairs file. The planner's own ``bad_terrain``
+  and ``budget_exceeded`` print as ``bad_request`` and ``timeout``, as the
+  dispatcher sends them. :mod:`dispatcher.cli.output` holds the map;
 - 2: a usage error (argparse), with the usage on stderr.
 
 Any other exception is a bug and propagates with its traceback.

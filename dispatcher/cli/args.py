@@ -8,7 +8,8 @@ the parsed values into what the command needs, checking what argparse cannot::
     truck profile      add_profile_args    vehicle_profile
     shift (sim, demo)  add_shift_args      check_shift
     Zenoh client       add_connect_args,   client_bus, connect_endpoints
-                       add_zenoh_config
+                       add_zenoh_config,
+                       add_connect_timeout
     logging            add_verbose         dispatcher.cli.output.setup_logging
 
 Defaults that live elsewhere are read from there, never copied: the truck's
@@ -42,6 +43,7 @@ if TYPE_CHECKING:
 __all__ = [
     "Subparsers",
     "add_connect_args",
+    "add_connect_timeout",
     "add_profile_args",
     "add_search_args",
     "add_shift_args",
@@ -51,6 +53,7 @@ __all__ = [
     "check_shift",
     "client_bus",
     "connect_endpoints",
+    "connect_timeout_s",
     "plan_options",
     "setting_default",
     "terrain_source",
@@ -343,24 +346,52 @@ def add_connect_args(p: argparse._ActionsContainer, what: str) -> None:
                         f", where serve listens by default)")
 
 
+def _seconds(text: str) -> float:
+    """A number of seconds >= 0 (argparse ``type``)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"a number of seconds >= 0, got {text!r}")
+    return value
+
+
+def add_connect_timeout(p: argparse._ActionsContainer) -> None:
+    """``--connect-timeout S``: how long a client waits for its router (default None: the
+    setting's, read back by :func:`connect_timeout_s`)."""
+    p.add_argument("--connect-timeout", type=_seconds, metavar="S",
+                   help=f"as a Zenoh client, wait this long for the router to accept the "
+                        f"session, seconds; 0 = fail at once (default "
+                        f"{setting_default('connect_timeout_s'):g}; a --zenoh-config file's "
+                        f"connect/timeout_ms wins)")
+
+
+def connect_timeout_s(args: argparse.Namespace) -> float:
+    """``--connect-timeout``, or the :class:`~dispatcher.settings.ServiceSettings` default."""
+    given: float | None = args.connect_timeout
+    return float(setting_default("connect_timeout_s")) if given is None else given
+
+
 def client_bus(args: argparse.Namespace) -> ZenohBus:
     """A client session to ``args.connect`` (default serve's listener) over ``--zenoh-config``.
+
+    Waits ``--connect-timeout`` for a router that is not there yet (saying so
+    once on stderr); a signal handler's exception ends the wait (see
+    :mod:`dispatcher.cli.signals`).
 
     Raises
     ------
     ConnectionError
-        Naming the endpoints, when no router answers.
+        Naming the endpoints, when no router accepts the session in time.
     ValueError
         For a config file zenoh or pitdispatch refuses.
     """
     from dispatcher.transport.zenoh_bus import ZenohBus, client_config  # the network, on demand
 
-    endpoints = connect_endpoints(args)
-    try:
-        return ZenohBus(client_config(endpoints), base_file=args.zenoh_config)
-    except ConnectionError as exc:
-        raise ConnectionError(f"cannot reach the Zenoh router at {', '.join(endpoints)}: "
-                              f"{' '.join(str(exc).split())}") from exc
+    return ZenohBus(client_config(connect_endpoints(args),
+                                  connect_timeout_s=connect_timeout_s(args)),
+                    base_file=args.zenoh_config)
 
 
 def connect_endpoints(args: argparse.Namespace) -> list[str]:

@@ -1,4 +1,8 @@
-"""``pitdispatch dashboard``: the live web page of a site, fed over Zenoh, until Ctrl-C."""
+"""``pitdispatch dashboard``: the live web page of a site, fed over Zenoh, until Ctrl-C.
+
+Started before its router, it waits ``--connect-timeout`` for it (one line on
+stderr says so); a signal meanwhile stops it (``stopped``, exit 0).
+"""
 
 from __future__ import annotations
 
@@ -7,6 +11,7 @@ import argparse
 from dispatcher.cli.args import (
     Subparsers,
     add_connect_args,
+    add_connect_timeout,
     add_verbose,
     add_zenoh_config,
     client_bus,
@@ -14,7 +19,7 @@ from dispatcher.cli.args import (
     setting_default,
 )
 from dispatcher.cli.output import error_of, fail, out
-from dispatcher.cli.signals import stop_on_signals
+from dispatcher.cli.signals import Stopped, stop_on_signals
 from dispatcher.protocol import Keys
 from dispatcher.site import SiteError, load_site
 
@@ -30,6 +35,7 @@ def add(subparsers: Subparsers) -> None:
                     "(pushed by server-sent events). Endpoints: / /events /api/state "
                     "/terrain.png. Stops cleanly on SIGINT/SIGTERM.")
     add_connect_args(p, "Zenoh router to connect to")
+    add_connect_timeout(p)
     add_zenoh_config(p)
     p.add_argument("--port", type=int, default=8050,
                    help="HTTP port (default %(default)s; 0: any free port)")
@@ -52,20 +58,24 @@ def _cmd_dashboard(args: argparse.Namespace) -> int:
     except (SiteError, ValueError) as exc:
         return fail(*error_of(exc))
     endpoints = connect_endpoints(args)
-    try:
-        bus = client_bus(args)
-    except (ConnectionError, ValueError) as exc:
-        return fail(*error_of(exc))
-    stop = stop_on_signals()
 
     def ready(dash: Dashboard) -> None:
         out(f"dashboard at {dash.url} for {keys.root} (Zenoh {', '.join(endpoints)}); "
             f"Ctrl-C to stop")
 
-    try:
-        with bus:
-            run_dashboard(bus, keys, site, args.host, args.port, stop, on_ready=ready)
-    except ConnectionError as exc:
-        return fail(*error_of(exc))
+    with stop_on_signals() as stop:
+        try:
+            with stop.raising():  # waiting for the router: a signal ends the wait
+                bus = client_bus(args)
+        except Stopped:
+            out("stopped")
+            return 0
+        except (ConnectionError, ValueError) as exc:
+            return fail(*error_of(exc))
+        try:
+            with bus:
+                run_dashboard(bus, keys, site, args.host, args.port, stop, on_ready=ready)
+        except ConnectionError as exc:
+            return fail(*error_of(exc))
     out("stopped")
     return 0

@@ -58,9 +58,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                        workers=args.workers, speedup=args.speedup, hours=args.hours,
                        trucks=args.trucks, seed=args.seed,
                        out=Path(args.out) if args.out else None)
-    stop = stop_on_signals()
     try:
-        report = run_demo(opts, stop, out)
+        with stop_on_signals() as stop:
+            report = run_demo(opts, stop, out)
     except (SiteError, ConnectionError, ValueError) as exc:
         return fail(*error_of(exc))
     if report is not None:

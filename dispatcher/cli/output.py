@@ -11,14 +11,19 @@ dispatcher's wire errors; :func:`error_of` maps an exception to that code::
     PlannerError, DispatchError,          as dispatcher.errors.to_error (a bad terrain
     pydantic ValidationError              is bad_request, a spent search budget timeout)
     TimeoutError, DispatcherTimeout       timeout (fleet_sim: no dispatcher answered)
+    ConnectionError                       unavailable
     ValueError (SiteError,                bad_request
       SettingsFileError, bad arguments),
     dispatcher.store.StoreError
-    ConnectionError
     anything else                         internal, logged with its traceback
 
-``ConnectionError`` (a Zenoh router that cannot be reached, a port in use) is
-``bad_request`` for now: the fix is in the command's arguments.
+One rule for ``ConnectionError``: it is always ``unavailable``, whether no Zenoh
+router accepted the session within ``--connect-timeout`` or a port to listen on
+(Zenoh's, ``--metrics-port``, the dashboard's ``--port``) is in use. Each is a
+resource outside the command that is not there or is taken right now: the
+same command can succeed later, once the router is up or the port is free,
+which a ``bad_request`` (fix the arguments or files) never does. A Zenoh
+config file zenoh refuses is a ``ValueError``: ``bad_request``.
 """
 
 from __future__ import annotations
@@ -88,7 +93,9 @@ def error_of(exc: BaseException) -> tuple[ErrorCode, str]:
         return err.code, one_line(err.message)
     if isinstance(exc, TimeoutError | DispatcherTimeout):
         return ErrorCode.TIMEOUT, one_line(str(exc) or "timed out")
-    if isinstance(exc, ValueError | ConnectionError | StoreError):
+    if isinstance(exc, ConnectionError):
+        return ErrorCode.UNAVAILABLE, one_line(str(exc) or type(exc).__name__)
+    if isinstance(exc, ValueError | StoreError):
         return ErrorCode.BAD_REQUEST, one_line(str(exc) or type(exc).__name__)
     err = to_error(exc, context="pitdispatch")
     return err.code, one_line(err.message)

@@ -1,5 +1,9 @@
 """``pitdispatch serve``: run the dispatcher over Zenoh until SIGINT or SIGTERM.
 
+With ``--connect`` it is a Zenoh client that waits ``--connect-timeout`` for
+its router; a signal while it starts (waiting for the router included) stops
+it there: what was opened is closed, it prints ``stopped`` and exits 0.
+
 Settings come from flags > ``PITDISPATCH_*`` environment > ``--settings`` file >
 the defaults of :class:`~dispatcher.settings.ServiceSettings`. So every flag's
 argparse default is None (a flag left out must not hide the environment or the
@@ -15,13 +19,14 @@ from pydantic import ValidationError
 
 from dispatcher.cli.args import (
     Subparsers,
+    add_connect_timeout,
     add_verbose,
     add_zenoh_config,
     setting_default,
     workers_help,
 )
 from dispatcher.cli.output import error_of, fail, out
-from dispatcher.cli.signals import stop_on_signals
+from dispatcher.cli.signals import Stopped, stop_on_signals
 from dispatcher.settings import SettingsFileError, build_settings
 from dispatcher.site import SiteError, load_site
 from dispatcher.store import StoreError
@@ -55,6 +60,7 @@ def add(subparsers: Subparsers) -> None:
                         f"{', '.join(d('listen'))}; none with --connect)")
     p.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="Zenoh router to connect to, repeatable (default: none)")
+    add_connect_timeout(p)
     add_zenoh_config(p)
     p.add_argument("--workers", type=int, metavar="N", help=workers_help(d("workers")))
     p.add_argument("--data-dir", metavar="DIR",
@@ -80,6 +86,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     flags = {"site": args.site, "prefix": args.prefix, "dispatcher_id": args.dispatcher_id,
              "zenoh_mode": args.mode, "listen": args.listen, "connect": args.connect,
+             "connect_timeout_s": args.connect_timeout,
              "workers": args.workers, "queue_bound": args.queue_bound,
              "metrics_port": args.metrics_port, "plan_timeout_s": args.plan_timeout,
              "zenoh_config": args.zenoh_config, "data_dir": args.data_dir,
@@ -89,11 +96,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     except (ValidationError, SettingsFileError) as exc:
         code, message = error_of(exc)
         return fail(code, f"settings: {message}")
-    stop = stop_on_signals()
-    with ExitStack() as stack:
+    with stop_on_signals() as stop, ExitStack() as stack:
         try:
             site = load_site(settings.site)
-            service = stack.enter_context(Server(settings, site))
+            with stop.raising():  # a client may wait for its router here: a signal ends that
+                service = stack.enter_context(Server(settings, site))
+        except Stopped:  # Server.start closed what it had opened
+            out("stopped")
+            return 0
         except (SiteError, StoreError, ConnectionError, ValueError) as exc:
             return fail(*error_of(exc))
         where = ", ".join(settings.listen or settings.connect)

@@ -313,8 +313,11 @@ class DashboardState:
             return
         with self._cond:
             rec = self._dispatchers.setdefault(m.dispatcher_id, _Dispatcher(m.dispatcher_id))
-            if rec.last is not None and m.uptime_s < rec.last.uptime_s:
-                rec.window.clear()  # the dispatcher restarted: counters start again
+            if rec.last is not None and (m.uptime_s < rec.last.uptime_s
+                                         or m.header.seq < rec.last.header.seq):
+                # the dispatcher restarted (a new process counts its uptime and its message
+                # numbers from zero; a quick restart may already be past the old uptime)
+                rec.window.clear()  # counters start again
                 rec.restarts += 1
             if not rec.window and m.uptime_s <= self.rate_window_s:
                 # counters start at zero when the dispatcher starts: a first message

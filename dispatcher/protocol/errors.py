@@ -21,6 +21,7 @@ class ErrorCode(StrEnum):
     UNREACHABLE = "unreachable"
     OVERLOADED = "overloaded"
     TIMEOUT = "timeout"
+    UNAVAILABLE = "unavailable"
     CONFLICT = "conflict"
     INTERNAL = "internal"
 

@@ -237,16 +237,25 @@ class TripReport(Message):
 
 
 # -- terrain updates -------------------------------------------------------------------
+MAX_POLYGON_VERTICES = 1000
+"""Vertices of one polygon in a TerrainUpdate, at most."""
+MAX_UPDATE_VERTICES = 5000
+"""Polygon vertices of one TerrainUpdate in all, at most."""
+
+
 class Region(BaseModel):
     """Cells to change: an inclusive rectangle ``[c0, r0, c1, r1]`` or a polygon in cell units.
 
     A polygon's vertices are ``(col, row)`` coordinates; a cell belongs to it
-    when its centre lies inside.
+    when its centre lies inside. At most :data:`MAX_POLYGON_VERTICES` (the work
+    of applying a polygon grows with its vertices times the cells it spans:
+    0.17 s for 2,000 vertices over 14,000 cells of the demo pit).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
     rect: tuple[int, int, int, int] | None = None
-    polygon: tuple[tuple[Finite, Finite], ...] | None = None
+    polygon: tuple[tuple[Finite, Finite], ...] | None = Field(
+        default=None, max_length=MAX_POLYGON_VERTICES)
 
     @model_validator(mode="after")
     def _one_shape(self) -> Region:
@@ -282,6 +291,14 @@ class TerrainUpdate(Message):
     header: Header | None = None
     update_id: Id
     ops: tuple[TerrainOp, ...] = Field(min_length=1, max_length=1000)
+
+    @model_validator(mode="after")
+    def _bounded(self) -> TerrainUpdate:
+        vertices = sum(len(op.region.polygon or ()) for op in self.ops)
+        if vertices > MAX_UPDATE_VERTICES:
+            raise ValueError(f"an update has at most {MAX_UPDATE_VERTICES} polygon vertices "
+                             f"in all, got {vertices}; split it")
+        return self
 
 
 # -- metrics ----------------------------------------------------------------------------

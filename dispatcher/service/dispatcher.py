@@ -73,6 +73,9 @@ class Dispatcher:
         Where tasks, their statuses and legs and the terrain edit log are written
         before they are published, and read back by :meth:`start` after a
         restart (owned by the caller). None: nothing survives the process.
+    finished_tasks_kept
+        Finished tasks kept in memory; older ones leave it (a store still answers
+        for them; without one their ids may be used again).
 
     The constructor only wires the parts; :meth:`start` declares everything on
     the bus and starts the threads.
@@ -82,7 +85,8 @@ class Dispatcher:
                  dispatcher_id: str, cache: RouteCache, metrics: DispatcherMetrics,
                  queue_bound: int = 256, max_expansions_cap: int | None = None,
                  plan_timeout_s: float = 2.0, metrics_interval_s: float = 1.0,
-                 clock: Callable[[], datetime] = utc_now, store: TaskStore | None = None) -> None:
+                 clock: Callable[[], datetime] = utc_now, store: TaskStore | None = None,
+                 finished_tasks_kept: int = 1000) -> None:
         self.site = site
         self.bus = bus
         self.pool = pool
@@ -103,7 +107,7 @@ class Dispatcher:
         self.book = TaskBook(dispatcher_id=dispatcher_id, bus=bus, keys=keys,
                              planning=self.planning, terrains=self.terrains, cache=cache,
                              metrics=metrics, headers=self.headers, post=self._post,
-                             store=store)
+                             store=store, finished_kept=finished_tasks_kept)
         self._inbox: queue.SimpleQueue[tuple[str, tuple[Any, ...]] | None] = queue.SimpleQueue()
         self._handles: list[Closeable] = []
         self._stopping = threading.Event()

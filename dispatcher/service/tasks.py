@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -63,6 +64,9 @@ Post = Callable[[str, tuple[Any, ...]], None]
 """``post(kind, args)``: hand work to the control thread (from a pool thread)."""
 
 _LIVE: tuple[TaskState, ...] = ("planned", "assigned", "in_progress")
+_FOREIGN_KEPT = 100_000
+"""Other dispatchers' tasks remembered at most (bounded: they come off the bus). A repeat
+of one forgotten here is handled by whoever owns its id now (a shared store will tell)."""
 
 
 class TaskBook:
@@ -70,7 +74,8 @@ class TaskBook:
 
     def __init__(self, *, dispatcher_id: str, bus: Bus, keys: Keys, planning: Planning,
                  terrains: TerrainVersions, cache: RouteCache, metrics: DispatcherMetrics,
-                 headers: Headers, post: Post, store: TaskStore | None = None) -> None:
+                 headers: Headers, post: Post, store: TaskStore | None = None,
+                 finished_kept: int = 1000) -> None:
         self.me = dispatcher_id
         self.bus = bus
         self.keys = keys
@@ -82,6 +87,8 @@ class TaskBook:
         self.headers = headers
         self.post = post
         self.store = store
+        self.finished_kept = finished_kept
+        self._finished: deque[str] = deque()  # done or failed, oldest first (see _retire)
         self._tasks: dict[str, TaskRecord] = {}
         self._pending: list[str] = []  # tasks waiting for a free truck, oldest first
         self._trucks = {t.truck_id: TruckRecord(t.truck_id, t.start) for t in self.site.fleet}
@@ -244,7 +251,7 @@ class TaskBook:
                                  collect(truck.truck_id))
 
     def on_candidates(self, task_id: str, answers: dict[str, PlanOutcome]) -> None:
-        rec = self._tasks[task_id]
+        rec = self._tasks[task_id]  # accepted, so still in memory
         for truck_id in answers:
             if self._trucks[truck_id].task_id == task_id:
                 self._trucks[truck_id].task_id = None
@@ -457,6 +464,8 @@ class TaskBook:
             return
         if status.status != "failed" or status.truck_id is not None:  # not a refused message
             self._foreign_tasks.setdefault(status.task_id, status.header.sender)
+            if len(self._foreign_tasks) > _FOREIGN_KEPT:  # bounded: the oldest goes first
+                del self._foreign_tasks[next(iter(self._foreign_tasks))]
         truck = self._trucks.get(status.truck_id or "")
         if truck is None:
             return
@@ -501,6 +510,7 @@ class TaskBook:
         rec.status = "done"
         self._release_truck(rec)
         self._publish_status(rec)
+        self._retire(rec)
         self.release_versions()
         self.dispatch_pending()
 
@@ -509,7 +519,20 @@ class TaskBook:
         self._count_error(error)
         self._release_truck(rec)
         self._publish_status(rec)
+        self._retire(rec)
         log.info("task %s failed: %s %s", rec.task.task_id, error.code.value, error.message)
+
+    def _retire(self, rec: TaskRecord) -> None:
+        """Keep the newest ``finished_kept`` finished tasks in memory; older ones leave it.
+
+        With a store they stay answerable (a repeat, a status query read it
+        there); without one, a repeat of a task that left memory is a new task.
+        """
+        self._finished.append(rec.task.task_id)
+        while len(self._finished) > self.finished_kept:
+            old = self._tasks.get(self._finished.popleft())
+            if old is not None and old.status in ("done", "failed"):
+                del self._tasks[old.task.task_id]
 
     def _refuse_conflict(self, task_id: str, known: TaskRecord | StoredTask) -> None:
         """A repeat with other content: refused on the task's ``refused`` key; the original's

@@ -7,11 +7,28 @@ ones that import zenoh.
 
 A Zenoh config file (JSON5 or YAML, zenohd's format: TLS and mTLS
 certificates, user/password, access control, lease, ...) can be given as
-``base_file``: the dict is applied on top of it. The dict's keys belong to
-pitdispatch (the mode, the listen and connect endpoints, multicast scouting
-always off): a file that sets one of them to another value than zenoh's
-default is refused with a message naming the key, rather than one silently
-winning. ``deploy/zenoh/`` has the files for a site (README there).
+``base_file``: the dict is applied on top of it. Four of the dict's keys
+belong to pitdispatch (the mode, the listen and connect endpoints, multicast
+scouting always off): a file that sets one of them to another value than
+zenoh's default is refused with a message naming the key, rather than one
+silently winning. The dict's other keys (a client's ``connect/timeout_ms`` and
+``connect/retry``, a router's ``scouting/delay``) are pitdispatch's defaults:
+a file that sets one keeps its own value. ``deploy/zenoh/`` has the files for
+a site (README there).
+
+Waiting for a router
+--------------------
+A client session started before its router waits for it with zenoh's own
+retry: ``connect/timeout_ms`` (:func:`client_config`'s ``connect_timeout_s``)
+bounds how long ``zenoh.open`` keeps trying, ``connect/retry`` how often (a
+client gets :data:`CONNECT_RETRY` unless its config sets one; it also paces
+reconnects after the router is lost). ``zenoh.open`` runs on a helper thread
+and the constructor waits for it, so the calling thread still takes signals:
+``KeyboardInterrupt`` (or any exception a signal handler raises) ends the
+wait, and a session that opens after that is closed at once. If the session
+is not open after :data:`WAIT_NOTICE_S`, one warning says what it waits for.
+A router that refuses the session (TLS, credentials, access control) cannot be
+told from one that is not there: the client waits the whole timeout.
 
 Delivery
 --------
@@ -43,7 +60,11 @@ Errors from zenoh are translated here, once::
      └── BusClosed        any call after close() (or racing it)
     ValueError            a config zenoh refuses (or a config file that cannot be read or
                           sets a key pitdispatch owns), or a key expression it refuses
-    ConnectionError       zenoh.open() could not reach any endpoint
+    ConnectionError       zenoh.open() failed: no router accepted the session within the
+                          connect timeout, a listen endpoint in use, ...
+
+Messages carry zenoh's text without the Rust source locations it appends
+(`` at /root/.cargo/...rs:NN``).
 
 Notes
 -----
@@ -78,6 +99,7 @@ from __future__ import annotations
 import copy
 import json
 import logging
+import math
 import os
 import re
 import threading
@@ -91,7 +113,7 @@ import zenoh
 
 from dispatcher.transport.bus import TIMEOUT, Bus, BusClosed, Closeable, Query, Reply
 
-__all__ = ["ZenohBus", "client_config", "router_config"]
+__all__ = ["CONNECT_RETRY", "WAIT_NOTICE_S", "ZenohBus", "client_config", "router_config"]
 
 log = logging.getLogger(__name__)
 
@@ -102,10 +124,29 @@ _FLUSH_KEY = "_pitdispatch/flush"
 _OWNED = ("mode", "listen/endpoints", "connect/endpoints", "scouting/multicast/enabled")
 """The config keys pitdispatch sets itself; a config file may not give them other values."""
 
+_WHOLE = ("connect/retry", "listen/retry")
+"""Objects zenoh only takes whole (they are null by default: their fields cannot be set)."""
+
+CONNECT_RETRY: dict[str, float] = {"period_init_ms": 100, "period_max_ms": 500,
+                                   "period_increase_factor": 2}
+"""A client's ``connect/retry`` unless its config sets one: first retry after 0.1 s, then
+doubling up to 0.5 s (ZENOH.md: a restarted router is seen again in milliseconds, not the
+default's 1-4 s)."""
+
+WAIT_NOTICE_S = 0.5
+"""A client session not open after this many seconds logs that it waits for its router
+(an open with the router up takes a few milliseconds)."""
+
+_SOURCE_LOCATION = re.compile(r"\s+at \S+?\.rs:\d+(?::\d+)?\.?")
+
 
 def _zenoh_message(exc: zenoh.ZError) -> str:
-    """Zenoh's error text without the source location it appends (`` at /root/.cargo/...``)."""
-    return re.sub(r" at /\S+\.rs:\d+\.?$", "", str(exc).strip())
+    """Zenoh's error text without the source locations in it (`` at /root/.cargo/...rs:NN.``).
+
+    >>> _zenoh_message(zenoh.ZError("bound to x: [x: in use at /r/a/tcp.rs:61.] at /r/b.rs:3."))
+    'bound to x: [x: in use]'
+    """
+    return " ".join(_SOURCE_LOCATION.sub("", str(exc)).split())
 
 
 def _open_config(cfg: dict[str, Any]) -> zenoh.Config:
@@ -117,14 +158,18 @@ def _open_config(cfg: dict[str, Any]) -> zenoh.Config:
 
 def _leaves(tree: dict[str, Any], prefix: str = "") -> Iterator[tuple[str, Any]]:
     for k, v in tree.items():
-        if isinstance(v, dict):
+        if isinstance(v, dict) and f"{prefix}{k}" not in _WHOLE:
             yield from _leaves(v, f"{prefix}{k}/")
         else:
             yield f"{prefix}{k}", v
 
 
 def _layer_config(cfg: dict[str, Any], path: Path) -> zenoh.Config:
-    """The config file at ``path`` with every leaf of ``cfg`` inserted over it."""
+    """The config file at ``path`` with the leaves of ``cfg`` inserted over it.
+
+    An owned leaf (:data:`_OWNED`) the file sets otherwise is refused; any other
+    leaf the file sets keeps the file's value.
+    """
     try:
         zconfig = zenoh.Config.from_file(str(path))
     except zenoh.ZError as exc:
@@ -142,6 +187,8 @@ def _layer_config(cfg: dict[str, Any], path: Path) -> zenoh.Config:
                 f"{key} itself (to {json.dumps(ours)}: the --listen/--connect options or "
                 f"settings, multicast scouting always off); remove it from the file")
     for key, value in leaves.items():
+        if key not in _OWNED and zconfig.get_json(key) != default.get_json(key):
+            continue  # the file's own choice (a timeout, a retry): ours is only a default
         try:
             zconfig.insert_json5(key, json.dumps(value))
         except zenoh.ZError as exc:
@@ -163,10 +210,104 @@ def router_config(listen: list[str]) -> dict[str, Any]:
             "scouting": {"multicast": {"enabled": False}, "delay": 0}}
 
 
-def client_config(connect: list[str]) -> dict[str, Any]:
-    """A client-mode config connecting to the routers in ``connect`` (multicast scouting off)."""
-    return {"mode": "client", "connect": {"endpoints": list(connect)},
+def client_config(connect: list[str], *, connect_timeout_s: float = 0.0) -> dict[str, Any]:
+    """A client-mode config connecting to the routers in ``connect`` (multicast scouting off).
+
+    ``connect_timeout_s`` is how long opening the session waits for a router to
+    accept it (``connect/timeout_ms``, see "Waiting for a router" above); 0, the
+    default, fails at once when none does.
+
+    >>> client_config(["tcp/127.0.0.1:7447"], connect_timeout_s=60)["connect"]
+    {'endpoints': ['tcp/127.0.0.1:7447'], 'timeout_ms': 60000}
+    """
+    if not (math.isfinite(connect_timeout_s) and connect_timeout_s >= 0):
+        raise ValueError(f"connect_timeout_s must be a number of seconds >= 0, got "
+                         f"{connect_timeout_s!r}")
+    return {"mode": "client",
+            "connect": {"endpoints": list(connect),
+                        "timeout_ms": math.ceil(connect_timeout_s * 1000)},
             "scouting": {"multicast": {"enabled": False}}}
+
+
+def _client_wait_s(zconfig: zenoh.Config) -> float | None:
+    """How long ``zenoh.open(zconfig)`` may wait for a router: 0 unless a client; None: forever.
+
+    ``connect/timeout_ms`` is a number or one per mode; null is zenoh's default (0
+    for a client); -1 waits forever.
+    """
+    mode = json.loads(zconfig.get_json("mode"))
+    if mode != "client":
+        return 0.0
+    timeout = json.loads(zconfig.get_json("connect/timeout_ms"))
+    if isinstance(timeout, dict):
+        timeout = timeout.get("client")
+    if timeout is None:
+        return 0.0
+    return None if timeout < 0 else timeout / 1000.0
+
+
+def _endpoints(zconfig: zenoh.Config) -> str:
+    return ", ".join(json.loads(zconfig.get_json("connect/endpoints"))) or "(none)"
+
+
+def _open_session(zconfig: zenoh.Config) -> zenoh.Session:
+    """``zenoh.open(zconfig)`` on a helper thread; the calling thread waits, taking signals.
+
+    Raises
+    ------
+    ConnectionError
+        Zenoh could not open the session; a client's message names its endpoints.
+    BaseException
+        Whatever a signal handler raised meanwhile (``KeyboardInterrupt``): the
+        session, should it open later, is closed by the helper thread.
+    """
+    wait_s = _client_wait_s(zconfig)
+    outcome: list[zenoh.Session | zenoh.ZError] = []
+    lock = threading.Lock()
+    done = threading.Event()
+    abandoned = False
+
+    def open_() -> None:
+        try:
+            result: zenoh.Session | zenoh.ZError = zenoh.open(zconfig)
+        except zenoh.ZError as exc:
+            result = exc
+        with lock:
+            if abandoned:
+                if isinstance(result, zenoh.Session):
+                    result.close()
+                return
+            outcome.append(result)
+        done.set()
+
+    opener = threading.Thread(target=open_, name="zenoh-open", daemon=True)
+    t0 = time.monotonic()
+    try:
+        opener.start()
+        if not done.wait(WAIT_NOTICE_S) and wait_s != 0:
+            log.warning("waiting %sfor a Zenoh router at %s; Ctrl-C to stop",
+                        "" if wait_s is None else f"up to {wait_s:g} s ", _endpoints(zconfig))
+        done.wait()
+    except BaseException:
+        with lock:
+            abandoned = True
+            left = list(outcome)
+        for session in left:
+            if isinstance(session, zenoh.Session):
+                session.close()
+        raise
+    result = outcome[0]
+    if isinstance(result, zenoh.Session):
+        return result
+    what = ("cannot open a zenoh session" if json.loads(zconfig.get_json("mode")) != "client"
+            else f"cannot reach the Zenoh router at {_endpoints(zconfig)}")
+    if wait_s and time.monotonic() - t0 >= 0.9 * wait_s:  # not an error zenoh gave at once
+        raise ConnectionError(
+            f"{what}: none accepted the session within {wait_s:g} s (is one running there? "
+            f"a router that refuses the session, for its TLS, credentials or access control, "
+            f"looks the same)"
+        ) from result
+    raise ConnectionError(f"{what}: {_zenoh_message(result)}") from result
 
 
 # -- delivery ----------------------------------------------------------------------------
@@ -301,7 +442,8 @@ class ZenohBus(Bus):
     ----------
     config
         A Zenoh config as a JSON-able dict (for example :func:`client_config`).
-        It is copied; ``scouting/multicast/enabled`` is forced to ``false``.
+        It is copied; ``scouting/multicast/enabled`` is forced to ``false``; a
+        client without ``connect/retry`` gets :data:`CONNECT_RETRY`.
     base_file
         A Zenoh config file that ``config`` is applied on top of (see the
         module docstring); None: zenoh's defaults.
@@ -317,7 +459,11 @@ class ZenohBus(Bus):
     ValueError
         Zenoh refuses the config.
     ConnectionError
-        The session could not be opened (no router reachable, port in use, ...).
+        The session could not be opened (no router accepted it within the config's
+        ``connect/timeout_ms``, a listen port in use, ...).
+    KeyboardInterrupt
+        Or whatever a signal handler raises while the session opens (see "Waiting
+        for a router" in the module docstring).
 
     Notes
     -----
@@ -336,11 +482,10 @@ class ZenohBus(Bus):
                 "endpoints"):
             log.warning("zenoh %s config without listen/endpoints listens on all interfaces",
                         cfg.get("mode", "peer"))
+        if cfg.get("mode") == "client":
+            cfg.setdefault("connect", {}).setdefault("retry", dict(CONNECT_RETRY))
         zconfig = _open_config(cfg) if base_file is None else _layer_config(cfg, Path(base_file))
-        try:
-            self._session = zenoh.open(zconfig)
-        except zenoh.ZError as exc:
-            raise ConnectionError(f"cannot open a zenoh session: {exc}") from exc
+        self._session = _open_session(zconfig)
         self.zid = str(self._session.zid())
         self._drain_timeout_s = drain_timeout_s
         self._query_ttl_s = unanswered_query_ttl_s
@@ -401,7 +546,7 @@ class ZenohBus(Bus):
     def _zenoh_error(self, exc: zenoh.ZError, what: str) -> Exception:
         if self._closed or self._session.is_closed():
             return BusClosed("bus is closed")
-        return ValueError(f"zenoh refused {what}: {exc}")
+        return ValueError(f"zenoh refused {what}: {_zenoh_message(exc)}")
 
     # queries
     def _new_query(self, query: zenoh.Query) -> _ZenohQuery:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from datetime import UTC, datetime
 from typing import Any
 
 import pytest
@@ -14,6 +15,7 @@ from dispatcher.protocol import (
     Error,
     ErrorCode,
     HaulTask,
+    Header,
     Keys,
     Point,
     Route,
@@ -278,3 +280,22 @@ def test_with_the_real_dispatcher(dash_site: Site) -> None:
         assert snap["metrics"]["plan_ms"]["count"] >= 1
         st.detach()
         token.close()
+
+
+def test_a_quick_restart_past_the_old_uptime_is_seen_by_its_message_numbers(
+        net: tuple[InMemoryBus, InMemoryBus]) -> None:
+    dash_bus, pub = net
+    st = make_state(dash_bus, FakeClock())
+    up = [0.0]
+    m = DispatcherMetrics("d1", clock=lambda: up[0], process_metrics=False)
+    stamp = datetime(2026, 1, 1, tzinfo=UTC)
+    up[0] = 3.0
+    pub.put(KEYS.metrics("d1"), encode(m.snapshot(Header(sender="d1", seq=40, stamp=stamp),
+                                                  "v1", workers=2)))
+    until(st, lambda s: s["dispatchers"] and s["dispatchers"][0]["uptime_s"] == 3.0,
+          "d1's metrics")
+    up[0] = 5.0  # the new process is already older than the old one was: its seq says new
+    pub.put(KEYS.metrics("d1"), encode(m.snapshot(Header(sender="d1", seq=0, stamp=stamp),
+                                                  "v1", workers=2)))
+    snap = until(st, lambda s: s["dispatchers"][0]["uptime_s"] == 5.0, "the second message")
+    assert snap["dispatchers"][0]["restarts"] == 1

@@ -62,9 +62,11 @@ def test_cli_dashboard_follows_a_served_dispatcher_through_a_restart(
 
     again = cli_process(serve_args, tmp_path / "serve-2.stderr")
     assert again.wait_line("serving", START_S), (again.lines, again.stderr())
-    back = _poll_state(url, lambda b: b["online"] and b["metrics"] is not None, WAIT_S,
-                       "the dispatcher to come back")
-    assert back["dispatchers"][0]["restarts"] == 1, back["dispatchers"]
+    # its token may come back before its first metrics message: wait for that message
+    back = _poll_state(url, lambda b: b["online"] and b["dispatchers"]
+                       and b["dispatchers"][0]["restarts"] == 1, WAIT_S,
+                       "the dispatcher to come back (its first metrics)")
+    assert back["metrics"] is not None
     assert len(back["gaps"]) == 1 and back["gaps"][0][0] < back["gaps"][0][1], back["gaps"]
 
     assert dash.stop(sig=signal.SIGINT) == 0, dash.stderr()
@@ -76,7 +78,7 @@ def test_cli_dashboard_unreachable_router_is_one_line(free_port: Any) -> None:
     port = free_port()
     proc = subprocess.run(
         [sys.executable, "-m", "dispatcher.cli", "dashboard", "--connect",
-         f"tcp/127.0.0.1:{free_port()}", "--port", str(port)],
+         f"tcp/127.0.0.1:{free_port()}", "--port", str(port), "--connect-timeout", "0"],
         capture_output=True, text=True, timeout=60)
     assert proc.returncode == 1
-    assert proc.stderr.startswith("pitdispatch: error [bad_request]: cannot reach the Zenoh")
+    assert proc.stderr.startswith("pitdispatch: error [unavailable]: cannot reach the Zenoh")

@@ -609,3 +609,37 @@ def test_python_m_dispatcher_cli_is_the_console_script() -> None:
                          check=False)
     assert bad.returncode == 1, bad.stderr
     assert bad.stderr.startswith("pitdispatch: error [unknown_location]: ")
+
+
+# -- --connect-timeout ---------------------------------------------------------------------
+
+def test_connect_timeout_configures_a_zenoh_session_so_embedded_refuses_it(
+        capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(fleet_sim.run, "run_shift", refuse_to_start)
+    rc, out, err = run(capsys, "sim", "--embedded", "--connect-timeout", "5", "--no-progress")
+    assert_error(rc, out, err, "bad_request")
+    assert "--connect-timeout" in err and "--embedded" in err
+
+
+@pytest.mark.parametrize("command", ["serve", "sim", "dashboard"])
+@pytest.mark.parametrize("value", ["-1", "nan", "inf", "soon"])
+def test_connect_timeout_is_a_number_of_seconds_at_least_0(
+        capsys: pytest.CaptureFixture[str], command: str, value: str) -> None:
+    with pytest.raises(SystemExit) as e:
+        main([command, "--connect-timeout", value])
+    assert e.value.code == 2
+    assert "a number of seconds >= 0" in capsys.readouterr().err
+
+
+def test_client_bus_waits_the_given_timeout_or_the_settings_default(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import dispatcher.transport.zenoh_bus as zenoh_bus
+    from dispatcher.cli.args import client_bus
+
+    opened: list[dict[str, Any]] = []
+    monkeypatch.setattr(zenoh_bus, "ZenohBus", lambda cfg, base_file: opened.append(cfg))
+    for flag, want_ms in ((None, ServiceSettings().connect_timeout_s * 1000), (0.0, 0),
+                          (2.5, 2500)):
+        client_bus(argparse.Namespace(connect=["tcp/127.0.0.1:7447"], zenoh_config=None,
+                                      connect_timeout=flag))
+        assert opened[-1]["connect"]["timeout_ms"] == want_ms

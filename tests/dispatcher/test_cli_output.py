@@ -39,7 +39,7 @@ def validation_error() -> ValidationError:
     (SiteError("site.toml: [truck] power_w: must be a number"), ErrorCode.BAD_REQUEST),
     (SettingsFileError("s.toml: unknown key 'wrokers'"), ErrorCode.BAD_REQUEST),
     (ValueError("bad [shift] table"), ErrorCode.BAD_REQUEST),
-    (ConnectionError("cannot reach the Zenoh router"), ErrorCode.BAD_REQUEST),
+    (ConnectionError("cannot reach the Zenoh router"), ErrorCode.UNAVAILABLE),
     (TimeoutError("no dispatcher alive within 10 s"), ErrorCode.TIMEOUT),
     (DispatcherTimeout("the dispatcher stopped answering"), ErrorCode.TIMEOUT),
 ])

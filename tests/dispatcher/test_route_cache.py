@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dispatcher.protocol import TerrainUpdate
-from dispatcher.route_cache import CacheKey, RouteCache
+from dispatcher.route_cache import BYTES_PER_CELL, CacheKey, RouteCache
 from dispatcher.terrain_edit import apply_update
 from planner import PlanOptions, PlanResult, Terrain, VehicleProfile, plan
 from planner.synthetic import builtin_terrain
@@ -269,3 +269,23 @@ def test_an_entry_stored_before_its_index_is_found_and_dropped_by_any_invalidati
     assert (kept, dropped) == (1, 1) and key(1, "v2") in cache and key(2, "v2") not in cache
     cache.index(key(2))  # gone meanwhile: nothing to do
     assert key(2) not in cache and len(cache) == 1
+
+
+def test_the_byte_cap_evicts_the_least_recently_used_until_the_total_fits() -> None:
+    per = BYTES_PER_CELL * 10 + 4  # a route of 10 cells with a 4-byte body
+    cache = RouteCache(1000, max_bytes=3 * per)
+    for i in range(3):
+        cache.put(key(i), fake_result([(j, 0) for j in range(10)]), b"body")
+    assert len(cache) == 3 and cache.nbytes == 3 * per and cache.evictions == 0
+    cache.get(key(0))  # now the most recently used
+    cache.put(key(3), fake_result([(j, 0) for j in range(10)]), b"body")
+    assert key(1) not in cache and all(key(i) in cache for i in (0, 2, 3))
+    cache.put(key(4), fake_result([(j, 0) for j in range(25)]), b"body")  # 2.5 routes' worth
+    assert cache.nbytes == BYTES_PER_CELL * 25 + 4 and len(cache) == 1 and key(4) in cache
+    assert cache.evictions == 4  # key 1, then keys 2, 0 and 3 for the big one
+    # moves keep the count right
+    cache.carry_over("v1", "v2", np.zeros((30, 30), bool))
+    assert cache.nbytes == sum(BYTES_PER_CELL * len(cache.get(k).cells) + 4  # type: ignore[union-attr]
+                               for k in [key(4, "v2")])
+    cache.clear()
+    assert cache.nbytes == 0

@@ -1471,3 +1471,33 @@ def test_a_truck_that_reappears_gets_its_status_and_routes_again(rig: Rig) -> No
     routes = rig.rec.wait(lambda: (r := rig.rec.routes("truck-1"))[2:] and r, "the haul again")
     assert [r.route_id for r in routes] == ["t1.to_origin", "t1.haul", "t1.haul"]
     assert routes[2].model_dump(exclude={"header"}) == first[1].model_dump(exclude={"header"})
+
+
+def run_to_done(rig: Rig, task_id: str, truck: str, origin: str, destination: str) -> None:
+    """Put a named task and drive it as a truck would, until it is done."""
+    rig.put_task(task_id, origin, destination, truck_id=truck)
+    rig.rec.wait_status(task_id, "assigned")
+    legs = [rig.rec.wait_route(f"{task_id}.to_origin"), rig.rec.wait_route(f"{task_id}.haul")]
+    rig.report(truck, origin, "to_origin", task_id=task_id, route_id=legs[0].route_id,
+               revision=1)
+    for leg in legs:
+        rig.trip(leg)
+    rig.report(truck, destination, "idle")
+    rig.rec.wait_status(task_id, "done")
+
+
+def test_finished_tasks_leave_memory_past_the_retention_and_the_store_still_answers(
+        make_rig: MakeRig, tmp_path: Any) -> None:
+    with open_store(tmp_path) as store:
+        rig = make_rig(store=store, finished_tasks_kept=1, pool=HeldPool)
+        rig.held.pass_through()
+        run_to_done(rig, "t1", "truck-1", "shovel-1", "crusher")
+        run_to_done(rig, "t2", "truck-1", "shovel-2", "crusher")  # t1 leaves memory
+        assert "t1" not in rig.dispatcher.book._tasks and "t2" in rig.dispatcher.book._tasks
+        jobs = len(rig.held.submitted)
+        got = status_get(rig, "t1")  # read from the store
+        assert isinstance(got, TaskStatus) and got.status == "done"
+        rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-1")  # a repeat: not new
+        rig.rec.wait_status("t1", "done", count=2)
+        rig.barrier("t2")
+        assert len(rig.held.submitted) == jobs and "t1" not in rig.dispatcher.book._tasks

@@ -201,7 +201,8 @@ def test_zenoh_config_router_default() -> None:
 def test_zenoh_config_client_and_peer() -> None:
     cfg = zenoh_config_json(ServiceSettings(connect=["tcp/127.0.0.5:7447", "tcp/127.0.0.6:7447"]))
     assert cfg["mode"] == "client"
-    assert cfg["connect"] == {"endpoints": ["tcp/127.0.0.5:7447", "tcp/127.0.0.6:7447"]}
+    assert cfg["connect"] == {"endpoints": ["tcp/127.0.0.5:7447", "tcp/127.0.0.6:7447"],
+                              "timeout_ms": 60_000}  # a client waits for its router
     assert cfg["listen"] == {"endpoints": []}  # explicit: Zenoh's defaults never apply
     assert cfg["scouting"]["multicast"]["enabled"] is False
     cfg = zenoh_config_json(ServiceSettings(zenoh_mode="peer", listen=["tcp/127.0.0.1:0"]))

@@ -3,12 +3,15 @@
 Real sessions on 127.0.0.1 with explicit ports. The oracle for "the file was
 used" is a key from it that changes what the session does (the admin space
 answering); TLS from the shipped files is in tests/integration/test_zenoh_mtls.py.
+The keys pitdispatch does not own (a client's connect timeout and retry) are
+its defaults: a file that sets one keeps its value.
 """
 
 from __future__ import annotations
 
 import json
 import subprocess
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -109,3 +112,42 @@ def test_cli_errors_for_a_bad_zenoh_config_are_one_line_exit_1(
                    "--zenoh-config", str(listening), "--port", "0")
     assert dash.returncode == 1
     assert "listen/endpoints" in dash.stderr and "Traceback" not in dash.stderr
+
+
+# -- the connect wait: pitdispatch's defaults under a file's own keys ------------------------
+def test_a_files_connect_timeout_wins_over_the_wait_pitdispatch_asks_for(
+        tmp_path: Path, free_port: Callable[[], int]) -> None:
+    """No router: with the file's ``timeout_ms: 0`` the 60 s asked for do not apply."""
+    path = write(tmp_path / "z.json5", "{connect: {timeout_ms: 0}}")
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    t0 = time.monotonic()
+    with pytest.raises(ConnectionError) as e:
+        ZenohBus(client_config([endpoint], connect_timeout_s=60), base_file=path)
+    assert time.monotonic() - t0 < 30, "waited although the file says not to"
+    assert "none accepted the session" not in str(e.value)
+    assert endpoint in str(e.value) and ".rs:" not in str(e.value)
+
+
+def test_without_a_file_the_client_waits_its_timeout_then_says_so(
+        free_port: Callable[[], int]) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    t0 = time.monotonic()
+    with pytest.raises(ConnectionError, match="none accepted the session within 1 s") as e:
+        ZenohBus(client_config([endpoint], connect_timeout_s=1))
+    assert time.monotonic() - t0 >= 0.9
+    assert endpoint in str(e.value) and ".rs:" not in str(e.value)
+
+
+def test_a_files_connect_retry_is_kept_and_a_client_gets_pitdispatchs_otherwise(
+        tmp_path: Path, free_port: Callable[[], int]) -> None:
+    from dispatcher.transport.zenoh_bus import CONNECT_RETRY, _layer_config
+
+    ours = client_config([f"tcp/127.0.0.1:{free_port()}"], connect_timeout_s=5)
+    ours["connect"]["retry"] = dict(CONNECT_RETRY)  # what ZenohBus adds to a client's config
+    theirs = {"period_init_ms": 250, "period_max_ms": 250, "period_increase_factor": 1.0}
+    with_retry = write(tmp_path / "r.json5", json.dumps({"connect": {"retry": theirs}}))
+    other = write(tmp_path / "o.json5", "{adminspace: {enabled: true}}")
+    assert json.loads(_layer_config(ours, with_retry).get_json("connect/retry")) == theirs
+    got = _layer_config(ours, other)  # retry is inserted whole: its fields alone would fail
+    assert json.loads(got.get_json("connect/retry")) == CONNECT_RETRY
+    assert json.loads(got.get_json("connect/timeout_ms")) == 5000

@@ -424,6 +424,7 @@ def test_sigterm_withdraws_the_token_answers_in_flight_and_exits_0(
 
 @pytest.mark.parametrize("taken", ["listen", "metrics", "connect"])
 def test_serve_that_cannot_start_exits_1_with_one_line(taken: str, tmp_path: Path) -> None:
+    """A port in use and a router not there are both ``unavailable`` (cli/output.py)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
@@ -431,7 +432,8 @@ def test_serve_that_cannot_start_exits_1_with_one_line(taken: str, tmp_path: Pat
         free = pick_port()
         args = {"listen": ["--listen", f"tcp/127.0.0.1:{port}"],
                 "metrics": ["--listen", f"tcp/127.0.0.1:{free}", "--metrics-port", str(port)],
-                "connect": ["--connect", f"tcp/127.0.0.1:{free}"]}[taken]
+                "connect": ["--connect", f"tcp/127.0.0.1:{free}", "--connect-timeout", "0"]
+                }[taken]
         env = {k: v for k, v in os.environ.items() if not k.upper().startswith("PITDISPATCH_")}
         done = subprocess.run([str(PITDISPATCH), "serve", "--workers", "0", *args,
                                "--data-dir", str(tmp_path)], env=env,
@@ -439,7 +441,8 @@ def test_serve_that_cannot_start_exits_1_with_one_line(taken: str, tmp_path: Pat
                               stdin=subprocess.DEVNULL)
     assert done.returncode == 1, done
     assert "Traceback" not in done.stderr, done.stderr
-    assert re.fullmatch(r"pitdispatch: error \[bad_request\]: [^\n]+\n", done.stderr), done.stderr
+    assert re.fullmatch(r"pitdispatch: error \[unavailable\]: [^\n]+\n", done.stderr), done.stderr
+    assert ".rs:" not in done.stderr, done.stderr
     assert str(port if taken != "connect" else free) in done.stderr
     assert "serving" not in done.stdout
 

@@ -189,8 +189,9 @@ def test_clients_without_a_certificate_of_the_site_ca_are_refused(
         "connect_private_key": str(other / "truck-1.key")}}}}))
     plain = router.replace("tls/", "tcp/")
     for config, endpoint in ((no_cert, router), (foreign, router), (None, plain)):
-        with pytest.raises(ConnectionError, match="cannot open a zenoh session"):
+        with pytest.raises(ConnectionError, match="cannot reach the Zenoh router at") as e:
             ZenohBus(client_config([endpoint]), base_file=config)
+        assert endpoint in str(e.value) and ".rs:" not in str(e.value)
 
 
 def test_a_truck_cannot_forge_routes_or_answer_route_requests(
