@@ -159,6 +159,10 @@ class ServiceSettings(BaseSettings):
         description="cap on request budgets; None = the site's budget is the only limit")
     plan_timeout_s: float = Field(default=2.0, gt=0, allow_inf_nan=False,
                                   description="cap on any search's time budget")
+    request_timeout_s: float = Field(
+        default=10.0, gt=0, allow_inf_nan=False,
+        description="a route request still queued this long (or past its own timeout_s) is "
+                    "answered 'timeout' without a search")
     metrics_port: int | None = Field(default=None, ge=0, le=65535,
                                      description="HTTP /metrics port; None = no HTTP server")
     metrics_addr: str = Field(default="127.0.0.1", min_length=1,

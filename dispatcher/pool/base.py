@@ -20,9 +20,10 @@ on the version they name.
 from __future__ import annotations
 
 import logging
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import TracebackType
 from typing import Any
 
@@ -52,6 +53,8 @@ class PlanJob:
     goal: Cell
     profile: VehicleProfile
     options: PlanOptions
+    deadline: float | None = None
+    """``time.monotonic()`` past which nobody waits for it: not planned then (``timeout``)."""
 
 
 @dataclass(frozen=True)
@@ -126,11 +129,24 @@ def call_done(done: Done, outcome: PlanOutcome) -> None:
 
 
 def plan_job(terrain: Terrain | None, job: PlanJob) -> tuple[PlanResult | None, Error | None]:
-    """Plan ``job`` (``terrain`` None: its version is not available); never raises."""
+    """Plan ``job`` (``terrain`` None: its version is not available); never raises.
+
+    A job whose deadline has passed is not planned (``timeout``); one with a
+    deadline sooner than its search's time limit searches until the deadline.
+    """
     if terrain is None:
         return None, conflict(job)
+    options = job.options
+    if job.deadline is not None:
+        left = job.deadline - time.monotonic()
+        if left <= 0:
+            return None, Error(code=ErrorCode.TIMEOUT,
+                               message="the request's time ran out while it waited to be "
+                                       "planned; not planned")
+        if options.max_time_s is None or left < options.max_time_s:
+            options = replace(options, max_time_s=left)
     try:
-        return plan(terrain, job.start, job.goal, job.profile, job.options), None
+        return plan(terrain, job.start, job.goal, job.profile, options), None
     except Exception as exc:
         return None, to_error(exc, context=f"job {job.job_id}, terrain {job.terrain_version}")
 

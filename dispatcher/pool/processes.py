@@ -251,7 +251,7 @@ class ProcessPool(PlannerPool):
         """Refuse new jobs, answer the accepted ones, stop the workers, release the memory.
 
         Waits for the accepted jobs at most ``timeout_s`` (default
-        :data:`CLOSE_TIMEOUT_S`); jobs still unanswered then get ``internal``
+        :data:`CLOSE_TIMEOUT_S`); jobs still unanswered then get ``unavailable`` (retryable)
         and the workers that held them are killed at once (a hung worker would
         not read the stop message). Idempotent; safe from any thread but the
         results thread (a done callback).
@@ -272,7 +272,9 @@ class ProcessPool(PlannerPool):
                         hung = [s.proc for s in self._slots if s.sent and s.proc is not None]
                         log.warning("planner pool: %d jobs unanswered after %.1f s; killing "
                                     "%d worker(s)", self._in_flight, timeout_s, len(hung))
-                        self._abandon("the planner pool closed before this job finished")
+                        self._abandon("the planner pool closed before this job finished "
+                                      "(the dispatcher is shutting down); retry",
+                                      ErrorCode.UNAVAILABLE)
                         break
                     self._idle.wait(left)
                 self._stopping = True
@@ -364,14 +366,14 @@ class ProcessPool(PlannerPool):
             self._tell(slot, ("release", version))
         v.shared.release()
 
-    def _abandon(self, message: str) -> None:
+    def _abandon(self, message: str, code: ErrorCode = ErrorCode.INTERNAL) -> None:
         entries = list(self._backlog)
         self._backlog.clear()
         for slot in self._slots:
             entries += slot.sent
             slot.sent.clear()
         for e in entries:
-            self._answer(e, None, Error(code=ErrorCode.INTERNAL, message=message))
+            self._answer(e, None, Error(code=code, message=message))
         self._wake()
 
     def _wake(self) -> None:

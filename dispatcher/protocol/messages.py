@@ -103,7 +103,12 @@ class Point(BaseModel):
 
 # -- requests and routes ----------------------------------------------------------
 class RouteRequest(Message):
-    """Ask for one route (query on ``mine/{site}/plan``); the reply is a Route or an Error."""
+    """Ask for one route (query on ``mine/{site}/plan``); the reply is a Route or an Error.
+
+    ``timeout_s``: how long the client waits for the answer. The dispatcher does
+    not start planning a request whose time (capped by its own limit) has run
+    out while it waited in the queue: it answers ``timeout`` instead.
+    """
 
     header: Header | None = None
     request_id: Id
@@ -114,6 +119,7 @@ class RouteRequest(Message):
     alpha: Fraction | Literal["dynamic"] | None = None
     heuristic: Literal["eq7", "elevation"] | None = None
     max_expansions: int | None = Field(default=None, gt=0)
+    timeout_s: float | None = Field(default=None, gt=0, le=3600, allow_inf_nan=False)
 
 
 Leg = Literal["to_origin", "haul"]

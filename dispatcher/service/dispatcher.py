@@ -73,6 +73,9 @@ class Dispatcher:
         Where tasks, their statuses and legs and the terrain edit log are written
         before they are published, and read back by :meth:`start` after a
         restart (owned by the caller). None: nothing survives the process.
+    request_timeout_s
+        A route request still queued this long after it came (or past its own
+        ``timeout_s``) is answered ``timeout`` without a search.
     finished_tasks_kept
         Finished tasks kept in memory; older ones leave it (a store still answers
         for them; without one their ids may be used again).
@@ -86,7 +89,7 @@ class Dispatcher:
                  queue_bound: int = 256, max_expansions_cap: int | None = None,
                  plan_timeout_s: float = 2.0, metrics_interval_s: float = 1.0,
                  clock: Callable[[], datetime] = utc_now, store: TaskStore | None = None,
-                 finished_tasks_kept: int = 1000) -> None:
+                 finished_tasks_kept: int = 1000, request_timeout_s: float = 10.0) -> None:
         self.site = site
         self.bus = bus
         self.pool = pool
@@ -100,7 +103,8 @@ class Dispatcher:
         self.cache = cache
         self.planning = Planning(site, pool, queue_bound=queue_bound,
                                  max_expansions_cap=max_expansions_cap,
-                                 plan_timeout_s=plan_timeout_s)
+                                 plan_timeout_s=plan_timeout_s,
+                                 request_timeout_s=request_timeout_s)
         self.routes = RouteDesk(planning=self.planning, terrains=self.terrains, cache=cache,
                                 metrics=metrics, keys=keys, headers=self.headers,
                                 retry=lambda q, t0: self._post("retry_plan", (q, t0)))

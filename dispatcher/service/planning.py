@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import threading
+import time
 from collections.abc import Callable
 from datetime import datetime
 from typing import Any
@@ -52,6 +53,9 @@ class Planning:
         The site (its planner defaults) and the pool that plans.
     queue_bound
         Jobs in flight at most; past it :meth:`admit` raises ``overloaded``.
+    request_timeout_s
+        A route request not planned within this time (or its own ``timeout_s``,
+        if sooner) is not planned: its client has stopped waiting.
     max_expansions_cap, plan_timeout_s
         Server limits: a request's budget is clamped to them. A request that
         names no ``max_expansions`` gets the site's
@@ -59,12 +63,14 @@ class Planning:
     """
 
     def __init__(self, site: Site, pool: PlannerPool, *, queue_bound: int,
-                 max_expansions_cap: int | None, plan_timeout_s: float) -> None:
+                 max_expansions_cap: int | None, plan_timeout_s: float,
+                 request_timeout_s: float = 10.0) -> None:
         self.site = site
         self.pool = pool
         self.queue_bound = queue_bound
         self.max_expansions_cap = max_expansions_cap
         self.plan_timeout_s = plan_timeout_s
+        self.request_timeout_s = request_timeout_s
         self.default_budget = site.planner.expansion_budget(site.terrain.shape)
         self._job_ids = itertools.count(1)
         self._memo: dict[tuple[Any, ...], PlanOptions] = {}
@@ -106,7 +112,19 @@ class Planning:
                              f"retry shortly")
 
     def submit(self, terrain: Terrain, start: Cell, goal: Cell, profile: VehicleProfile,
-               options: PlanOptions, done: Callable[[PlanOutcome], None]) -> None:
-        """Plan ``start`` to ``goal`` on ``terrain``; ``done`` runs on a pool thread."""
+               options: PlanOptions, done: Callable[[PlanOutcome], None], *,
+               deadline: float | None = None) -> None:
+        """Plan ``start`` to ``goal`` on ``terrain``; ``done`` runs on a pool thread.
+
+        ``deadline`` (``time.monotonic()``): not planned past it (see :class:`PlanJob`).
+        """
         self.pool.submit(PlanJob(job_id=next(self._job_ids), terrain_version=terrain.version,
-                                 start=start, goal=goal, profile=profile, options=options), done)
+                                 start=start, goal=goal, profile=profile, options=options,
+                                 deadline=deadline), done)
+
+    def deadline(self, client_timeout_s: float | None) -> float:
+        """When a route request stops being worth planning: the client's wait, capped by
+        the server's ``request_timeout_s``."""
+        wait = self.request_timeout_s if client_timeout_s is None else min(
+            client_timeout_s, self.request_timeout_s)
+        return time.monotonic() + wait

@@ -88,7 +88,8 @@ class RouteDesk:
                         code=ErrorCode.INTERNAL, message="the planner gave no result"), t0)
 
             self.planning.admit()
-            self.planning.submit(terrain, start, goal, profile, options, done)
+            self.planning.submit(terrain, start, goal, profile, options, done,
+                                 deadline=self.planning.deadline(req.timeout_s))
         except Exception as exc:  # every failure becomes one Error reply
             self.refuse(query, to_error(exc, context="route request"), t0)
 

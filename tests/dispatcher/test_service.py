@@ -1501,3 +1501,30 @@ def test_finished_tasks_leave_memory_past_the_retention_and_the_store_still_answ
         rig.rec.wait_status("t1", "done", count=2)
         rig.barrier("t2")
         assert len(rig.held.submitted) == jobs and "t1" not in rig.dispatcher.book._tasks
+
+
+def test_a_route_request_carries_its_deadline_the_clients_capped_by_the_servers(
+        make_rig: MakeRig) -> None:
+    rig = make_rig(pool=HeldPool, request_timeout_s=30.0)
+    answers: queue.Queue[Any] = queue.Queue()
+    before = time.monotonic()
+    for rid, timeout in (("short", 5.0), ("long", 500.0), ("none", None)):
+        payload = route_request("park", "crusher", rid)
+        if timeout is not None:
+            payload["timeout_s"] = timeout
+        threading.Thread(target=lambda p=payload: answers.put(rig.request(p)),
+                         daemon=True).start()
+    jobs = rig.held.wait_held(3)
+    after = time.monotonic()
+    waits = sorted(j.deadline - before for j in jobs if j.deadline is not None)
+    assert len(waits) == 3
+    assert 5.0 <= waits[0] <= 5.0 + (after - before)  # the client's
+    for w in waits[1:]:  # capped at the server's 30 s
+        assert 30.0 <= w <= 30.0 + (after - before)
+    rig.held.pass_through()
+    for _ in range(3):
+        assert isinstance(answers.get(timeout=TIMEOUT), Route)
+    for bad in (0, -1, float("inf"), 7200):
+        payload = route_request("park", "crusher", "bad")
+        payload["timeout_s"] = bad
+        assert rig.error(raw(json.dumps(payload, allow_nan=True).encode())).field == "timeout_s"

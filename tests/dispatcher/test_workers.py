@@ -362,7 +362,7 @@ def test_close_without_a_timeout_is_bounded_and_kills_a_hung_worker(
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
     (o,) = got.wait(1)
-    assert o.error is not None and o.error.code == ErrorCode.INTERNAL
+    assert o.error is not None and o.error.code == ErrorCode.UNAVAILABLE  # retryable
     assert "closed before this job finished" in o.error.message
     with pytest.raises(ProcessLookupError):  # killed and reaped by close()
         os.kill(pid, 0)
@@ -433,3 +433,17 @@ def test_spawn_start_method_works_too(demo: Terrain):
         (o,) = got.wait(1)
         assert o.result is not None and same_route(o.result, plan(demo, j.start, j.goal,
                                                                    j.profile, j.options))
+
+
+def test_a_job_past_its_deadline_is_not_planned(make_pool: PoolFactory, demo: Terrain) -> None:
+    pool = make_pool(demo, workers=1)
+    got = Collector()
+    late = dataclasses.replace(job(demo, 1, *PAIRS[0]), deadline=time.monotonic() - 1.0)
+    on_time = dataclasses.replace(job(demo, 2, *PAIRS[0]), deadline=time.monotonic() + 600.0)
+    pool.submit(late, got)
+    pool.submit(on_time, got)
+    by_id = {o.job_id: o for o in got.wait(2)}
+    assert by_id[1].result is None and by_id[1].error is not None
+    assert by_id[1].error.code == ErrorCode.TIMEOUT and "not planned" in by_id[1].error.message
+    assert by_id[2].result is not None and by_id[2].error is None
+    assert same_route(by_id[2].result, plan(demo, *PAIRS[0], PROFILE, PlanOptions()))
