@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -36,6 +37,9 @@ from dispatcher.transport import Bus, Closeable
 __all__ = ["BusLink", "DispatchLink", "Incoming", "RouteIn", "StatusIn"]
 
 log = logging.getLogger(__name__)
+
+STOP_POLL_S = 0.2
+"""Wall seconds between looks at a ``stop`` event while waiting for a dispatcher."""
 
 
 @dataclass(frozen=True)
@@ -125,11 +129,14 @@ class BusLink(DispatchLink):
         for t in ids:
             self._handles.append(self.bus.token(k.alive_truck(t)))
 
-    def wait_for_dispatcher(self, timeout_s: float = 10.0) -> str:
+    def wait_for_dispatcher(self, timeout_s: float = 10.0,
+                            stop: threading.Event | None = None) -> str | None:
         """Block until some dispatcher's liveliness token is seen; return its id.
 
         A dispatcher declares its token after its subscriptions, so once the
-        token is seen a HaulTask sent from this session reaches it.
+        token is seen a HaulTask sent from this session reaches it. With
+        ``stop``, it is looked at every :data:`STOP_POLL_S`; None if it is set
+        first (a signal before any dispatcher appeared).
 
         Raises
         ------
@@ -144,11 +151,16 @@ class BusLink(DispatchLink):
                 seen.append(key.rsplit("/", 1)[-1])
                 ready.set()
 
+        deadline = time.monotonic() + timeout_s
         handle = self.bus.watch_alive(self.keys.alive_dispatchers_all(), on_alive)
+        log.info("waiting up to %g s for a dispatcher on %s", timeout_s, self.keys.root)
         try:
-            if not ready.wait(timeout_s):
-                raise TimeoutError(f"no dispatcher alive on {self.keys.root} within "
-                                   f"{timeout_s:g} s")
+            while not ready.wait(max(0.0, min(STOP_POLL_S, deadline - time.monotonic()))):
+                if stop is not None and stop.is_set():
+                    return None
+                if time.monotonic() >= deadline:
+                    raise TimeoutError(f"no dispatcher alive on {self.keys.root} within "
+                                       f"{timeout_s:g} s")
         finally:
             handle.close()
         return seen[0]

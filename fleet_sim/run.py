@@ -22,7 +22,7 @@ from dispatcher.protocol import Keys
 from dispatcher.transport import Bus
 from fleet_sim.config import ShiftPlan, trucks_from_site
 from fleet_sim.link import BusLink
-from fleet_sim.model import STOP_POLL_S, Simulation
+from fleet_sim.model import Simulation
 from fleet_sim.report import write_outputs
 
 __all__ = ["run_shift"]
@@ -62,7 +62,7 @@ def run_shift(site: Any, bus: Bus, keys: Keys, *, trucks: int | None, hours: flo
     plan = ShiftPlan.from_mapping(site.shift, list(site.terrain.locations))
     specs = trucks_from_site(site, trucks)
     link = BusLink(bus, keys, periodic_states=periodic_states)
-    dispatcher_id = _wait_for_dispatcher(bus, keys, dispatcher_timeout_s, stop)
+    dispatcher_id = link.wait_for_dispatcher(dispatcher_timeout_s, stop)
     rid = run_id or f"sim{seed if seed is not None else 'x'}-{int(time.time())}"
     sim = Simulation(specs, plan, link, seed=seed, speedup=speedup, run_id=rid)
     duration = hours * 3600.0
@@ -85,39 +85,3 @@ def run_shift(site: Any, bus: Bus, keys: Keys, *, trucks: int | None, hours: flo
     if out_dir is not None:
         return write_outputs(result, out_dir, meta=meta, plots=plots, terrain=site.terrain)
     return {"run": meta, **result.report()}
-
-
-def _wait_for_dispatcher(bus: Bus, keys: Keys, timeout_s: float,
-                         stop: threading.Event | None) -> str | None:
-    """The id of the first dispatcher whose liveliness token is seen; None if ``stop`` is first.
-
-    :meth:`BusLink.wait_for_dispatcher <fleet_sim.link.BusLink.wait_for_dispatcher>`,
-    looking at ``stop`` every :data:`~fleet_sim.model.STOP_POLL_S` as the real-time
-    driver does (a signal before any dispatcher appeared ends the shift before it starts).
-
-    Raises
-    ------
-    TimeoutError
-        If no dispatcher is alive within ``timeout_s``.
-    """
-    seen: list[str] = []
-    ready = threading.Event()
-
-    def on_alive(key: str, alive: bool) -> None:
-        if alive:
-            seen.append(key.rsplit("/", 1)[-1])
-            ready.set()
-
-    deadline = time.monotonic() + timeout_s
-    handle = bus.watch_alive(keys.alive_dispatchers_all(), on_alive)
-    log.info("waiting up to %g s for a dispatcher on %s", timeout_s, keys.root)
-    try:
-        while not ready.wait(max(0.0, min(STOP_POLL_S, deadline - time.monotonic()))):
-            if stop is not None and stop.is_set():
-                return None
-            if time.monotonic() >= deadline:
-                raise TimeoutError(f"no dispatcher alive on {keys.root} within "
-                                   f"{timeout_s:g} s")
-    finally:
-        handle.close()
-    return seen[0]
