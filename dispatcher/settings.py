@@ -145,8 +145,8 @@ class ServiceSettings(BaseSettings):
                     "from the working directory")
     store: str | None = Field(
         default=None,
-        description="task store URL instead of data_dir: sqlite:///PATH (PostgreSQL is not "
-                    "built yet)")
+        description="task store URL instead of data_dir: sqlite:///PATH or "
+                    "postgresql://USER@HOST[:PORT]/DB")
     queue_bound: int = Field(default=256, ge=1, description="plans in flight before 'overloaded'")
     cache_entries: int = Field(default=10_000, ge=0, description="route cache size; 0 = off")
     cache_mb: float = Field(default=256.0, gt=0, allow_inf_nan=False,

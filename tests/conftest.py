@@ -8,7 +8,10 @@
   closed after the test;
 - ``cli_process(args, stderr_path)``: a ``pitdispatch ARGS`` child process
   (``cli_child.CliProcess``) whose stdout lines can be waited for; killed after
-  the test if still running.
+  the test if still running;
+- ``pg_cluster``: a throwaway PostgreSQL cluster (``pg_cluster.PgCluster``) for
+  the session (one per xdist worker), stopped and deleted at the end; tests
+  that use it are marked ``postgres``.
 
 Every config lists its endpoints explicitly and has multicast scouting off.
 Zenoh is imported inside the fixtures, so tests that do not use them never
@@ -25,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 
 import pytest
 from cli_child import CliProcess
+from pg_cluster import PgCluster, find_bindir, missing_reason
 
 if TYPE_CHECKING:
     from dispatcher.transport.zenoh_bus import ZenohBus
@@ -121,18 +125,20 @@ def _no_browser_reason() -> str | None:
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Deselect ``browser`` tests when no browser is installed, unless CI requires them.
+    """Deselect ``browser`` (``postgres``) tests without a browser (PostgreSQL), unless required.
 
-    With CI=true or REQUIRE_BROWSER=1 nothing is deselected: a missing or broken
-    browser then fails those tests. An installed browser that fails is always a
-    failure, never a skip.
+    With CI=true or REQUIRE_BROWSER=1 (REQUIRE_POSTGRES=1) nothing is deselected: a
+    missing or broken browser (server) then fails those tests. An installed browser
+    (server) that fails is always a failure, never a skip.
     """
-    if _browser_required() or _no_browser_reason() is None:
-        return
-    browser = [i for i in items if i.get_closest_marker("browser") is not None]
-    if browser:
-        items[:] = [i for i in items if i.get_closest_marker("browser") is None]
-        config.hook.pytest_deselected(items=browser)
+    for marker, required, reason in (("browser", _browser_required, _no_browser_reason),
+                                     ("postgres", _postgres_required, missing_reason)):
+        if required() or reason() is None:
+            continue
+        deselected = [i for i in items if i.get_closest_marker(marker) is not None]
+        if deselected:
+            items[:] = [i for i in items if i.get_closest_marker(marker) is None]
+            config.hook.pytest_deselected(items=deselected)
 
 
 def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pytest.Config) -> None:
@@ -143,3 +149,37 @@ def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pyte
             "(apt-get install -y --no-install-recommends chromium) and pip install -e '.[dev]', "
             "or set CHROMIUM_PATH; CI=true or REQUIRE_BROWSER=1 makes a missing browser an error.",
             yellow=True, bold=True)
+    reason = None if _postgres_required() else missing_reason()
+    if reason is not None:
+        terminalreporter.write_line(
+            f"POSTGRESQL TESTS DID NOT RUN ({reason}): install Debian's postgresql "
+            "(apt-get install -y --no-install-recommends postgresql) or set PG_BINDIR to the "
+            "directory of initdb, pg_ctl and postgres; CI=true or REQUIRE_POSTGRES=1 makes a "
+            "missing PostgreSQL an error.", yellow=True, bold=True)
+
+
+# -- PostgreSQL tests (the store's backends): a throwaway cluster, or one line why not --------
+def _postgres_required() -> bool:
+    import os
+
+    return os.environ.get("CI") == "true" or os.environ.get("REQUIRE_POSTGRES") == "1"
+
+
+@pytest.fixture(scope="session")
+def pg_cluster() -> Iterator[PgCluster]:
+    """A PostgreSQL cluster on 127.0.0.1 for the session; ``create_database()`` per test.
+
+    Only ``postgres`` tests reach it without PostgreSQL (when it is required): they fail
+    here, with the reason.
+    """
+    reason = missing_reason()
+    bindir = find_bindir()
+    if reason is not None or bindir is None:
+        pytest.fail(f"PostgreSQL is required (CI=true or REQUIRE_POSTGRES=1) but {reason}",
+                    pytrace=False)
+    cluster = PgCluster(bindir)
+    try:
+        cluster.start()
+        yield cluster
+    finally:
+        cluster.stop()

@@ -67,8 +67,8 @@ def add(subparsers: Subparsers) -> None:
                    help=f"task store directory: tasks, statuses, routes and terrain edits "
                         f"survive a restart there (default {d('data_dir')})")
     p.add_argument("--store", metavar="URL",
-                   help="task store URL instead of --data-dir: sqlite:///PATH (default: "
-                        "SQLite in --data-dir)")
+                   help="task store URL instead of --data-dir: sqlite:///PATH or "
+                        "postgresql://USER@HOST[:PORT]/DB (default: SQLite in --data-dir)")
     p.add_argument("--queue-bound", type=int, metavar="N",
                    help=f"plans in flight before 'overloaded' (default {d('queue_bound')})")
     p.add_argument("--plan-timeout", type=float, metavar="S",

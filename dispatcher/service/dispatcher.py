@@ -215,7 +215,8 @@ class Dispatcher:
         if swap is None:
             self.metrics.request("terrain", "unchanged")
             return
-        if self.store is not None:  # logged before anything is planned on it
+        if self.store is not None:  # logged before anything is planned on it (once, when
+            # dispatchers on one store apply the same update: see add_terrain_update)
             self.store.add_terrain_update(swap.update, swap.old.version, swap.new.version)
         self.metrics.request("terrain", "applied")
         self.book.replan_crossing(swap.touched)

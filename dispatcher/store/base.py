@@ -4,9 +4,10 @@
 
     TaskStore                  add_task / record_status / put_leg / leg_done / task /
     │                          open_tasks / history / add_terrain_update / terrain_updates
-    └── SqliteStore            one SQLite file in WAL mode (dispatcher.store.sqlite)
+    ├── SqliteStore            one SQLite file in WAL mode (dispatcher.store.sqlite)
+    └── PostgresStore          one PostgreSQL database (dispatcher.store.postgres)
 
-    StoreError                 the store cannot be opened or used (names the file)
+    StoreError                 the store cannot be opened or used (names the file or server)
 
 A write returns only once it is durable across a crash of the process, so the
 service may acknowledge what it has written. An unknown task or route id is a
@@ -143,7 +144,12 @@ class TaskStore(ABC):
     @abstractmethod
     def add_terrain_update(self, update: TerrainUpdate, version_before: str,
                            version_after: str) -> int:
-        """Append an applied terrain update; returns its ``seq`` (1, 2, 3 ...)."""
+        """Append an applied terrain update; returns its ``seq`` (1, 2, 3 ...).
+
+        Atomic with a look at the last entry: when that is the same change (the
+        same versions before and after: another dispatcher on this store logged
+        the update it applied too), nothing is appended and its ``seq`` returned.
+        """
 
     @abstractmethod
     def terrain_updates(self, after_seq: int = 0) -> list[StoredTerrainUpdate]:

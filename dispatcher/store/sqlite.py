@@ -14,6 +14,7 @@ import logging
 import os
 import sqlite3
 import threading
+import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -110,6 +111,23 @@ def open_store(data_dir: str | os.PathLike[str]) -> SqliteStore:
     return SqliteStore(directory / STORE_FILE)
 
 
+def _wal(conn: sqlite3.Connection) -> str:
+    """Put the file in WAL mode; the journal mode it is in after.
+
+    Setting the mode takes a lock that the busy timeout does not wait for: a
+    store opening a new file while another creates it retries, for at most
+    :data:`BUSY_TIMEOUT_S`.
+    """
+    deadline = time.monotonic() + BUSY_TIMEOUT_S
+    while True:
+        try:
+            return str(conn.execute("PRAGMA journal_mode = WAL").fetchone()[0])
+        except sqlite3.OperationalError as exc:
+            if "locked" not in str(exc) or time.monotonic() >= deadline:
+                raise
+            time.sleep(0.01)  # bounded retry of a lock with no wait of its own
+
+
 def cells_blob(cells: Sequence[Cell]) -> bytes:
     """``cells`` as little-endian int32 ``(col, row)`` pairs (OverflowError beyond int32)."""
     arr = np.asarray(cells, dtype=_CELL)
@@ -177,7 +195,7 @@ class SqliteStore(TaskStore):
         try:
             conn.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
             conn.execute("PRAGMA foreign_keys = ON")
-            mode = conn.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            mode = _wal(conn)
             if mode != "wal":
                 raise StoreError(f"the store {self.path} cannot be put in WAL mode "
                                  f"(journal mode {mode!r})")
@@ -313,6 +331,10 @@ class SqliteStore(TaskStore):
     def add_terrain_update(self, update: TerrainUpdate, version_before: str,
                            version_after: str) -> int:
         with self._transaction("BEGIN IMMEDIATE") as conn:
+            last = conn.execute("SELECT seq, version_before, version_after FROM terrain_updates "
+                                "ORDER BY seq DESC LIMIT 1").fetchone()
+            if last is not None and tuple(last[1:]) == (version_before, version_after):
+                return int(last[0])  # the same change, logged by another dispatcher
             cur = conn.execute("INSERT INTO terrain_updates (message, version_before, "
                                "version_after) VALUES (?, ?, ?)",
                                (encode(update), version_before, version_after))

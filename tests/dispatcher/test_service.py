@@ -1528,3 +1528,23 @@ def test_a_route_request_carries_its_deadline_the_clients_capped_by_the_servers(
         payload = route_request("park", "crusher", "bad")
         payload["timeout_s"] = bad
         assert rig.error(raw(json.dumps(payload, allow_nan=True).encode())).field == "timeout_s"
+
+
+def test_two_dispatchers_on_one_store_log_a_terrain_update_once(
+        make_rig: MakeRig, tmp_path: Any) -> None:
+    update = block("closure", (30, 30, 34, 34))
+    with open_store(tmp_path) as one, open_store(tmp_path) as two:
+        a = make_rig(dispatcher_id="d1", store=one)
+        b = make_rig(dispatcher_id="d2", store=two, net=a.bus)
+        a.update_terrain(update)  # both receive it and both apply it
+        version = edited(update).version
+        a.wait_terrain(version)
+        b.wait_terrain(version)
+        assert [(e.version_before, e.version_after) for e in one.terrain_updates()] == \
+            [(SITE.terrain.version, version)]
+        a.close()
+        b.close()
+    with open_store(tmp_path) as store:  # and a restart replays that one edit
+        again = make_rig(store=store)
+        assert again.rec.wait_metrics(lambda m: True, "metrics").terrain_version == version
+        again.close()
