@@ -122,7 +122,10 @@ class TaskBook:
     def resume(self) -> None:
         """Take up the store's open tasks again, as they were last written.
 
-        A task with both legs published has its truck again; its status and
+        Only this dispatcher's own tasks (the sender of their latest status): on a
+        store shared with others, theirs are theirs (taking over a departed
+        one's needs leases, not built yet). A task with both legs published has
+        its truck again; its status and
         routes are published once more when the truck's token is seen (same
         route ids and revisions: a truck that has them ignores them). A named
         task not yet planned is planned once its truck reports where it is; an
@@ -131,6 +134,8 @@ class TaskBook:
         if self.store is None:
             return
         for stored in self.store.open_tasks():
+            if stored.status is not None and stored.status.header.sender != self.me:
+                continue  # another dispatcher's (a shared store): not taken over, as before
             rec = resumed_task(stored, lambda t, loaded: self.site.profile_for(t, loaded=loaded))
             task_id = rec.task.task_id
             self._tasks[task_id] = rec

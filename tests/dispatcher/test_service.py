@@ -1548,3 +1548,25 @@ def test_two_dispatchers_on_one_store_log_a_terrain_update_once(
         again = make_rig(store=store)
         assert again.rec.wait_metrics(lambda m: True, "metrics").terrain_version == version
         again.close()
+
+
+def test_a_restart_on_a_shared_store_takes_up_its_own_tasks_only(
+        make_rig: MakeRig, tmp_path: Any) -> None:
+    with open_store(tmp_path) as one, open_store(tmp_path) as two:
+        a = make_rig(dispatcher_id="d1", store=one)
+        b = make_rig(dispatcher_id="d2", store=two, net=a.bus)
+        trucks = {d: next(t.truck_id for t in SITE.fleet
+                          if zlib.crc32(t.truck_id.encode()) % 2 == i)
+                  for i, d in enumerate(("d1", "d2"))}  # the crc32 rule over [d1, d2]
+        for d, truck in trucks.items():
+            a.put_task(f"task-{d}", truck_id=truck)
+        for d, truck in trucks.items():
+            assert a.rec.wait_status(f"task-{d}", "assigned").header.sender == d
+        a.close()  # d1 goes; d2 lives on
+        with open_store(tmp_path) as three:
+            again = make_rig(dispatcher_id="d1", store=three, net=b.bus)
+            assert status_get(again, "task-d1").status == "assigned"  # type: ignore[union-attr]
+            assert again.dispatcher.book.status_of("task-d1") is not None
+            assert "task-d2" not in again.dispatcher.book._tasks  # d2's: left to d2
+            again.close()
+        b.close()
