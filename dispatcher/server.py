@@ -93,7 +93,7 @@ class Server:
                 metrics=metrics, queue_bound=s.queue_bound,
                 finished_tasks_kept=s.finished_tasks_kept,
                 max_expansions_cap=s.max_expansions, plan_timeout_s=s.plan_timeout_s,
-                request_timeout_s=s.request_timeout_s,
+                request_timeout_s=s.request_timeout_s, truck_silence_s=s.truck_silence_s,
                 metrics_interval_s=s.metrics_interval_s, store=self.store)
             self.dispatcher.start()
             if s.metrics_port is not None:

@@ -159,6 +159,10 @@ class ServiceSettings(BaseSettings):
         description="cap on request budgets; None = the site's budget is the only limit")
     plan_timeout_s: float = Field(default=2.0, gt=0, allow_inf_nan=False,
                                   description="cap on any search's time budget")
+    truck_silence_s: float = Field(
+        default=30.0, gt=0, allow_inf_nan=False,
+        description="a task whose truck has been offline this long is taken off it: an "
+                    "unnamed one goes to another truck, a named one fails")
     request_timeout_s: float = Field(
         default=10.0, gt=0, allow_inf_nan=False,
         description="a route request still queued this long (or past its own timeout_s) is "

@@ -73,6 +73,9 @@ class Dispatcher:
         Where tasks, their statuses and legs and the terrain edit log are written
         before they are published, and read back by :meth:`start` after a
         restart (owned by the caller). None: nothing survives the process.
+    truck_silence_s
+        A task whose truck's liveliness token has been gone this long is taken off
+        it (see :meth:`~dispatcher.service.tasks.TaskBook.on_tick`).
     request_timeout_s
         A route request still queued this long after it came (or past its own
         ``timeout_s``) is answered ``timeout`` without a search.
@@ -89,7 +92,8 @@ class Dispatcher:
                  queue_bound: int = 256, max_expansions_cap: int | None = None,
                  plan_timeout_s: float = 2.0, metrics_interval_s: float = 1.0,
                  clock: Callable[[], datetime] = utc_now, store: TaskStore | None = None,
-                 finished_tasks_kept: int = 1000, request_timeout_s: float = 10.0) -> None:
+                 finished_tasks_kept: int = 1000, request_timeout_s: float = 10.0,
+                 truck_silence_s: float = 30.0) -> None:
         self.site = site
         self.bus = bus
         self.pool = pool
@@ -111,7 +115,8 @@ class Dispatcher:
         self.book = TaskBook(dispatcher_id=dispatcher_id, bus=bus, keys=keys,
                              planning=self.planning, terrains=self.terrains, cache=cache,
                              metrics=metrics, headers=self.headers, post=self._post,
-                             store=store, finished_kept=finished_tasks_kept)
+                             store=store, finished_kept=finished_tasks_kept,
+                             truck_silence_s=truck_silence_s)
         self._inbox: queue.SimpleQueue[tuple[str, tuple[Any, ...]] | None] = queue.SimpleQueue()
         self._handles: list[Closeable] = []
         self._stopping = threading.Event()
@@ -189,7 +194,7 @@ class Dispatcher:
             "task": b.on_task, "state": b.on_state, "trip": b.on_trip, "status": b.on_status,
             "truck_alive": b.on_truck_alive, "dispatcher_alive": b.on_dispatcher_alive,
             "planned": b.on_planned, "candidates": b.on_candidates,
-            "terrain": self._on_terrain, "resume": b.resume,
+            "terrain": self._on_terrain, "resume": b.resume, "tick": b.on_tick,
             "retry_plan": lambda query, t0: self.routes.on_query(query, t0, retried=True),
         }
         while True:
@@ -265,6 +270,7 @@ class Dispatcher:
     # -- the metrics thread ------------------------------------------------------------------
     def _metrics_loop(self) -> None:
         while not self._stopping.wait(self.metrics_interval_s):
+            self._post("tick", (time.monotonic(),))  # the task book's deadlines
             try:
                 self.publish_metrics()
             except Exception as exc:

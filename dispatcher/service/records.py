@@ -49,6 +49,7 @@ class TaskRecord:
     eta_s: float | None = None
     hauled: bool = False  # the haul leg's TripReport came: done once the truck is idle again
     last_status: TaskStatus | None = None  # the latest published
+    loaded_seen: bool = False  # its truck reported itself loaded on it
 
 
 @dataclass(eq=False)
@@ -63,7 +64,7 @@ class TruckRecord:
     # ``foreign_started``: the truck has reported working on it, so an idle report ends it
     foreign_task: str | None = None
     foreign_started: bool = False
-
+    offline_since: float | None = None  # time.monotonic() when its token went
     @property
     def offline(self) -> bool:
         """Seen alive once, and its token has gone since."""

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from typing import Any
@@ -75,7 +76,7 @@ class TaskBook:
     def __init__(self, *, dispatcher_id: str, bus: Bus, keys: Keys, planning: Planning,
                  terrains: TerrainVersions, cache: RouteCache, metrics: DispatcherMetrics,
                  headers: Headers, post: Post, store: TaskStore | None = None,
-                 finished_kept: int = 1000) -> None:
+                 finished_kept: int = 1000, truck_silence_s: float = 30.0) -> None:
         self.me = dispatcher_id
         self.bus = bus
         self.keys = keys
@@ -88,6 +89,7 @@ class TaskBook:
         self.post = post
         self.store = store
         self.finished_kept = finished_kept
+        self.truck_silence_s = truck_silence_s
         self._finished: deque[str] = deque()  # done or failed, oldest first (see _retire)
         self._tasks: dict[str, TaskRecord] = {}
         self._pending: list[str] = []  # tasks waiting for a free truck, oldest first
@@ -400,6 +402,8 @@ class TaskBook:
                 and state.status != "idle"):
             rec.status = "in_progress"
             self._publish_status(rec)
+        if rec is not None and rec.truck_id == state.truck_id and state.loaded:
+            rec.loaded_seen = True  # it has its load: once empty and idle again, it dumped
         waiting = self._resume_on_state.pop(truck.truck_id, None)
         if waiting is not None and self._tasks[waiting].status == "accepted":
             try:
@@ -408,7 +412,10 @@ class TaskBook:
                 self._fail(self._tasks[waiting], to_error(exc, context=f"task {waiting}"))
             return
         mine = self._tasks.get(truck.task_id) if truck.task_id else None
-        if mine is not None and mine.hauled and state.done_with(mine.task.task_id):
+        # done: after the haul's TripReport, or (if that report was lost) after the truck was
+        # seen loaded on the task: its own word that it is empty, idle and free is the truth
+        if mine is not None and (mine.hauled or mine.loaded_seen) \
+                and state.done_with(mine.task.task_id):
             self._finish(mine)
         elif was_new or freed:
             self.dispatch_pending()
@@ -437,11 +444,38 @@ class TaskBook:
             return
         truck.alive = alive
         truck.was_alive |= alive
+        truck.offline_since = None if alive else time.monotonic()
         if alive:
             self._send_again(truck)
             self.dispatch_pending()
         else:
             log.info("truck %s offline", truck.truck_id)
+
+    def on_tick(self, now: float) -> None:
+        """Once a second: a task whose truck has been silent ``truck_silence_s`` is taken off it.
+
+        An unnamed task goes back to the queue, first in line, for another truck
+        (whose routes carry the same route ids, from revision 1, on its own route
+        key); a named one fails ``unavailable``, its truck named in the reason.
+        """
+        for truck in self._trucks.values():
+            rec = self._tasks.get(truck.task_id) if truck.task_id else None
+            if (rec is None or truck.offline_since is None or rec.status not in _LIVE
+                    or now - truck.offline_since < self.truck_silence_s):
+                continue
+            why = (f"truck {truck.truck_id} has been offline for "
+                   f"{now - truck.offline_since:.0f} s")
+            if rec.task.truck_id is not None:
+                self._fail(rec, Error(code=ErrorCode.UNAVAILABLE, message=why,
+                                      field="truck_id"))
+                continue
+            log.info("task %s taken off its truck: %s", rec.task.task_id, why)
+            self._release_truck(rec)
+            rec.status, rec.truck_id, rec.eta_s, rec.loaded_seen = "accepted", None, None, False
+            rec.legs, rec.hauled = [], False
+            self._publish_status(rec)
+            self._pending.insert(0, rec.task.task_id)
+        self.dispatch_pending()
 
     def _send_again(self, truck: TruckRecord) -> None:
         """A truck (re)appeared: its task's status and routes once more, in case it missed

@@ -1560,7 +1560,7 @@ def test_a_restart_on_a_shared_store_takes_up_its_own_tasks_only(
                   for i, d in enumerate(("d1", "d2"))}  # the crc32 rule over [d1, d2]
         for d, truck in trucks.items():
             a.put_task(f"task-{d}", truck_id=truck)
-        for d, truck in trucks.items():
+        for d in trucks:
             assert a.rec.wait_status(f"task-{d}", "assigned").header.sender == d
         a.close()  # d1 goes; d2 lives on
         with open_store(tmp_path) as three:
@@ -1570,3 +1570,55 @@ def test_a_restart_on_a_shared_store_takes_up_its_own_tasks_only(
             assert "task-d2" not in again.dispatcher.book._tasks  # d2's: left to d2
             again.close()
         b.close()
+
+
+def test_a_lost_haul_trip_report_does_not_park_the_truck(rig: Rig) -> None:
+    rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    to_origin = rig.rec.wait_route("t1.to_origin")
+    rig.report("truck-1", "park", "to_origin", task_id="t1", route_id="t1.to_origin",
+               revision=1)
+    rig.trip(to_origin)
+    rig.report("truck-1", "shovel-1", "hauling", task_id="t1", route_id="t1.haul", revision=1,
+               loaded=True)
+    # the haul's TripReport is lost (a cut); the truck dumps and says it is idle and empty
+    rig.report("truck-1", "crusher", "idle")
+    assert rig.rec.wait_status("t1", "done").truck_id == "truck-1"
+    rig.put_task("t2", "shovel-2", "crusher", truck_id="truck-1")  # and it works again
+    rig.rec.wait_status("t2", "assigned")
+
+
+def test_an_idle_report_before_the_load_does_not_end_the_task(rig: Rig) -> None:
+    rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    rig.report("truck-1", "park", "to_origin", task_id="t1", route_id="t1.to_origin",
+               revision=1)
+    rig.rec.wait_status("t1", "in_progress")
+    rig.report("truck-1", "park", "idle")  # never loaded: not done
+    assert rig.barrier("t1").status == "in_progress"
+
+
+def test_a_silent_trucks_unnamed_task_goes_to_another_truck(make_rig: MakeRig) -> None:
+    rig = make_rig(truck_silence_s=0.5)
+    token = rig.alive("truck-1")
+    rig.put_task("t1", "shovel-1", "crusher")  # unnamed: truck-1 is the only one alive
+    assert rig.rec.wait_status("t1", "assigned").truck_id == "truck-1"
+    rig.alive("truck-2")
+    token.close()  # truck-1 goes silent
+    again = rig.rec.wait_status("t1", "assigned", count=2)
+    assert again.truck_id == "truck-2"
+    states = [(s.status, s.truck_id) for s in rig.rec.statuses("t1")]
+    assert ("accepted", None) in states[states.index(("assigned", "truck-1")):]
+    moved = rig.rec.wait_route("t1.haul", truck_id="truck-2")
+    assert_matches(moved, oracle("shovel-1", "crusher", "loaded"))
+
+
+def test_a_silent_trucks_named_task_fails_unavailable(make_rig: MakeRig) -> None:
+    rig = make_rig(truck_silence_s=0.5)
+    token = rig.alive("truck-3")
+    rig.put_task("t1", truck_id="truck-3")
+    rig.rec.wait_status("t1", "assigned")
+    token.close()
+    failed = rig.rec.wait_status("t1", "failed")
+    assert failed.error is not None and failed.error.code == ErrorCode.UNAVAILABLE
+    assert "truck-3" in failed.error.message and failed.error.field == "truck_id"
