@@ -55,8 +55,14 @@ __all__ = ["DispatcherTimeout", "Simulation"]
 log = logging.getLogger(__name__)
 
 STOP_POLL_S = 0.2
-"""Wall seconds between looks at the ``stop`` event while the driver waits (the real-time
-clock, an answer from the dispatcher)."""
+"""Wall seconds between the driver's looks at the ``stop`` event and at unanswered tasks
+while it waits (the real-time clock, an answer from the dispatcher)."""
+
+RESEND_S = 2.0
+"""Wall seconds without a word from the dispatcher on an outstanding task (no routes yet,
+or no ``done``) after which mine control sends it again: a task id is idempotent, so a
+repeat either reaches a dispatcher that lost it (a put during its restart) or makes it
+publish the task's latest status again (a ``done`` sent while this session was cut off)."""
 
 EPOCH = datetime(2026, 1, 1, tzinfo=UTC)
 """Default wall-clock stamp of sim time 0 (headers carry ``start_time + now``)."""
@@ -313,6 +319,7 @@ class Simulation:
                                tuple[float, float, float], VehicleProfile], LegTimes] = {}
         self.failed_tasks = 0
         self._awaiting_routes: set[str] = set()
+        self._heard: dict[str, float] = {}  # outstanding task -> wall time it was last heard of
         self._done_events: dict[str, simpy.Event] = {}
         self._done: set[str] = set()
         self._counter = 0
@@ -411,7 +418,18 @@ class Simulation:
         self._awaiting_routes.add(task_id)
         log.info("task %s: %s -> %s for %s at t=%.1f s", task_id, feed.shovel, feed.destination,
                  truck.id if named else "any truck", self.env.now)
+        self._heard[task_id] = time.monotonic()
         self.link.send_task(task)
+
+    def _resend_unanswered(self) -> None:
+        """Send again each outstanding task not heard of for :data:`RESEND_S` (driver thread)."""
+        now = time.monotonic()
+        for task_id in (*self._awaiting_routes, *self._done_events):
+            if now - self._heard.get(task_id, now) >= RESEND_S:
+                self._heard[task_id] = now
+                log.info("task %s: no word from the dispatcher for %.0f s; sent again",
+                         task_id, RESEND_S)
+                self.link.send_task(self.tasks[task_id].task)
 
     def control_delivered(self, info: _TaskInfo, tonnes: float) -> None:
         self._delivered[info.feed] += tonnes
@@ -442,6 +460,7 @@ class Simulation:
             return  # another client's task
         if status.status == "done":
             self._done.add(status.task_id)
+            self._heard.pop(status.task_id, None)
             ev = self._done_events.pop(status.task_id, None)
             if ev is not None:
                 ev.succeed()
@@ -458,6 +477,9 @@ class Simulation:
 
     def handle(self, msg: Incoming) -> None:
         """Apply one dispatcher message to the model (driver thread only)."""
+        task_id = msg.route.task_id if isinstance(msg, RouteIn) else msg.status.task_id
+        if task_id in self._heard:
+            self._heard[task_id] = time.monotonic()
         if isinstance(msg, RouteIn):
             truck = self.trucks.get(msg.truck_id)
             if truck is None:
@@ -542,9 +564,9 @@ class Simulation:
         while True:
             left = deadline - time.monotonic()
             try:
-                return self.inbox.get(timeout=max(0.0, left if stop is None
-                                                  else min(left, STOP_POLL_S)))
+                return self.inbox.get(timeout=max(0.0, min(left, STOP_POLL_S)))
             except queue.Empty:
+                self._resend_unanswered()
                 if stop is not None and stop.is_set():
                     return None
                 if time.monotonic() >= deadline:
@@ -571,7 +593,8 @@ class Simulation:
                 return float(env.now)
             t_next = min(env.peek(), until)
             wait = (t_next - sim_now()) * env.factor
-            poll = wait if stop is None else min(wait, STOP_POLL_S)
+            poll = min(wait, STOP_POLL_S)
+            self._resend_unanswered()
             try:
                 msg = self.inbox.get(timeout=poll) if poll > 0 else None
             except queue.Empty:

@@ -412,10 +412,7 @@ class TaskBook:
                 self._fail(self._tasks[waiting], to_error(exc, context=f"task {waiting}"))
             return
         mine = self._tasks.get(truck.task_id) if truck.task_id else None
-        # done: after the haul's TripReport, or (if that report was lost) after the truck was
-        # seen loaded on the task: its own word that it is empty, idle and free is the truth
-        if mine is not None and (mine.hauled or mine.loaded_seen) \
-                and state.done_with(mine.task.task_id):
+        if mine is not None and _past_the_load(mine) and state.done_with(mine.task.task_id):
             self._finish(mine)
         elif was_new or freed:
             self.dispatch_pending()
@@ -636,4 +633,14 @@ class TaskBook:
         if truck.state is not None:
             return terrain.cell_of_world(truck.state.x, truck.state.y, field="truck")
         return terrain.cell_of_location(truck.start, field="truck")
+
+
+def _past_the_load(rec: TaskRecord) -> bool:
+    """Whether the task's truck has its load (or has dumped it): its haul was reported
+    driven, it was seen loaded, or its way to the origin was driven (what follows is
+    loading, never idle). Then the truck's own report that it is idle, empty and free
+    means the load is dumped, even when the haul's TripReport was lost (a cut, a
+    restart of this dispatcher: the legs' trips are stored)."""
+    return rec.hauled or rec.loaded_seen or any(
+        leg.leg == "to_origin" and leg.done for leg in rec.legs)
 

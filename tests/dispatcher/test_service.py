@@ -1622,3 +1622,25 @@ def test_a_silent_trucks_named_task_fails_unavailable(make_rig: MakeRig) -> None
     failed = rig.rec.wait_status("t1", "failed")
     assert failed.error is not None and failed.error.code == ErrorCode.UNAVAILABLE
     assert "truck-3" in failed.error.message and failed.error.field == "truck_id"
+
+
+def test_a_restart_that_missed_the_haul_trip_ends_the_task_on_the_trucks_idle_report(
+        make_rig: MakeRig, tmp_path: Any) -> None:
+    with open_store(tmp_path) as store:
+        rig = make_rig(store=store)
+        rig.alive("truck-1")
+        rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-1")
+        rig.rec.wait_status("t1", "assigned")
+        to_origin = rig.rec.wait_route("t1.to_origin")
+        rig.report("truck-1", "park", "to_origin", task_id="t1", route_id="t1.to_origin",
+                   revision=1)
+        rig.trip(to_origin)
+        rig.barrier("t1")
+        rig.close()  # killed while the truck hauls; its haul TripReport goes nowhere
+    with open_store(tmp_path) as store:
+        again = make_rig(store=store)
+        again.alive("truck-1")
+        again.rec.wait_route("t1.haul")  # sent again: the truck has it, and ignores it
+        again.report("truck-1", "crusher", "idle")  # dumped: idle, empty, free
+        assert again.rec.wait_status("t1", "done").truck_id == "truck-1"
+        again.close()
