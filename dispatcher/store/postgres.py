@@ -4,7 +4,7 @@ The same tables as :mod:`dispatcher.store.sqlite`, in the connection's current
 schema, with the same encodings: messages as their wire JSON
 (:func:`dispatcher.protocol.encode`, a ``BYTEA``), validated again with
 :func:`dispatcher.protocol.decode` when read; a route as the bytes that were
-sent; a leg's cells in :func:`~dispatcher.store.sqlite.cells_blob`'s format.
+sent; a leg's cells in :func:`~dispatcher.store.rows.cells_blob`'s format.
 The schema is in ``_SCHEMA``; its version is the ``schema_version`` row of the
 ``meta`` table.
 
@@ -38,7 +38,7 @@ from dispatcher.store.base import (
     StoreError,
     TaskStore,
 )
-from dispatcher.store.sqlite import blob_cells, cells_blob
+from dispatcher.store.rows import cells_blob, tasks_of_rows, terrain_updates_of_rows
 
 __all__ = ["CONNECT_TIMEOUT_S", "LOCK_TIMEOUT_S", "SCHEMA_VERSION", "PostgresStore",
            "display_url"]
@@ -399,8 +399,7 @@ class PostgresStore(TaskStore):
             rows = conn.execute("SELECT seq, message, version_before, version_after "
                                 "FROM terrain_updates WHERE seq > %s ORDER BY seq",
                                 (after_seq,)).fetchall()
-            return [StoredTerrainUpdate(seq, decode(TerrainUpdate, message), before, after)
-                    for seq, message, before, after in rows]
+            return terrain_updates_of_rows(rows)
 
     def close(self) -> None:
         with self._lock:
@@ -423,18 +422,8 @@ class PostgresStore(TaskStore):
     def _tasks(conn: psycopg.Connection[Any], where: str,
                params: tuple[Any, ...]) -> list[StoredTask]:
         """The tasks matching ``where`` (over ``tasks t``) with their legs, oldest first."""
-        legs: dict[str, list[StoredLeg]] = {}
-        for task_id, *row in conn.execute(_LEG_SQL.format(where=where), params):
-            (route_id, leg, revision, version, goal_col, goal_row, start_col, start_row, profile,
-             eta_s, cells, message, done) = row
-            legs.setdefault(task_id, []).append(StoredLeg(
-                route_id, leg, revision, version, (goal_col, goal_row), (start_col, start_row),
-                profile, eta_s, blob_cells(cells), bytes(message), done))
-        return [StoredTask(decode(HaulTask, message), content,
-                           None if status is None else decode(TaskStatus, status),
-                           hauled, tuple(legs.get(task_id, ())))
-                for task_id, message, content, status, hauled
-                in conn.execute(_TASK_SQL.format(where=where), params)]
+        legs = conn.execute(_LEG_SQL.format(where=where), params).fetchall()
+        return tasks_of_rows(conn.execute(_TASK_SQL.format(where=where), params), legs)
 
 
 def _one(cur: psycopg.Cursor[Any]) -> tuple[Any, ...]:

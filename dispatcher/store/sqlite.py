@@ -15,24 +15,23 @@ import os
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 from pydantic import ValidationError
 
 from dispatcher.protocol import HaulTask, TaskStatus, TerrainUpdate, decode, encode
 from dispatcher.store.base import (
     LEGS,
-    Cell,
     StoredLeg,
     StoredTask,
     StoredTerrainUpdate,
     StoreError,
     TaskStore,
 )
+from dispatcher.store.rows import cells_blob, tasks_of_rows, terrain_updates_of_rows
 
 __all__ = ["BUSY_TIMEOUT_S", "SCHEMA_VERSION", "STORE_FILE", "SqliteStore", "open_store"]
 
@@ -44,7 +43,6 @@ SCHEMA_VERSION = 1
 BUSY_TIMEOUT_S = 5.0
 """How long a write waits for another connection's write transaction to end."""
 
-_CELL = np.dtype("<i4")
 _OPEN = "t.status IS NULL OR t.status NOT IN ('done', 'failed')"  # word for word in the index
 _SCHEMA = (  # statements, one by one: executescript would commit the transaction first
     "CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
@@ -126,20 +124,6 @@ def _wal(conn: sqlite3.Connection) -> str:
             if "locked" not in str(exc) or time.monotonic() >= deadline:
                 raise
             time.sleep(0.01)  # bounded retry of a lock with no wait of its own
-
-
-def cells_blob(cells: Sequence[Cell]) -> bytes:
-    """``cells`` as little-endian int32 ``(col, row)`` pairs (OverflowError beyond int32)."""
-    arr = np.asarray(cells, dtype=_CELL)
-    if arr.size and (arr.ndim != 2 or arr.shape[1] != 2):
-        raise ValueError(f"cells are (col, row) pairs, not an array of shape {arr.shape}")
-    return arr.tobytes()
-
-
-def blob_cells(blob: bytes) -> tuple[Cell, ...]:
-    """The inverse of :func:`cells_blob`."""
-    pairs: list[list[int]] = np.frombuffer(blob, dtype=_CELL).reshape(-1, 2).tolist()
-    return tuple((c, r) for c, r in pairs)
 
 
 class SqliteStore(TaskStore):
@@ -346,8 +330,7 @@ class SqliteStore(TaskStore):
             rows = conn.execute("SELECT seq, message, version_before, version_after "
                                 "FROM terrain_updates WHERE seq > ? ORDER BY seq",
                                 (after_seq,)).fetchall()
-            return [StoredTerrainUpdate(seq, decode(TerrainUpdate, message), before, after)
-                    for seq, message, before, after in rows]
+            return terrain_updates_of_rows(rows)
 
     def close(self) -> None:
         with self._lock:
@@ -364,15 +347,5 @@ class SqliteStore(TaskStore):
     @staticmethod
     def _tasks(conn: sqlite3.Connection, where: str, params: tuple[Any, ...]) -> list[StoredTask]:
         """The tasks matching ``where`` (over ``tasks t``) with their legs, oldest first."""
-        legs: dict[str, list[StoredLeg]] = {}
-        for task_id, *row in conn.execute(_LEG_SQL.format(where=where), params):
-            (route_id, leg, revision, version, goal_col, goal_row, start_col, start_row, profile,
-             eta_s, cells, message, done) = row
-            legs.setdefault(task_id, []).append(StoredLeg(
-                route_id, leg, revision, version, (goal_col, goal_row), (start_col, start_row),
-                profile, eta_s, blob_cells(cells), bytes(message), bool(done)))
-        return [StoredTask(decode(HaulTask, message), content,
-                           None if status is None else decode(TaskStatus, status),
-                           bool(hauled), tuple(legs.get(task_id, ())))
-                for task_id, message, content, status, hauled
-                in conn.execute(_TASK_SQL.format(where=where), params)]
+        legs = conn.execute(_LEG_SQL.format(where=where), params).fetchall()
+        return tasks_of_rows(conn.execute(_TASK_SQL.format(where=where), params), legs)

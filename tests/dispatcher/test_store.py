@@ -49,6 +49,7 @@ from dispatcher.store import (
     open_store,
     open_url,
 )
+from dispatcher.store import rows as store_rows
 from dispatcher.store import sqlite as store_sqlite
 
 if TYPE_CHECKING:
@@ -213,10 +214,10 @@ def test_a_leg_needs_its_task_and_keeps_it(store: TaskStore) -> None:
 
 def test_cells_blob_is_little_endian_int32_pairs() -> None:
     cells = ((0, 0), (1, -2), (2**31 - 1, 7))
-    blob = store_sqlite.cells_blob(cells)
+    blob = store_rows.cells_blob(cells)
     assert len(blob) == 8 * len(cells) and blob[8:16] == b"\x01\0\0\0\xfe\xff\xff\xff"
-    assert store_sqlite.blob_cells(blob) == cells
-    assert store_sqlite.blob_cells(store_sqlite.cells_blob(())) == ()
+    assert store_rows.blob_cells(blob) == cells
+    assert store_rows.blob_cells(store_rows.cells_blob(())) == ()
 
 
 # -- open tasks ------------------------------------------------------------------------------
