@@ -8,6 +8,7 @@
 
     StoreError              cannot open or use the store; the message names the file, or
                             the server by its URL without the password
+    Fenced                  a fenced write refused (dispatcher.store.leasing: leases, claims)
 
 ``PostgresStore`` is imported on first use (``open_url``, or the name itself),
 so psycopg loads only for a PostgreSQL store.
@@ -21,6 +22,9 @@ from typing import TYPE_CHECKING, Any
 from dispatcher.store.base import (
     LEGS,
     Cell,
+    Fence,
+    Fenced,
+    Lease,
     StoredLeg,
     StoredTask,
     StoredTerrainUpdate,
@@ -32,9 +36,9 @@ from dispatcher.store.sqlite import STORE_FILE, SqliteStore, open_store
 if TYPE_CHECKING:
     from dispatcher.store.postgres import PostgresStore
 
-__all__ = ["LEGS", "STORE_FILE", "Cell", "PostgresStore", "SqliteStore", "StoreError",
-           "StoredLeg", "StoredTask", "StoredTerrainUpdate", "TaskStore", "open_store",
-           "open_url"]
+__all__ = ["LEGS", "STORE_FILE", "Cell", "Fence", "Fenced", "Lease", "PostgresStore",
+           "SqliteStore", "StoreError", "StoredLeg", "StoredTask", "StoredTerrainUpdate",
+           "TaskStore", "open_store", "open_url"]
 
 
 def __getattr__(name: str) -> Any:

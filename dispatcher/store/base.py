@@ -3,11 +3,14 @@
 ::
 
     TaskStore                  add_task / record_status / put_leg / leg_done / task /
-    │                          open_tasks / history / add_terrain_update / terrain_updates
+    │                          open_tasks / history / add_terrain_update / terrain_updates /
+    │                          acquire_leases / renew_leases / release_leases / leases /
+    │                          claim_tasks
     ├── SqliteStore            one SQLite file in WAL mode (dispatcher.store.sqlite)
     └── PostgresStore          one PostgreSQL database (dispatcher.store.postgres)
 
     StoreError                 the store cannot be opened or used (names the file or server)
+    Fenced                     a fenced write refused: the task or its truck is another's
 
 A write returns only once it is durable across a crash of the process, so the
 service may acknowledge what it has written. An unknown task or route id is a
@@ -18,14 +21,15 @@ itself raises becomes :class:`StoreError` at the implementation's boundary.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Collection, Iterable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
 
 from dispatcher.protocol import HaulTask, TaskStatus, TerrainUpdate
 
-__all__ = ["LEGS", "Cell", "StoreError", "StoredLeg", "StoredTask", "StoredTerrainUpdate",
-           "TaskStore"]
+__all__ = ["LEGS", "Cell", "Fence", "Fenced", "Lease", "StoreError", "StoredLeg", "StoredTask",
+           "StoredTerrainUpdate", "TaskStore"]
 
 Cell = tuple[int, int]
 LEGS = ("to_origin", "haul")
@@ -37,6 +41,43 @@ class StoreError(Exception):
 
     The message names the file (or, for a server, the database) and says what is wrong.
     """
+
+
+class Fenced(Exception):
+    """A fenced write was refused: the task was claimed by another dispatcher (or at a
+    later epoch), or the writer does not hold the truck's lease. Nothing was written."""
+
+    def __init__(self, task_id: str, why: str) -> None:
+        super().__init__(why)
+        self.task_id = task_id
+
+
+@dataclass(frozen=True)
+class Fence:
+    """Who writes a task: its ``owner`` at ``epoch``, for ``truck_id`` (None: on no truck).
+
+    A write with a fence goes ahead only while the task is ``owner``'s at
+    ``epoch`` and ``owner`` holds ``truck_id``'s lease (:mod:`dispatcher.store.leasing`);
+    it also records the task as on ``truck_id``.
+    """
+
+    owner: str
+    epoch: int
+    truck_id: str | None
+
+
+@dataclass(frozen=True)
+class Lease:
+    """A lease as read: ``remaining_s`` on the store's clock (0 or less: expired)."""
+
+    name: str
+    holder: str
+    epoch: int
+    remaining_s: float
+
+    @property
+    def live(self) -> bool:
+        return self.remaining_s > 0
 
 
 @dataclass(frozen=True)
@@ -70,7 +111,8 @@ class StoredTask:
     ``content`` is :meth:`HaulTask.content_key`, so a repeat of the task is
     recognised as harmless by comparing it; ``status`` is None until the first
     status is recorded; ``hauled`` is set once the haul leg's TripReport came
-    (the task is done when the truck is idle after that).
+    (the task is done when the truck is idle after that); ``owner`` and ``epoch``
+    are who may write it (:class:`Fence`; owner None: stored before leases).
     """
 
     task: HaulTask
@@ -78,6 +120,8 @@ class StoredTask:
     status: TaskStatus | None
     hauled: bool
     legs: tuple[StoredLeg, ...]
+    owner: str | None = None
+    epoch: int = 1
 
 
 @dataclass(frozen=True)
@@ -102,32 +146,35 @@ class TaskStore(ABC):
     """
 
     @abstractmethod
-    def add_task(self, task: HaulTask) -> StoredTask | None:
-        """Insert a new task; None if it was new, else the stored task, unchanged.
+    def add_task(self, task: HaulTask, owner: str | None = None) -> StoredTask | None:
+        """Insert a new task, ``owner``'s at epoch 1; None if it was new, else the stored
+        task, unchanged.
 
         The caller compares ``content`` to tell a harmless repeat from a conflict.
         Atomic: of two dispatchers adding the same id at once, exactly one gets None.
         """
 
     @abstractmethod
-    def record_status(self, status: TaskStatus, *, hauled: bool | None = None) -> None:
+    def record_status(self, status: TaskStatus, *, hauled: bool | None = None,
+                      fence: Fence | None = None) -> None:
         """Append ``status`` to its task's history and make it the latest.
 
         ``hauled`` is stored when given and left as it was when None. Raises
-        ``KeyError`` for an unknown task id.
+        ``KeyError`` for an unknown task id, :class:`Fenced` when ``fence`` refuses.
         """
 
     @abstractmethod
-    def put_leg(self, task_id: str, leg: StoredLeg) -> None:
+    def put_leg(self, task_id: str, leg: StoredLeg, *, fence: Fence | None = None) -> None:
         """Insert the leg, or replace the one with the same ``route_id`` (one per route id).
 
-        Raises ``KeyError`` for an unknown task id and ``ValueError`` when the
-        route id already belongs to another task.
+        Raises ``KeyError`` for an unknown task id, ``ValueError`` when the
+        route id already belongs to another task, :class:`Fenced` when ``fence`` refuses.
         """
 
     @abstractmethod
-    def leg_done(self, route_id: str) -> None:
-        """Mark the leg driven (its TripReport came); ``KeyError`` for an unknown route id."""
+    def leg_done(self, route_id: str, *, fence: Fence | None = None) -> None:
+        """Mark the leg driven (its TripReport came); ``KeyError`` for an unknown route id,
+        :class:`Fenced` when ``fence`` refuses."""
 
     @abstractmethod
     def task(self, task_id: str) -> StoredTask | None:
@@ -154,6 +201,30 @@ class TaskStore(ABC):
     @abstractmethod
     def terrain_updates(self, after_seq: int = 0) -> list[StoredTerrainUpdate]:
         """The terrain updates with ``seq > after_seq``, in the order applied."""
+
+    # -- leases (dispatcher.store.leasing) ---------------------------------------------------
+    @abstractmethod
+    def acquire_leases(self, holder: str, names: Iterable[str], ttl_s: float) -> dict[str, int]:
+        """Take each named lease that is free, expired or ``holder``'s, for ``ttl_s``; the
+        epoch of each one taken (one transaction)."""
+
+    @abstractmethod
+    def renew_leases(self, holder: str, names: Collection[str], ttl_s: float) -> set[str]:
+        """Extend ``holder``'s unexpired leases among ``names`` by ``ttl_s``; those renewed."""
+
+    @abstractmethod
+    def release_leases(self, holder: str, names: Collection[str]) -> None:
+        """Let ``holder``'s leases among ``names`` expire now."""
+
+    @abstractmethod
+    def leases(self) -> list[Lease]:
+        """Every lease, by name, with its time left on the store's clock."""
+
+    @abstractmethod
+    def claim_tasks(self, to: str, *, trucks: Collection[str],
+                    departed: Collection[str]) -> list[StoredTask]:
+        """Make open tasks ``to``'s at the next epoch (:func:`~dispatcher.store.leasing.claim`
+        says which); the claimed tasks as stored after, oldest first (one transaction)."""
 
     @abstractmethod
     def close(self) -> None:

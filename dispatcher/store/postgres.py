@@ -5,8 +5,8 @@ schema, with the same encodings: messages as their wire JSON
 (:func:`dispatcher.protocol.encode`, a ``BYTEA``), validated again with
 :func:`dispatcher.protocol.decode` when read; a route as the bytes that were
 sent; a leg's cells in :func:`~dispatcher.store.rows.cells_blob`'s format.
-The schema is in ``_SCHEMA``; its version is the ``schema_version`` row of the
-``meta`` table.
+The schema is ``_SCHEMA`` then :data:`~dispatcher.store.leasing.MIGRATION_V2`;
+its version is the ``schema_version`` row of the ``meta`` table.
 
 The URL's password (``postgresql://user:PASSWORD@host/db`` or
 ``?password=...``) is in no log line and no error message: the store names
@@ -19,7 +19,7 @@ from __future__ import annotations
 import logging
 import os
 import threading
-from collections.abc import Iterator
+from collections.abc import Collection, Iterable, Iterator
 from contextlib import contextmanager, suppress
 from typing import Any, NoReturn
 from urllib.parse import unquote
@@ -30,14 +30,18 @@ from psycopg.conninfo import conninfo_to_dict
 from pydantic import ValidationError
 
 from dispatcher.protocol import HaulTask, TaskStatus, TerrainUpdate, decode, encode
+from dispatcher.store import leasing
 from dispatcher.store.base import (
     LEGS,
+    Fence,
+    Lease,
     StoredLeg,
     StoredTask,
     StoredTerrainUpdate,
     StoreError,
     TaskStore,
 )
+from dispatcher.store.leasing import MIGRATION_V2, OPEN
 from dispatcher.store.rows import cells_blob, tasks_of_rows, terrain_updates_of_rows
 
 __all__ = ["CONNECT_TIMEOUT_S", "LOCK_TIMEOUT_S", "SCHEMA_VERSION", "PostgresStore",
@@ -45,7 +49,7 @@ __all__ = ["CONNECT_TIMEOUT_S", "LOCK_TIMEOUT_S", "SCHEMA_VERSION", "PostgresSto
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 CONNECT_TIMEOUT_S = 10
 """libpq's ``connect_timeout`` unless the URL or ``PGCONNECT_TIMEOUT`` sets one."""
 LOCK_TIMEOUT_S = 5.0
@@ -53,7 +57,6 @@ LOCK_TIMEOUT_S = 5.0
 
 _SCHEMES = ("postgresql://", "postgres://")
 _SCHEMA_LOCK = 0x7069_7464  # pg_advisory_xact_lock key ("pitd"): one schema creator at a time
-_OPEN = "t.status IS NULL OR t.status NOT IN ('done', 'failed')"  # word for word in the index
 _SCHEMA = (
     "CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
     """CREATE TABLE tasks (
@@ -65,7 +68,7 @@ _SCHEMA = (
         last_status BIGINT,
         hauled BOOLEAN NOT NULL DEFAULT FALSE
     )""",
-    f"CREATE INDEX tasks_open ON tasks (seq) WHERE {_OPEN.replace('t.', '')}",
+    f"CREATE INDEX tasks_open ON tasks (seq) WHERE {OPEN.replace('t.', '')}",
     """CREATE TABLE statuses (
         seq BIGINT GENERATED ALWAYS AS IDENTITY PRIMARY KEY,
         task_id TEXT NOT NULL REFERENCES tasks (task_id),
@@ -95,7 +98,8 @@ _SCHEMA = (
         version_after TEXT NOT NULL
     )""",
 )
-_TASK_SQL = ("SELECT t.task_id, t.message, t.content, s.message, t.hauled FROM tasks t "
+_TASK_SQL = ("SELECT t.task_id, t.message, t.content, s.message, t.hauled, t.owner, "
+             "t.epoch FROM tasks t "
              "LEFT JOIN statuses s ON s.seq = t.last_status WHERE ({where}) ORDER BY t.seq")
 _LEG_SQL = ("SELECT l.task_id, l.route_id, l.leg, l.revision, l.terrain_version, l.goal_col, "
             "l.goal_row, l.start_col, l.start_row, l.profile, l.eta_s, l.cells, l.message, "
@@ -251,7 +255,7 @@ class PostgresStore(TaskStore):
             tables = {row[0] for row in conn.execute(
                 "SELECT tablename FROM pg_tables WHERE schemaname = current_schema()")}
             if not tables:
-                for statement in _SCHEMA:
+                for statement in (*_SCHEMA, *MIGRATION_V2):
                     conn.execute(statement)
                 conn.execute("INSERT INTO meta VALUES ('schema_version', %s)",
                              (str(SCHEMA_VERSION),))
@@ -276,9 +280,12 @@ class PostgresStore(TaskStore):
         if version > SCHEMA_VERSION:
             raise StoreError(f"the store {self.url} has schema version {version}, newer than "
                              f"this pitdispatch's {SCHEMA_VERSION}; upgrade pitdispatch")
-        if version < SCHEMA_VERSION:
-            raise StoreError(f"the store {self.url} has schema version {version}, older than "
-                             f"{SCHEMA_VERSION}, and there is no migration for it")
+        if version == 1:  # leases came in schema 2: the tasks get an owner, an epoch, a truck
+            for statement in MIGRATION_V2:
+                conn.execute(statement)
+            conn.execute("UPDATE meta SET value = %s WHERE key = 'schema_version'",
+                         (str(SCHEMA_VERSION),))
+            log.info("migrated the store %s from schema 1 to %d", self.url, SCHEMA_VERSION)
 
     # -- transactions ------------------------------------------------------------------------
     @contextmanager
@@ -320,12 +327,13 @@ class PostgresStore(TaskStore):
         return conn
 
     # -- tasks -----------------------------------------------------------------------------------
-    def add_task(self, task: HaulTask) -> StoredTask | None:
+    def add_task(self, task: HaulTask, owner: str | None = None) -> StoredTask | None:
         with self._transaction() as conn:
             inserted = conn.execute(
-                "INSERT INTO tasks (task_id, message, content) VALUES (%s, %s, %s) "
-                "ON CONFLICT (task_id) DO NOTHING RETURNING seq",
-                (task.task_id, encode(task), task.content_key())).fetchone()
+                "INSERT INTO tasks (task_id, message, content, owner, truck_id) "
+                "VALUES (%s, %s, %s, %s, %s) ON CONFLICT (task_id) DO NOTHING RETURNING seq",
+                (task.task_id, encode(task), task.content_key(), owner,
+                 task.truck_id)).fetchone()
         if inserted is not None:
             return None
         # the winner has committed (the insert waited for it): read it in one snapshot
@@ -335,9 +343,10 @@ class PostgresStore(TaskStore):
                              "insert but cannot be read")
         return found[0]
 
-    def record_status(self, status: TaskStatus, *, hauled: bool | None = None) -> None:
+    def record_status(self, status: TaskStatus, *, hauled: bool | None = None,
+                      fence: Fence | None = None) -> None:
         with self._transaction() as conn:
-            self._require_task(conn, status.task_id)
+            self._require_task(conn, status.task_id, fence)
             seq, = _one(conn.execute(
                 "INSERT INTO statuses (task_id, message) VALUES (%s, %s) RETURNING seq",
                 (status.task_id, encode(status))))
@@ -345,9 +354,9 @@ class PostgresStore(TaskStore):
                          "hauled = coalesce(%s, hauled) WHERE task_id = %s",
                          (status.status, seq, hauled, status.task_id))
 
-    def put_leg(self, task_id: str, leg: StoredLeg) -> None:
+    def put_leg(self, task_id: str, leg: StoredLeg, *, fence: Fence | None = None) -> None:
         with self._transaction() as conn:
-            self._require_task(conn, task_id)
+            self._require_task(conn, task_id, fence)
             replaced = conn.execute(_PUT_LEG_SQL, (
                 leg.route_id, task_id, leg.leg, leg.revision, leg.terrain_version, *leg.goal,
                 *leg.start, leg.profile, leg.eta_s, cells_blob(leg.cells), leg.message,
@@ -358,18 +367,21 @@ class PostgresStore(TaskStore):
                 raise ValueError(f"route {leg.route_id!r} is a leg of task {owner!r}, "
                                  f"not of {task_id!r}")
 
-    def leg_done(self, route_id: str) -> None:
+    def leg_done(self, route_id: str, *, fence: Fence | None = None) -> None:
         with self._transaction() as conn:
-            cur = conn.execute("UPDATE legs SET done = TRUE WHERE route_id = %s", (route_id,))
-            if cur.rowcount == 0:
+            row = conn.execute("SELECT task_id FROM legs WHERE route_id = %s",
+                               (route_id,)).fetchone()
+            if row is None:
                 raise KeyError(route_id)
+            self._require_task(conn, row[0], fence)
+            conn.execute("UPDATE legs SET done = TRUE WHERE route_id = %s", (route_id,))
 
     def task(self, task_id: str) -> StoredTask | None:
         found = self._read_tasks("t.task_id = %s", (task_id,))
         return found[0] if found else None
 
     def open_tasks(self) -> list[StoredTask]:
-        return self._read_tasks(_OPEN, ())
+        return self._read_tasks(OPEN, ())
 
     def history(self, task_id: str) -> list[TaskStatus]:
         with self._transaction(read_only=True) as conn:
@@ -401,6 +413,31 @@ class PostgresStore(TaskStore):
                                 (after_seq,)).fetchall()
             return terrain_updates_of_rows(rows)
 
+    # -- leases -----------------------------------------------------------------------------
+    def acquire_leases(self, holder: str, names: Iterable[str], ttl_s: float) -> dict[str, int]:
+        with self._transaction() as conn:
+            return leasing.acquire(conn, "%s", holder, names, ttl_s, _now(conn))
+
+    def renew_leases(self, holder: str, names: Collection[str], ttl_s: float) -> set[str]:
+        with self._transaction() as conn:
+            return leasing.renew(conn, "%s", holder, names, ttl_s, _now(conn))
+
+    def release_leases(self, holder: str, names: Collection[str]) -> None:
+        with self._transaction() as conn:
+            leasing.release(conn, "%s", holder, names)
+
+    def leases(self) -> list[Lease]:
+        with self._transaction(read_only=True) as conn:
+            return leasing.leases(conn, _now(conn))
+
+    def claim_tasks(self, to: str, *, trucks: Collection[str],
+                    departed: Collection[str]) -> list[StoredTask]:
+        with self._transaction() as conn:
+            ids = leasing.claim(conn, "%s", to, trucks=trucks, departed=departed)
+            if not ids:
+                return []
+            return self._tasks(conn, "t.task_id = ANY(%s)", (ids,))
+
     def close(self) -> None:
         with self._lock:
             conn, self._conn = self._conn, None
@@ -413,9 +450,12 @@ class PostgresStore(TaskStore):
             return self._tasks(conn, where, params)
 
     @staticmethod
-    def _require_task(conn: psycopg.Connection[Any], task_id: str) -> None:
-        if conn.execute("SELECT 1 FROM tasks WHERE task_id = %s",
-                        (task_id,)).fetchone() is None:
+    def _require_task(conn: psycopg.Connection[Any], task_id: str, fence: Fence | None) -> None:
+        """KeyError for an unknown task; with a fence, :func:`leasing.check_fence`."""
+        if fence is not None:
+            leasing.check_fence(conn, "%s", task_id, fence, _now(conn))
+        elif conn.execute("SELECT 1 FROM tasks WHERE task_id = %s",
+                          (task_id,)).fetchone() is None:
             raise KeyError(task_id)
 
     @staticmethod
@@ -424,6 +464,12 @@ class PostgresStore(TaskStore):
         """The tasks matching ``where`` (over ``tasks t``) with their legs, oldest first."""
         legs = conn.execute(_LEG_SQL.format(where=where), params).fetchall()
         return tasks_of_rows(conn.execute(_TASK_SQL.format(where=where), params), legs)
+
+
+def _now(conn: psycopg.Connection[Any]) -> float:
+    """The server's clock in seconds: leases need one clock for every host."""
+    now, = _one(conn.execute("SELECT extract(epoch FROM clock_timestamp())::float8"))
+    return float(now)
 
 
 def _one(cur: psycopg.Cursor[Any]) -> tuple[Any, ...]:

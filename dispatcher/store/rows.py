@@ -36,7 +36,8 @@ def blob_cells(blob: bytes) -> tuple[Cell, ...]:
 
 def tasks_of_rows(tasks: Iterable[Sequence[Any]],
                   legs: Iterable[Sequence[Any]]) -> list[StoredTask]:
-    """Stored tasks from rows ``(task_id, message, content, status, hauled)`` and their
+    """Stored tasks from rows ``(task_id, message, content, status, hauled, owner, epoch)``
+    and their
     legs' rows ``(task_id, route_id, leg, revision, version, goal_col, goal_row,
     start_col, start_row, profile, eta_s, cells, message, done)``, in the tasks' order."""
     by_task: dict[str, list[StoredLeg]] = {}
@@ -47,8 +48,8 @@ def tasks_of_rows(tasks: Iterable[Sequence[Any]],
             profile, eta_s, blob_cells(cells), bytes(message), bool(done)))
     return [StoredTask(decode(HaulTask, message), content,
                        None if status is None else decode(TaskStatus, status),
-                       bool(hauled), tuple(by_task.get(task_id, ())))
-            for task_id, message, content, status, hauled in tasks]
+                       bool(hauled), tuple(by_task.get(task_id, ())), owner, int(epoch))
+            for task_id, message, content, status, hauled, owner, epoch in tasks]
 
 
 def terrain_updates_of_rows(rows: Iterable[Sequence[Any]]) -> list[StoredTerrainUpdate]:

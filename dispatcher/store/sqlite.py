@@ -4,8 +4,9 @@ Messages (HaulTask, TaskStatus, TerrainUpdate) are kept as their wire JSON
 (:func:`dispatcher.protocol.encode`) and validated again with
 :func:`dispatcher.protocol.decode` when read; a route as the bytes that were
 sent. A leg's cells are a BLOB of little-endian int32 ``(col, row)`` pairs,
-start to goal: 8 bytes a cell. The schema is in ``_SCHEMA``; its version is
-the ``schema_version`` row of the ``meta`` table.
+start to goal: 8 bytes a cell. The schema is ``_SCHEMA`` then
+:data:`~dispatcher.store.leasing.MIGRATION_V2`; its version is the
+``schema_version`` row of the ``meta`` table.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import os
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Collection, Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -23,14 +24,18 @@ from typing import Any
 from pydantic import ValidationError
 
 from dispatcher.protocol import HaulTask, TaskStatus, TerrainUpdate, decode, encode
+from dispatcher.store import leasing
 from dispatcher.store.base import (
     LEGS,
+    Fence,
+    Lease,
     StoredLeg,
     StoredTask,
     StoredTerrainUpdate,
     StoreError,
     TaskStore,
 )
+from dispatcher.store.leasing import MIGRATION_V2, OPEN
 from dispatcher.store.rows import cells_blob, tasks_of_rows, terrain_updates_of_rows
 
 __all__ = ["BUSY_TIMEOUT_S", "SCHEMA_VERSION", "STORE_FILE", "SqliteStore", "open_store"]
@@ -39,11 +44,10 @@ log = logging.getLogger(__name__)
 
 STORE_FILE = "pitdispatch.sqlite3"
 """The store's file name inside the data directory (with ``-wal`` and ``-shm`` beside it)."""
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 BUSY_TIMEOUT_S = 5.0
 """How long a write waits for another connection's write transaction to end."""
 
-_OPEN = "t.status IS NULL OR t.status NOT IN ('done', 'failed')"  # word for word in the index
 _SCHEMA = (  # statements, one by one: executescript would commit the transaction first
     "CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
     """CREATE TABLE tasks (
@@ -55,7 +59,7 @@ _SCHEMA = (  # statements, one by one: executescript would commit the transactio
         last_status INTEGER REFERENCES statuses (seq),
         hauled INTEGER NOT NULL DEFAULT 0
     )""",
-    f"CREATE INDEX tasks_open ON tasks (seq) WHERE {_OPEN.replace('t.', '')}",
+    f"CREATE INDEX tasks_open ON tasks (seq) WHERE {OPEN.replace('t.', '')}",
     """CREATE TABLE statuses (
         seq INTEGER PRIMARY KEY,
         task_id TEXT NOT NULL REFERENCES tasks (task_id),
@@ -84,7 +88,8 @@ _SCHEMA = (  # statements, one by one: executescript would commit the transactio
         version_after TEXT NOT NULL
     )""",
 )
-_TASK_SQL = ("SELECT t.task_id, t.message, t.content, s.message, t.hauled FROM tasks t "
+_TASK_SQL = ("SELECT t.task_id, t.message, t.content, s.message, t.hauled, t.owner, "
+             "t.epoch FROM tasks t "
              "LEFT JOIN statuses s ON s.seq = t.last_status WHERE {where} ORDER BY t.seq")
 _LEG_SQL = ("SELECT l.task_id, l.route_id, l.leg, l.revision, l.terrain_version, l.goal_col, "
             "l.goal_row, l.start_col, l.start_row, l.profile, l.eta_s, l.cells, l.message, "
@@ -200,7 +205,7 @@ class SqliteStore(TaskStore):
             tables = {row[0] for row in conn.execute(
                 "SELECT name FROM sqlite_master WHERE type = 'table'")}
             if not tables:
-                for statement in _SCHEMA:
+                for statement in (*_SCHEMA, *MIGRATION_V2):
                     conn.execute(statement)
                 conn.execute("INSERT INTO meta VALUES ('schema_version', ?)",
                              (str(SCHEMA_VERSION),))
@@ -224,9 +229,12 @@ class SqliteStore(TaskStore):
         if version > SCHEMA_VERSION:
             raise StoreError(f"the store {self.path} has schema version {version}, newer than "
                              f"this pitdispatch's {SCHEMA_VERSION}; upgrade pitdispatch")
-        if version < SCHEMA_VERSION:
-            raise StoreError(f"the store {self.path} has schema version {version}, older than "
-                             f"{SCHEMA_VERSION}, and there is no migration for it")
+        if version == 1:  # leases came in schema 2: the tasks get an owner, an epoch, a truck
+            for statement in MIGRATION_V2:
+                conn.execute(statement)
+            conn.execute("UPDATE meta SET value = ? WHERE key = 'schema_version'",
+                         (str(SCHEMA_VERSION),))
+            log.info("migrated the store %s from schema 1 to %d", self.path, SCHEMA_VERSION)
 
     # -- transactions ------------------------------------------------------------------------
     @contextmanager
@@ -249,28 +257,29 @@ class SqliteStore(TaskStore):
                 raise StoreError(f"the store {self.path}: {exc}") from exc
 
     # -- tasks -----------------------------------------------------------------------------------
-    def add_task(self, task: HaulTask) -> StoredTask | None:
+    def add_task(self, task: HaulTask, owner: str | None = None) -> StoredTask | None:
         with self._transaction("BEGIN IMMEDIATE") as conn:
             cur = conn.execute(
-                "INSERT INTO tasks (task_id, message, content) VALUES (?, ?, ?) "
-                "ON CONFLICT (task_id) DO NOTHING",
-                (task.task_id, encode(task), task.content_key()))
+                "INSERT INTO tasks (task_id, message, content, owner, truck_id) "
+                "VALUES (?, ?, ?, ?, ?) ON CONFLICT (task_id) DO NOTHING",
+                (task.task_id, encode(task), task.content_key(), owner, task.truck_id))
             if cur.rowcount == 1:
                 return None
             return self._tasks(conn, "t.task_id = ?", (task.task_id,))[0]
 
-    def record_status(self, status: TaskStatus, *, hauled: bool | None = None) -> None:
+    def record_status(self, status: TaskStatus, *, hauled: bool | None = None,
+                      fence: Fence | None = None) -> None:
         with self._transaction("BEGIN IMMEDIATE") as conn:
-            self._require_task(conn, status.task_id)
+            self._require_task(conn, status.task_id, fence)
             seq = conn.execute("INSERT INTO statuses (task_id, message) VALUES (?, ?)",
                                (status.task_id, encode(status))).lastrowid
             conn.execute("UPDATE tasks SET status = ?, last_status = ?, "
                          "hauled = coalesce(?, hauled) WHERE task_id = ?",
                          (status.status, seq, hauled, status.task_id))
 
-    def put_leg(self, task_id: str, leg: StoredLeg) -> None:
+    def put_leg(self, task_id: str, leg: StoredLeg, *, fence: Fence | None = None) -> None:
         with self._transaction("BEGIN IMMEDIATE") as conn:
-            self._require_task(conn, task_id)
+            self._require_task(conn, task_id, fence)
             row = conn.execute("SELECT task_id FROM legs WHERE route_id = ?",
                                (leg.route_id,)).fetchone()
             if row is not None and row[0] != task_id:
@@ -290,11 +299,14 @@ class SqliteStore(TaskStore):
                  *leg.start, leg.profile, leg.eta_s, cells_blob(leg.cells), leg.message,
                  leg.done))
 
-    def leg_done(self, route_id: str) -> None:
+    def leg_done(self, route_id: str, *, fence: Fence | None = None) -> None:
         with self._transaction("BEGIN IMMEDIATE") as conn:
-            cur = conn.execute("UPDATE legs SET done = 1 WHERE route_id = ?", (route_id,))
-            if cur.rowcount == 0:
+            row = conn.execute("SELECT task_id FROM legs WHERE route_id = ?",
+                               (route_id,)).fetchone()
+            if row is None:
                 raise KeyError(route_id)
+            self._require_task(conn, row[0], fence)
+            conn.execute("UPDATE legs SET done = 1 WHERE route_id = ?", (route_id,))
 
     def task(self, task_id: str) -> StoredTask | None:
         with self._transaction("BEGIN") as conn:
@@ -303,7 +315,7 @@ class SqliteStore(TaskStore):
 
     def open_tasks(self) -> list[StoredTask]:
         with self._transaction("BEGIN") as conn:
-            return self._tasks(conn, _OPEN, ())
+            return self._tasks(conn, OPEN, ())
 
     def history(self, task_id: str) -> list[TaskStatus]:
         with self._transaction("BEGIN") as conn:
@@ -332,6 +344,31 @@ class SqliteStore(TaskStore):
                                 (after_seq,)).fetchall()
             return terrain_updates_of_rows(rows)
 
+    # -- leases -----------------------------------------------------------------------------
+    def acquire_leases(self, holder: str, names: Iterable[str], ttl_s: float) -> dict[str, int]:
+        with self._transaction("BEGIN IMMEDIATE") as conn:
+            return leasing.acquire(conn, "?", holder, names, ttl_s, time.time())
+
+    def renew_leases(self, holder: str, names: Collection[str], ttl_s: float) -> set[str]:
+        with self._transaction("BEGIN IMMEDIATE") as conn:
+            return leasing.renew(conn, "?", holder, names, ttl_s, time.time())
+
+    def release_leases(self, holder: str, names: Collection[str]) -> None:
+        with self._transaction("BEGIN IMMEDIATE") as conn:
+            leasing.release(conn, "?", holder, names)
+
+    def leases(self) -> list[Lease]:
+        with self._transaction("BEGIN") as conn:
+            return leasing.leases(conn, time.time())
+
+    def claim_tasks(self, to: str, *, trucks: Collection[str],
+                    departed: Collection[str]) -> list[StoredTask]:
+        with self._transaction("BEGIN IMMEDIATE") as conn:
+            ids = leasing.claim(conn, "?", to, trucks=trucks, departed=departed)
+            if not ids:
+                return []
+            return self._tasks(conn, f"t.task_id IN ({', '.join('?' * len(ids))})", tuple(ids))
+
     def close(self) -> None:
         with self._lock:
             conn, self._conn = self._conn, None
@@ -340,8 +377,12 @@ class SqliteStore(TaskStore):
 
     # -- helpers -----------------------------------------------------------------------------
     @staticmethod
-    def _require_task(conn: sqlite3.Connection, task_id: str) -> None:
-        if conn.execute("SELECT 1 FROM tasks WHERE task_id = ?", (task_id,)).fetchone() is None:
+    def _require_task(conn: sqlite3.Connection, task_id: str, fence: Fence | None) -> None:
+        """KeyError for an unknown task; with a fence, :func:`leasing.check_fence`."""
+        if fence is not None:
+            leasing.check_fence(conn, "?", task_id, fence, time.time())
+        elif conn.execute("SELECT 1 FROM tasks WHERE task_id = ?",
+                          (task_id,)).fetchone() is None:
             raise KeyError(task_id)
 
     @staticmethod

@@ -240,7 +240,7 @@ def test_open_tasks_read_only_open_rows(sqlite_store: SqliteStore) -> None:
     conn = sqlite3.connect(sqlite_store.path)
     try:
         for sql in (store_sqlite._TASK_SQL, store_sqlite._LEG_SQL):
-            plan = conn.execute("EXPLAIN QUERY PLAN " + sql.format(where=store_sqlite._OPEN))
+            plan = conn.execute("EXPLAIN QUERY PLAN " + sql.format(where=store_sqlite.OPEN))
             details = [row[3] for row in plan]
             assert any("USING INDEX tasks_open" in d for d in details), details
             assert not any(d.startswith("SCAN l") for d in details), details
@@ -549,6 +549,6 @@ def test_postgres_open_tasks_read_only_open_rows(pg_cluster: PgCluster) -> None:
         for sql, lookup in ((store_postgres._TASK_SQL, "statuses_pkey"),
                             (store_postgres._LEG_SQL, "legs_task")):
             plan = "\n".join(row[0] for row in conn.execute(
-                "EXPLAIN " + sql.format(where=store_postgres._OPEN)))
+                "EXPLAIN " + sql.format(where=store_postgres.OPEN)))
             assert "using tasks_open on tasks t" in plan and "Seq Scan" not in plan, plan
             assert lookup in plan, plan
