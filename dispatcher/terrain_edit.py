@@ -26,7 +26,8 @@ anything is returned; the terrain is unchanged)::
 
     OutOfBounds (planner.errors)   a region lies entirely off the grid
     BadRequest (dispatcher.errors)       a polygon on the grid contains no cell centre;
-                                   an elevation would not be finite
+                                   an elevation would not be finite, or would lie
+                                   beyond ±MAX_ELEVATION_M (100 km)
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from numpy.typing import NDArray
 
 from dispatcher.errors import BadRequest
 from dispatcher.protocol import Region, TerrainOp, TerrainUpdate
+from dispatcher.protocol.messages import MAX_ELEVATION_M
 from planner.errors import OutOfBounds
 from planner.terrain import Terrain
 
@@ -90,7 +92,7 @@ def apply_update(terrain: Terrain, update: TerrainUpdate) -> TerrainEdit:
         A region lies entirely off the grid; ``field`` is ``ops.<i>.region``.
     dispatcher.errors.BadRequest
         A polygon contains no cell centre, or an op makes an elevation
-        non-finite; ``field`` names the op.
+        non-finite or puts it beyond ``±MAX_ELEVATION_M``; ``field`` names the op.
 
     >>> from dispatcher.protocol import TerrainUpdate
     >>> t = Terrain(np.zeros((3, 4)))
@@ -128,6 +130,10 @@ def _apply(op: TerrainOp, i: int, z: NDArray[np.float64], blocked: NDArray[np.bo
         if not np.isfinite(new).all():
             raise BadRequest(f"ops[{i}] ({op.op} {dz:g} m) would make elevations non-finite",
                              field=f"ops.{i}.z_m")
+        if new.size and float(np.abs(new).max()) > MAX_ELEVATION_M:
+            # finite but absurd: height differences between such cells overflow in the search
+            raise BadRequest(f"ops[{i}] ({op.op} {dz:g} m) would put elevations beyond "
+                             f"±{MAX_ELEVATION_M:g} m", field=f"ops.{i}.z_m")
         z[mask] = new
 
 

@@ -5,6 +5,17 @@ component publishes carries a :class:`Header` (sender id, per-sender
 increasing ``seq``, UTC timestamp). On what clients send (RouteRequest,
 HaulTask, TerrainUpdate) the header is optional. Units are in field names.
 No numpy types: only plain ints, floats, strings and tuples.
+
+Every number the dispatcher decodes is finite and bounded (the ``MAX_*``
+constants below, generous beyond any real mine; a terrain op's ``z_m`` is
+bounded by what it makes of a cell, when it is applied): a value past them is
+garbage, refused when the message is decoded (a ``ValidationError``, so
+``bad_request``), instead of failing later, deep in the service, as
+``internal`` (an int past 64 bits handed to the search kernel, a point so far
+off that dividing it by the cell size overflows). Values inside the bounds
+but off the site's grid stay valid messages: the grid answers them
+``out_of_bounds``. The dispatcher's own outputs (Route, Metrics) are not
+bounded beyond being finite.
 """
 
 from __future__ import annotations
@@ -50,10 +61,46 @@ __all__ = [
 SCHEMA_VERSION: Literal[1] = 1
 ALGORITHMS = ("astar", "bidirectional", "improved", "exact")
 
+# -- numeric limits: generous, documented, each the bound of one kind of number ----------
+MAX_WORLD_M = 1e8
+"""World ``x``, ``y`` in metres, at most this far from 0 either way: the projected
+coordinates of any place on Earth fit (UTM northings reach 10,000 km), with room."""
+MAX_CELL_INDEX = 10_000_000
+"""Cell columns and rows (a point's cell, a rect, a polygon's vertices), at most this far
+from 0 either way: a mine is a few tens of km across; 10 M cells are 1,000 km of 0.1 m cells."""
+MAX_ELEVATION_M = 1e5
+"""Elevations (a truck's ``z``; what a terrain update makes of a cell), at most 100 km from
+0 either way: the Earth's surface lies within 11 km of sea level."""
+MAX_SPEED_MPS = 100.0
+"""A truck's speed, at most 360 km/h: a haul truck tops out near 20 m/s."""
+MAX_PAYLOAD_T = 1000.0
+"""A load, at most 1000 t: the largest haul trucks carry about 450 t."""
+MAX_DURATION_S = 1e8
+"""A leg's or a task's time, at most about three years: a leg across a mine takes minutes."""
+MAX_LENGTH_M = 1e7
+"""A leg's length, at most 10,000 km: a leg across a mine is a few km."""
+MAX_EXPANSIONS = 1_000_000_000
+"""A request's search budget, at most a billion expansions: the site's default is twice the
+cells of its grid, and a billion runs far past any plan timeout. (The search kernel takes a
+64-bit budget: one past 2**63 failed there, as ``internal``.)"""
+MAX_COUNTER = 2**63 - 1
+"""Sequence numbers and revisions, at most a signed 64-bit integer; each grows by one."""
+
 Id = Annotated[str, StringConstraints(pattern=ID_PATTERN)]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Fraction = Annotated[float, Field(ge=0, le=1, allow_inf_nan=False)]
+WorldM = Annotated[float, Field(ge=-MAX_WORLD_M, le=MAX_WORLD_M, allow_inf_nan=False)]
+CellIndex = Annotated[int, Field(ge=-MAX_CELL_INDEX, le=MAX_CELL_INDEX)]
+CellCoord = Annotated[float, Field(ge=-MAX_CELL_INDEX, le=MAX_CELL_INDEX, allow_inf_nan=False)]
+ElevationM = Annotated[float, Field(ge=-MAX_ELEVATION_M, le=MAX_ELEVATION_M,
+                                    allow_inf_nan=False)]
+SpeedMps = Annotated[float, Field(ge=0, le=MAX_SPEED_MPS, allow_inf_nan=False)]
+PayloadT = Annotated[float, Field(ge=0, le=MAX_PAYLOAD_T, allow_inf_nan=False)]
+DurationS = Annotated[float, Field(ge=0, le=MAX_DURATION_S, allow_inf_nan=False)]
+LengthM = Annotated[float, Field(ge=0, le=MAX_LENGTH_M, allow_inf_nan=False)]
+Seq = Annotated[int, Field(ge=0, le=MAX_COUNTER)]
+Revision = Annotated[int, Field(ge=1, le=MAX_COUNTER)]
 
 
 class Message(BaseModel):
@@ -70,13 +117,16 @@ class Header(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     sender: Id
-    seq: int = Field(ge=0)
+    seq: Seq
     stamp: AwareDatetime
 
     @field_validator("stamp")
     @classmethod
     def _utc(cls, v: datetime) -> datetime:
-        return v.astimezone(UTC)
+        try:
+            return v.astimezone(UTC)
+        except OverflowError:  # year 1 or 9999 with an offset; pydantic wraps only ValueError
+            raise ValueError(f"stamp {v.isoformat()} is out of range in UTC") from None
 
 
 # -- points -------------------------------------------------------------------
@@ -87,9 +137,9 @@ class Point(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
     location: Id | None = None
-    x: Finite | None = None
-    y: Finite | None = None
-    cell: tuple[int, int] | None = None
+    x: WorldM | None = None
+    y: WorldM | None = None
+    cell: tuple[CellIndex, CellIndex] | None = None
 
     @model_validator(mode="after")
     def _one_form(self) -> Point:
@@ -118,7 +168,7 @@ class RouteRequest(Message):
     algorithm: Literal["astar", "bidirectional", "improved", "exact"] | None = None
     alpha: Fraction | Literal["dynamic"] | None = None
     heuristic: Literal["eq7", "elevation"] | None = None
-    max_expansions: int | None = Field(default=None, gt=0)
+    max_expansions: int | None = Field(default=None, gt=0, le=MAX_EXPANSIONS)
     timeout_s: float | None = Field(default=None, gt=0, le=3600, allow_inf_nan=False)
 
 
@@ -164,7 +214,7 @@ class HaulTask(Message):
     origin: Point
     destination: Point
     truck_id: Id | None = None
-    payload_t: NonNegative = 0.0
+    payload_t: PayloadT = 0.0
     priority: int = Field(default=0, ge=0, le=100)
 
     def content_key(self) -> str:
@@ -183,7 +233,7 @@ class TaskStatus(Message):
     status: TaskState
     truck_id: Id | None = None
     route_ids: tuple[Id, ...] = ()
-    eta_s: NonNegative | None = None
+    eta_s: DurationS | None = None
     error: Error | None = None
 
     @model_validator(mode="after")
@@ -202,16 +252,16 @@ class TruckState(Message):
 
     header: Header
     truck_id: Id
-    x: Finite
-    y: Finite
-    z: Finite = 0.0
-    speed_mps: NonNegative = 0.0
+    x: WorldM
+    y: WorldM
+    z: ElevationM = 0.0
+    speed_mps: SpeedMps = 0.0
     status: TruckStatus = "idle"
     loaded: bool = False
-    payload_t: NonNegative = 0.0
+    payload_t: PayloadT = 0.0
     task_id: Id | None = None
     route_id: Id | None = None
-    revision: int | None = Field(default=None, ge=1)
+    revision: Revision | None = None
     progress: Fraction = 0.0
 
     def done_with(self, task_id: str) -> bool:
@@ -233,13 +283,13 @@ class TripReport(Message):
     header: Header
     truck_id: Id
     route_id: Id
-    revision: int = Field(ge=1)
+    revision: Revision
     task_id: Id | None = None
     leg: Leg | None = None
     loaded: bool
-    planned_eta_s: NonNegative
-    travel_time_s: NonNegative
-    length_m: NonNegative
+    planned_eta_s: DurationS
+    travel_time_s: DurationS
+    length_m: LengthM
 
 
 # -- terrain updates -------------------------------------------------------------------
@@ -259,8 +309,8 @@ class Region(BaseModel):
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
-    rect: tuple[int, int, int, int] | None = None
-    polygon: tuple[tuple[Finite, Finite], ...] | None = Field(
+    rect: tuple[CellIndex, CellIndex, CellIndex, CellIndex] | None = None
+    polygon: tuple[tuple[CellCoord, CellCoord], ...] | None = Field(
         default=None, max_length=MAX_POLYGON_VERTICES)
 
     @model_validator(mode="after")
@@ -277,7 +327,12 @@ class Region(BaseModel):
 
 
 class TerrainOp(BaseModel):
-    """One change: ``block``, ``unblock``, ``set_z`` (to ``z_m``) or ``add_z`` (by ``z_m``)."""
+    """One change: ``block``, ``unblock``, ``set_z`` (to ``z_m``) or ``add_z`` (by ``z_m``).
+
+    ``z_m`` is only required to be finite here: what an op makes of a cell
+    (``add_z`` depends on the cell) is held to :data:`MAX_ELEVATION_M` when
+    the update is applied (:func:`dispatcher.terrain_edit.apply_update`).
+    """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
     op: Literal["block", "unblock", "set_z", "add_z"]
