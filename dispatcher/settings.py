@@ -163,6 +163,11 @@ class ServiceSettings(BaseSettings):
         default=30.0, gt=0, allow_inf_nan=False,
         description="a task whose truck has been offline this long is taken off it: an "
                     "unnamed one goes to another truck, a named one fails")
+    lease_ttl_s: float = Field(
+        default=5.0, ge=0.5, le=600, allow_inf_nan=False,
+        description="with a store: how long a dispatcher's leases (its membership, its "
+                    "trucks) last unrenewed; survivors take over a dead one's trucks and open "
+                    "tasks after it (renewed every ttl / 4)")
     request_timeout_s: float = Field(
         default=10.0, gt=0, allow_inf_nan=False,
         description="a route request still queued this long (or past its own timeout_s) is "

@@ -185,6 +185,9 @@ class Route(Message):
     task_id: Id | None = None
     truck_id: Id | None = None
     leg: Leg | None = None
+    epoch: Revision | None = None
+    """A task leg's fencing epoch (up by one each time another dispatcher, or this one
+    after a restart, takes the task over); a truck may ignore a lower one than it has seen."""
     terrain_version: str
     algorithm: str
     profile: str
@@ -235,6 +238,9 @@ class TaskStatus(Message):
     route_ids: tuple[Id, ...] = ()
     eta_s: DurationS | None = None
     error: Error | None = None
+    epoch: Revision | None = None
+    """The task's fencing epoch in the dispatchers' store (None without one): the
+    status with the higher epoch is the one that stands."""
 
     @model_validator(mode="after")
     def _error_iff_failed(self) -> TaskStatus:

@@ -88,11 +88,12 @@ def stamp_json(stamp: datetime) -> str:
 def route_json(*, sender: str, seq: int, stamp: datetime, route_id: str, revision: int,
                terrain_version: str, planned: bytes, cache_hit: bool,
                request_id: str | None = None, task_id: str | None = None,
-               truck_id: str | None = None, leg: str | None = None) -> bytes:
+               truck_id: str | None = None, leg: str | None = None,
+               epoch: int | None = None) -> bytes:
     """The JSON of a Route: these fields around its :func:`planned_part`.
 
     A route request's reply has ``route_id = "rq-<request_id>"`` and revision 1;
-    a task leg's names the task, truck and leg.
+    a task leg's names the task, truck and leg, and with a store its fencing epoch.
 
     >>> from types import SimpleNamespace as NS
     >>> r = NS(algorithm="astar", profile="loaded", optimal=True, waypoints=((0.0, 0.0, 1.0),),
@@ -106,7 +107,7 @@ def route_json(*, sender: str, seq: int, stamp: datetime, route_id: str, revisio
     """
     ids = "".join(f'"{name}":"{value}",' for name, value in (
         ("request_id", request_id), ("task_id", task_id), ("truck_id", truck_id), ("leg", leg))
-        if value is not None)
+        if value is not None) + (f'"epoch":{int(epoch)},' if epoch is not None else "")
     head = (f'{{"schema_version":1,"header":{{"sender":"{sender}","seq":{seq},'
             f'"stamp":"{stamp_json(stamp)}"}},"route_id":"{route_id}","revision":{revision},'
             f'{ids}"terrain_version":"{terrain_version}",')
@@ -115,7 +116,7 @@ def route_json(*, sender: str, seq: int, stamp: datetime, route_id: str, revisio
 
 
 _HEAD = ("schema_version", "header", "route_id", "revision", "request_id", "task_id",
-         "truck_id", "leg")
+         "truck_id", "leg", "epoch")
 _RouteHead = create_model(  # the per-message fields of a Route, as Route declares them
     "_RouteHead", __config__=ConfigDict(frozen=True, extra="forbid"),
     **{name: (Route.model_fields[name].annotation, Route.model_fields[name])  # type: ignore[call-overload]

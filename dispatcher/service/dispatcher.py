@@ -9,6 +9,8 @@ Rooms (docs/ARCHITECTURE.md):
   control thread, which is the one place that publishes routes and statuses;
   it carries out :mod:`~dispatcher.service.assign` (which truck) and
   :mod:`~dispatcher.service.ownership` (which dispatcher);
+- :mod:`~dispatcher.service.leases`: with a store, this dispatcher's leases,
+  renewed on a thread of their own, each round's view posted to the control thread;
 - :mod:`~dispatcher.service.terrain`: versions and swaps, on the control thread;
 - this module: wiring, the control loop, the metrics thread.
 
@@ -33,12 +35,13 @@ from dispatcher.metrics import DispatcherMetrics
 from dispatcher.pool import PlannerPool
 from dispatcher.protocol import Error, ErrorCode, Keys, TerrainUpdate, decode, encode
 from dispatcher.route_cache import RouteCache
+from dispatcher.service.leases import LeaseKeeper
 from dispatcher.service.planning import Headers, Planning
 from dispatcher.service.routes import RouteDesk
 from dispatcher.service.tasks import TaskBook
 from dispatcher.service.terrain import TerrainVersions, swap_in
 from dispatcher.site import Site
-from dispatcher.store import StoreError, TaskStore
+from dispatcher.store import Fenced, StoreError, TaskStore
 from dispatcher.transport import Bus, Closeable, Query
 
 __all__ = ["Dispatcher"]
@@ -76,6 +79,9 @@ class Dispatcher:
     truck_silence_s
         A task whose truck's liveliness token has been gone this long is taken off
         it (see :meth:`~dispatcher.service.tasks.TaskBook.on_tick`).
+    lease_ttl_s
+        With a store: how long this dispatcher's leases last unrenewed
+        (:mod:`dispatcher.service.leases`).
     request_timeout_s
         A route request still queued this long after it came (or past its own
         ``timeout_s``) is answered ``timeout`` without a search.
@@ -93,7 +99,7 @@ class Dispatcher:
                  plan_timeout_s: float = 2.0, metrics_interval_s: float = 1.0,
                  clock: Callable[[], datetime] = utc_now, store: TaskStore | None = None,
                  finished_tasks_kept: int = 1000, request_timeout_s: float = 10.0,
-                 truck_silence_s: float = 30.0) -> None:
+                 truck_silence_s: float = 30.0, lease_ttl_s: float = 5.0) -> None:
         self.site = site
         self.bus = bus
         self.pool = pool
@@ -112,10 +118,13 @@ class Dispatcher:
         self.routes = RouteDesk(planning=self.planning, terrains=self.terrains, cache=cache,
                                 metrics=metrics, keys=keys, headers=self.headers,
                                 retry=lambda q, t0: self._post("retry_plan", (q, t0)))
+        self.leases = (LeaseKeeper(store, dispatcher_id, [t.truck_id for t in site.fleet],
+                                   ttl_s=lease_ttl_s, post=lambda v: self._post("leases", (v,)))
+                       if store is not None else None)
         self.book = TaskBook(dispatcher_id=dispatcher_id, bus=bus, keys=keys,
                              planning=self.planning, terrains=self.terrains, cache=cache,
                              metrics=metrics, headers=self.headers, post=self._post,
-                             store=store, finished_kept=finished_tasks_kept,
+                             store=store, leases=self.leases, finished_kept=finished_tasks_kept,
                              truck_silence_s=truck_silence_s)
         self._inbox: queue.SimpleQueue[tuple[str, tuple[Any, ...]] | None] = queue.SimpleQueue()
         self._handles: list[Closeable] = []
@@ -127,8 +136,10 @@ class Dispatcher:
         """Catch up with the store, declare everything on the bus, start the threads.
 
         With a store, the terrain edit log is replayed first (so no request is
-        answered on an older version than the newest stored edit), and the open
-        tasks are taken up again on the control thread before any message.
+        answered on an older version than the newest stored edit), then this
+        dispatcher joins through its leases: the first lease view, with the open
+        tasks it claims (its own after a restart, a departed one's), is the
+        first thing the control thread handles, before any message.
         """
         k = self.keys
         self._replay_terrain()
@@ -138,7 +149,8 @@ class Dispatcher:
                                           daemon=True)]
         for t in self._threads:
             t.start()
-        self._post("resume", ())  # before any subscription: the first thing handled
+        if self.leases is not None:
+            self.leases.start()  # its first view is posted before any subscription
 
         def post(kind: str) -> Callable[..., None]:
             return lambda *args: self._post(kind, args)
@@ -182,6 +194,8 @@ class Dispatcher:
         self._stopping.set()
         for t in self._threads:
             t.join(timeout=max(0.1, deadline - time.monotonic()))
+        if self.leases is not None:  # given up: a survivor takes the trucks and tasks at once
+            self.leases.stop()
         log.info("dispatcher %s stopped", self.dispatcher_id)
 
     # -- the control thread ------------------------------------------------------------------
@@ -194,7 +208,7 @@ class Dispatcher:
             "task": b.on_task, "state": b.on_state, "trip": b.on_trip, "status": b.on_status,
             "truck_alive": b.on_truck_alive, "dispatcher_alive": b.on_dispatcher_alive,
             "planned": b.on_planned, "candidates": b.on_candidates,
-            "terrain": self._on_terrain, "resume": b.resume, "tick": b.on_tick,
+            "terrain": self._on_terrain, "leases": b.on_leases, "tick": b.on_tick,
             "retry_plan": lambda query, t0: self.routes.on_query(query, t0, retried=True),
         }
         while True:
@@ -204,6 +218,8 @@ class Dispatcher:
             kind, args = item
             try:
                 handlers[kind](*args)
+            except Fenced as exc:  # a task or a truck became another dispatcher's
+                b.on_fenced(exc)
             except Exception as exc:
                 err = to_error(exc, context=f"control {kind}")
                 self.metrics.request(kind, err.code.value)

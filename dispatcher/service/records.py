@@ -3,8 +3,8 @@
 Owned by the control thread (:mod:`dispatcher.service.tasks`). A leg's
 ``message`` is the Route last published for it; with a store, every change
 to a record is written there before it is published
-(:mod:`dispatcher.store`), and :func:`resumed` rebuilds the records of the
-open tasks after a restart.
+(:mod:`dispatcher.store`), and :func:`resumed_task` rebuilds the record of an
+open task claimed after a restart or a takeover.
 """
 
 from __future__ import annotations
@@ -50,6 +50,7 @@ class TaskRecord:
     hauled: bool = False  # the haul leg's TripReport came: done once the truck is idle again
     last_status: TaskStatus | None = None  # the latest published
     loaded_seen: bool = False  # its truck reported itself loaded on it
+    epoch: int = 1  # its fencing epoch in the store (up by one each time it is claimed)
 
 
 @dataclass(eq=False)
@@ -93,7 +94,7 @@ def resumed_task(stored: StoredTask, profile_for: Callable[[str, bool], VehicleP
                      truck_id=status.truck_id if status is not None else None,
                      error=status.error if status is not None else None,
                      eta_s=status.eta_s if status is not None else None)
-    rec.last_status = status
+    rec.last_status, rec.epoch = status, stored.epoch
     for s in stored.legs:
         assert rec.truck_id is not None, f"task {stored.task.task_id}: legs without a truck"
         rec.legs.append(Leg(s.route_id, stored.task.task_id, rec.truck_id, s.leg, s.goal,

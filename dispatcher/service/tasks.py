@@ -8,9 +8,14 @@ planned before either is published. A terrain update re-plans the legs it
 touches (:meth:`TaskBook.replan_crossing`); a re-planned leg keeps its
 ``route_id`` with the next ``revision``.
 
-Who handles what with several dispatchers is :mod:`dispatcher.service.ownership`;
-which truck gets an unnamed task is :mod:`dispatcher.service.assign`. Both
-are pure; this module carries their decisions out.
+Who handles what with several dispatchers is :mod:`dispatcher.service.ownership`
+(kept up to date in :mod:`dispatcher.service.peers`: with a store, through the
+leases of :mod:`dispatcher.service.leases`); which truck gets an unnamed task
+is :mod:`dispatcher.service.assign`. Both are pure; this module carries their
+decisions out. With a store every write for a task is fenced
+(:class:`~dispatcher.store.Fence`): a task another dispatcher has claimed, or a
+truck whose lease this one has lost, raises :class:`~dispatcher.store.Fenced`
+before anything is published, and :meth:`TaskBook.on_fenced` lets the task go.
 
 Task legs are looked up in the route cache before they are planned (a shift
 repeats the same few legs), so a leg can be published without a search.
@@ -37,6 +42,7 @@ from dispatcher.protocol import (
     ErrorCode,
     HaulTask,
     Keys,
+    Route,
     TaskState,
     TaskStatus,
     TripReport,
@@ -48,12 +54,13 @@ from dispatcher.protocol import (
 from dispatcher.protocol.route_body import planned_part, route_json
 from dispatcher.route_cache import CacheKey, RouteCache
 from dispatcher.service import assign
-from dispatcher.service.ownership import task_owner, truck_owner
+from dispatcher.service.leases import LeaseKeeper, LeaseView
+from dispatcher.service.peers import Peers
 from dispatcher.service.planning import Headers, Planning
 from dispatcher.service.points import cell_of_point
 from dispatcher.service.records import Leg, TaskRecord, TruckRecord, resumed_task, stored_leg
 from dispatcher.service.terrain import TerrainVersions, crosses
-from dispatcher.store import StoredTask, TaskStore
+from dispatcher.store import Fence, Fenced, StoredTask, TaskStore
 from dispatcher.transport import Bus
 from planner import Cell, Terrain
 
@@ -76,7 +83,8 @@ class TaskBook:
     def __init__(self, *, dispatcher_id: str, bus: Bus, keys: Keys, planning: Planning,
                  terrains: TerrainVersions, cache: RouteCache, metrics: DispatcherMetrics,
                  headers: Headers, post: Post, store: TaskStore | None = None,
-                 finished_kept: int = 1000, truck_silence_s: float = 30.0) -> None:
+                 leases: LeaseKeeper | None = None, finished_kept: int = 1000,
+                 truck_silence_s: float = 30.0) -> None:
         self.me = dispatcher_id
         self.bus = bus
         self.keys = keys
@@ -88,16 +96,18 @@ class TaskBook:
         self.headers = headers
         self.post = post
         self.store = store
+        self.leases = leases
         self.finished_kept = finished_kept
         self.truck_silence_s = truck_silence_s
         self._finished: deque[str] = deque()  # done or failed, oldest first (see _retire)
         self._tasks: dict[str, TaskRecord] = {}
         self._pending: list[str] = []  # tasks waiting for a free truck, oldest first
         self._trucks = {t.truck_id: TruckRecord(t.truck_id, t.start) for t in self.site.fleet}
-        self._dispatchers: set[str] = {dispatcher_id}
+        self.peers = Peers(dispatcher_id, self._trucks, leased=leases is not None)
         self._foreign_tasks: dict[str, str] = {}  # task id -> the other dispatcher holding it
         self._planning_legs: dict[CacheKey, list[Leg]] = {}  # legs waiting for one plan
-        self._resume_on_state: dict[str, str] = {}  # truck -> accepted task to plan once it reports
+        # truck -> a named task, accepted, planned once the truck is this one's and has reported
+        self._waiting: dict[str, str] = {}
 
     # -- what the metrics read --------------------------------------------------------------
     def trucks_alive(self) -> int:
@@ -114,47 +124,121 @@ class TaskBook:
 
     # -- ownership ------------------------------------------------------------------------
     def _owns_truck(self, truck_id: str) -> bool:
-        return truck_owner(truck_id, self._dispatchers) == self.me
+        return self.peers.owns_truck(truck_id)
 
     def answers_unknown(self, key_id: str) -> bool:
         """Whether this dispatcher is the one to say a task id is unknown (any thread)."""
-        return task_owner(key_id, None, self._trucks, set(self._dispatchers)) == self.me
+        return self.peers.handles_task(key_id, None)
 
-    # -- after a restart ------------------------------------------------------------------
-    def resume(self) -> None:
-        """Take up the store's open tasks again, as they were last written.
+    def _fence(self, rec: TaskRecord) -> Fence | None:
+        """The fence of every store write for ``rec`` (None without leases)."""
+        return Fence(self.me, rec.epoch, rec.truck_id) if self.leases is not None else None
 
-        Only this dispatcher's own tasks (the sender of their latest status): on a
-        store shared with others, theirs are theirs (taking over a departed
-        one's needs leases, not built yet). A task with both legs published has
-        its truck again; its status and
-        routes are published once more when the truck's token is seen (same
-        route ids and revisions: a truck that has them ignores them). A named
-        task not yet planned is planned once its truck reports where it is; an
-        unnamed one waits for a free truck.
+    def on_leases(self, view: LeaseView) -> None:
+        """A lease round's outcome: let go of lost trucks, take up claimed tasks, give up
+        the free trucks another member prefers.
+
+        After a (re)join, every open task held before is let go first (another
+        dispatcher may have claimed it meanwhile); the claimed tasks are then
+        this one's again, at their new epochs. A claimed task with both legs
+        published has its truck again; its status and routes go out once more
+        when the truck's token is seen (same route ids and revisions: a truck
+        that has them ignores them). A named task not yet planned is planned
+        once its truck is this one's and has reported where it is; an unnamed
+        one waits for a free truck.
         """
-        if self.store is None:
+        lost = self.peers.on_view(view)
+        for rec in list(self._tasks.values()):
+            if rec.status in ("accepted", *_LIVE) and (
+                    view.joined or (rec.truck_id or rec.task.truck_id) in lost):
+                self._let_go(rec, "its truck's lease is lost" if not view.joined
+                             else "this dispatcher joined again")
+        for stored in view.claimed:
+            self._adopt(stored)
+        busy = {t.truck_id for t in self._trucks.values()
+                if t.task_id or t.foreign_task} | set(self._waiting)
+        given = self.peers.give(busy)
+        if given and self.leases is not None:
+            log.info("trucks %s given up to the dispatchers that prefer them", sorted(given))
+            self.leases.give_up(given)
+        for truck_id in list(self._waiting):
+            self._start_waiting(self._trucks[truck_id])
+        self.dispatch_pending()
+
+    def _adopt(self, stored: StoredTask) -> None:
+        """Take up a task claimed in the store, as it was last written (see on_leases)."""
+        known = self._tasks.get(stored.task.task_id)
+        if known is not None and known.status not in ("done", "failed"):
+            known.epoch = stored.epoch  # already held (a named task waiting for its lease)
             return
-        for stored in self.store.open_tasks():
-            if stored.status is not None and stored.status.header.sender != self.me:
-                continue  # another dispatcher's (a shared store): not taken over, as before
-            rec = resumed_task(stored, lambda t, loaded: self.site.profile_for(t, loaded=loaded))
-            task_id = rec.task.task_id
-            self._tasks[task_id] = rec
-            truck = self._trucks.get(rec.truck_id or rec.task.truck_id or "")
-            if rec.status in _LIVE and truck is not None and rec.legs \
-                    and all(leg.revision for leg in rec.legs):
-                truck.task_id = task_id  # its status and routes go out when the truck is seen
-                rec.status = "assigned" if rec.status == "planned" else rec.status
-            elif rec.task.truck_id is None:
-                rec.status, rec.truck_id, rec.legs = "accepted", None, []
-                self._pending.append(task_id)
-            elif truck is not None:
-                rec.status, rec.truck_id, rec.legs = "accepted", None, []
-                truck.task_id = task_id  # reserved: planned once the truck reports
-                self._resume_on_state[truck.truck_id] = task_id
-            log.info("task %s resumed (%s, truck %s)", task_id, rec.status,
-                     rec.truck_id or rec.task.truck_id or "none yet")
+        rec = resumed_task(stored, lambda t, loaded: self.site.profile_for(t, loaded=loaded))
+        task_id = rec.task.task_id
+        self._tasks[task_id] = rec
+        truck = self._trucks.get(rec.truck_id or rec.task.truck_id or "")
+        if rec.status in _LIVE and truck is not None and rec.legs \
+                and all(leg.revision for leg in rec.legs):
+            truck.task_id = task_id  # its status and routes go out when the truck is seen
+            rec.status = "assigned" if rec.status == "planned" else rec.status
+            for leg in rec.legs:
+                self._reissue(leg, rec.epoch)
+            if truck.alive:
+                self._send_again(truck)
+        elif rec.task.truck_id is None or truck is None:
+            rec.status, rec.truck_id, rec.legs = "accepted", None, []
+            self._pending.append(task_id)
+        else:
+            rec.status, rec.truck_id, rec.legs = "accepted", None, []
+            truck.task_id = task_id  # reserved: planned once the truck is ours and reports
+            self._waiting[truck.truck_id] = task_id
+        log.info("task %s taken up (%s, truck %s, epoch %d)", task_id, rec.status,
+                 rec.truck_id or rec.task.truck_id or "none yet", rec.epoch)
+
+    def _reissue(self, leg: Leg, epoch: int) -> None:
+        """The leg's route as this dispatcher sends it now: the same route and revision
+        under a new header and the task's new epoch."""
+        route = decode(Route, leg.message)
+        sender, seq, stamp = self.headers.next_fields()
+        leg.message = route_json(
+            sender=sender, seq=seq, stamp=stamp, route_id=leg.route_id, revision=leg.revision,
+            task_id=leg.task_id, truck_id=leg.truck_id, leg=leg.leg,
+            terrain_version=leg.terrain_version, planned=planned_part(route),
+            cache_hit=route.cache_hit, epoch=epoch if self.leases is not None else None)
+
+    def _let_go(self, rec: TaskRecord, why: str) -> None:
+        """Forget an open task without publishing anything: it is another's now."""
+        log.warning("task %s let go: %s", rec.task.task_id, why)
+        self._release_truck(rec)
+        truck = self._trucks.get(rec.task.truck_id or "")
+        if truck is not None and self._waiting.get(truck.truck_id) == rec.task.task_id:
+            del self._waiting[truck.truck_id]
+            if truck.task_id == rec.task.task_id:
+                truck.task_id = None
+        if rec.task.task_id in self._pending:
+            self._pending.remove(rec.task.task_id)
+        del self._tasks[rec.task.task_id]
+
+    def on_fenced(self, exc: Fenced) -> None:
+        """A store write was refused (the task was claimed, or a truck's lease lost)."""
+        rec = self._tasks.get(exc.task_id)
+        self.metrics.request("task", "fenced")
+        if rec is not None:
+            self._let_go(rec, str(exc))
+        if self.leases is not None:
+            self.leases.wake()
+
+    def _start_waiting(self, truck: TruckRecord) -> None:
+        """Plan the named task waiting for ``truck`` once the truck is ours and has reported."""
+        task_id = self._waiting.get(truck.truck_id)
+        if task_id is None or not self._owns_truck(truck.truck_id) or truck.state is None:
+            return
+        del self._waiting[truck.truck_id]
+        rec = self._tasks.get(task_id)
+        if rec is None or rec.status != "accepted":
+            return
+        try:
+            self._assign(rec, truck)
+        except Exception as exc:
+            self._fail(rec, to_error(exc, context=f"task {task_id}"))
 
     # -- haul tasks -----------------------------------------------------------------------
     def on_task(self, key: str, payload: bytes) -> None:
@@ -169,11 +253,9 @@ class TaskBook:
         except (ValidationError, BadRequest, ValueError) as exc:
             task, problem = None, exc
         if key_id not in self._tasks:  # the dispatcher holding a task answers its repeats
-            owner = task_owner(key_id, task.truck_id if task else None, self._trucks,
-                               self._dispatchers)
-            if owner != self.me:
+            if not self.peers.handles_task(key_id, task.truck_id if task else None):
                 return
-            if self._foreign_tasks.get(key_id) in self._dispatchers:
+            if self._foreign_tasks.get(key_id) in self.peers.members:
                 return  # another alive dispatcher holds it (taken before a membership change)
         try:
             check_id(key_id, "task_id")
@@ -187,7 +269,7 @@ class TaskBook:
             return
         known: TaskRecord | StoredTask | None = self._tasks.get(task.task_id)
         if known is None and self.store is not None:
-            known = self.store.add_task(task)  # None: new, and now stored
+            known = self.store.add_task(task, owner=self.me)  # None: new, and now stored
         if known is not None:  # a repeat: in memory, or finished before a restart
             if known.content == task.content_key():
                 self.metrics.request("task", "repeat")
@@ -215,6 +297,10 @@ class TaskBook:
             if busy is not None or truck.offline:
                 why = f"busy with task {busy}" if busy else "offline"
                 raise Conflict(f"truck {truck.truck_id} is {why}", field="truck_id")
+            if not self._owns_truck(truck.truck_id):  # its lease is on its way to this one
+                truck.task_id = task.task_id
+                self._waiting[truck.truck_id] = task.task_id
+                return
             self._assign(rec, truck)
         except Exception as exc:
             self._fail(rec, to_error(exc, context=f"task {task.task_id}"))
@@ -356,9 +442,10 @@ class TaskBook:
         leg.message = route_json(
             sender=sender, seq=seq, stamp=stamp, route_id=leg.route_id, revision=leg.revision,
             task_id=leg.task_id, truck_id=leg.truck_id, leg=leg.leg,
-            terrain_version=terrain.version, planned=outcome.planned_json, cache_hit=cached)
+            terrain_version=terrain.version, planned=outcome.planned_json, cache_hit=cached,
+            epoch=rec.epoch if self.leases is not None else None)
         if self.store is not None:
-            self.store.put_leg(leg.task_id, stored_leg(leg))
+            self.store.put_leg(leg.task_id, stored_leg(leg), fence=self._fence(rec))
         self.terrains.hold(terrain)
         if leg.revision > 1:
             self._publish_route(leg)
@@ -404,12 +491,8 @@ class TaskBook:
             self._publish_status(rec)
         if rec is not None and rec.truck_id == state.truck_id and state.loaded:
             rec.loaded_seen = True  # it has its load: once empty and idle again, it dumped
-        waiting = self._resume_on_state.pop(truck.truck_id, None)
-        if waiting is not None and self._tasks[waiting].status == "accepted":
-            try:
-                self._assign(self._tasks[waiting], truck)
-            except Exception as exc:
-                self._fail(self._tasks[waiting], to_error(exc, context=f"task {waiting}"))
+        if truck.truck_id in self._waiting:
+            self._start_waiting(truck)
             return
         mine = self._tasks.get(truck.task_id) if truck.task_id else None
         if mine is not None and _past_the_load(mine) and state.done_with(mine.task.task_id):
@@ -427,7 +510,7 @@ class TaskBook:
             if leg.route_id == trip.route_id and not leg.done:
                 leg.done = True
                 if self.store is not None:
-                    self.store.leg_done(leg.route_id)
+                    self.store.leg_done(leg.route_id, fence=self._fence(rec))
         if trip.leg == "haul" and rec.status not in ("failed", "done"):
             rec.hauled = True  # at the dump: done once the truck reports it has dumped
             truck = self._trucks[trip.truck_id]
@@ -513,16 +596,18 @@ class TaskBook:
             self.dispatch_pending()
 
     def on_dispatcher_alive(self, key: str, alive: bool) -> None:
+        """A dispatcher's token came or went. With leases this goes to the lease keeper
+        (the lease decides; see :mod:`dispatcher.service.leases`); without, the trucks
+        are shared out again at once."""
         other = key.rsplit("/", 1)[-1]
-        before = sorted(self._dispatchers)
-        if alive:
-            self._dispatchers.add(other)
-        elif other != self.me:
-            self._dispatchers.discard(other)
-        if sorted(self._dispatchers) == before:
+        if not self.peers.on_alive(other, alive):
+            return
+        if self.leases is not None:
+            if other != self.me:
+                self.leases.note_alive(other, alive)
             return
         log.info("dispatchers alive: %s; this one owns %d trucks",
-                 ", ".join(sorted(self._dispatchers)), sum(map(self._owns_truck, self._trucks)))
+                 ", ".join(sorted(self.peers.alive)), sum(map(self._owns_truck, self._trucks)))
         # tell a newcomer (or a new owner) which trucks this one keeps busy
         for rec in self._tasks.values():
             if rec.status in ("assigned", "in_progress"):
@@ -616,9 +701,10 @@ class TaskBook:
         status = TaskStatus(header=self.headers.next(), task_id=rec.task.task_id,
                             status=rec.status, truck_id=rec.truck_id,
                             route_ids=tuple(leg.route_id for leg in rec.legs if leg.revision),
-                            eta_s=rec.eta_s, error=rec.error)
+                            eta_s=rec.eta_s, error=rec.error,
+                            epoch=rec.epoch if self.leases is not None else None)
         if self.store is not None:  # written before it is published
-            self.store.record_status(status)
+            self.store.record_status(status, fence=self._fence(rec))
         rec.last_status = status
         self.bus.put(self.keys.task_status(rec.task.task_id), encode(status))
 

@@ -54,11 +54,11 @@ class Fenced(Exception):
 
 @dataclass(frozen=True)
 class Fence:
-    """Who writes a task: its ``owner`` at ``epoch``, for ``truck_id`` (None: on no truck).
+    """Who writes a task: its ``owner`` at ``epoch``, for ``truck_id`` (None: no truck yet).
 
     A write with a fence goes ahead only while the task is ``owner``'s at
     ``epoch`` and ``owner`` holds ``truck_id``'s lease (:mod:`dispatcher.store.leasing`);
-    it also records the task as on ``truck_id``.
+    it also records the task as on ``truck_id`` (None: on the truck it names, if any).
     """
 
     owner: str

@@ -5,7 +5,8 @@ says a dispatcher is a member of the site, ``truck:<id>`` which dispatcher
 may give that truck work. A lease is taken when it is free, expired, or
 already the taker's; its ``epoch`` goes up each time it changes holder. A
 task row carries its ``owner`` (the dispatcher that may write it), its
-``epoch`` (up by one at each claim) and the truck it is on.
+``epoch`` (up by one at each claim) and the truck it is on: the one its last
+fenced write named, else the one the task names.
 
 A fenced write (:class:`~dispatcher.store.base.Fence`) checks, in its own
 transaction, that the task is still the writer's at the writer's epoch and,
@@ -37,6 +38,7 @@ MIGRATION_V2 = (
     "ALTER TABLE tasks ADD COLUMN owner TEXT",           # NULL: a task from before leases
     "ALTER TABLE tasks ADD COLUMN epoch BIGINT NOT NULL DEFAULT 1",
     "ALTER TABLE tasks ADD COLUMN truck_id TEXT",        # the truck it is on, if any
+    "ALTER TABLE tasks ADD COLUMN named_truck TEXT",     # the truck the task names, if any
     """CREATE TABLE leases (
         name TEXT PRIMARY KEY,           -- dispatcher:<id> or truck:<id>
         holder TEXT NOT NULL,
@@ -129,8 +131,8 @@ def check_fence(conn: Conn, ph: str, task_id: str, fence: Fence, now: float) -> 
             who = "nobody" if held is None else held[0]
             raise Fenced(task_id, f"truck {fence.truck_id}'s lease is {who}'s, not "
                                   f"{fence.owner}'s")
-    conn.execute(sql("UPDATE tasks SET owner = %s, truck_id = %s WHERE task_id = %s", ph),
-                 (fence.owner, fence.truck_id, task_id))
+    conn.execute(sql("UPDATE tasks SET owner = %s, truck_id = coalesce(%s, named_truck) "
+                     "WHERE task_id = %s", ph), (fence.owner, fence.truck_id, task_id))
 
 
 def claim(conn: Conn, ph: str, to: str, *, trucks: Collection[str],

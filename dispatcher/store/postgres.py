@@ -330,9 +330,9 @@ class PostgresStore(TaskStore):
     def add_task(self, task: HaulTask, owner: str | None = None) -> StoredTask | None:
         with self._transaction() as conn:
             inserted = conn.execute(
-                "INSERT INTO tasks (task_id, message, content, owner, truck_id) "
-                "VALUES (%s, %s, %s, %s, %s) ON CONFLICT (task_id) DO NOTHING RETURNING seq",
-                (task.task_id, encode(task), task.content_key(), owner,
+                "INSERT INTO tasks (task_id, message, content, owner, truck_id, named_truck) "
+                "VALUES (%s, %s, %s, %s, %s, %s) ON CONFLICT (task_id) DO NOTHING RETURNING seq",
+                (task.task_id, encode(task), task.content_key(), owner, task.truck_id,
                  task.truck_id)).fetchone()
         if inserted is not None:
             return None

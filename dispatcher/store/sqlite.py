@@ -260,9 +260,10 @@ class SqliteStore(TaskStore):
     def add_task(self, task: HaulTask, owner: str | None = None) -> StoredTask | None:
         with self._transaction("BEGIN IMMEDIATE") as conn:
             cur = conn.execute(
-                "INSERT INTO tasks (task_id, message, content, owner, truck_id) "
-                "VALUES (?, ?, ?, ?, ?) ON CONFLICT (task_id) DO NOTHING",
-                (task.task_id, encode(task), task.content_key(), owner, task.truck_id))
+                "INSERT INTO tasks (task_id, message, content, owner, truck_id, named_truck) "
+                "VALUES (?, ?, ?, ?, ?, ?) ON CONFLICT (task_id) DO NOTHING",
+                (task.task_id, encode(task), task.content_key(), owner, task.truck_id,
+                 task.truck_id))
             if cur.rowcount == 1:
                 return None
             return self._tasks(conn, "t.task_id = ?", (task.task_id,))[0]

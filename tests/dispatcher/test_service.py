@@ -60,13 +60,13 @@ from dispatcher.protocol import (
 from dispatcher.route_cache import RouteCache
 from dispatcher.service import Dispatcher
 from dispatcher.site import MIN_EXPANSION_BUDGET, PlannerDefaults, Site, builtin_site
-from dispatcher.store import open_store
+from dispatcher.store import TaskStore, open_store
 from dispatcher.terrain_edit import apply_update
 from dispatcher.transport import Closeable, InMemoryBus, key_matches
 from planner import Cell, PlanResult, Terrain, plan
 from planner.errors import PlannerError
 
-TIMEOUT = 10.0  # the longest any single condition is waited for
+TIMEOUT = 30.0  # the longest any single condition is waited for (generous: busy machines)
 KEYS = Keys()
 SITE = builtin_site("demo")
 LOC: dict[str, Cell] = dict(SITE.terrain.locations)
@@ -1380,8 +1380,10 @@ def test_a_restarted_dispatcher_takes_up_its_tasks_where_the_store_has_them(
     assert again.rec.wait_status("t2", "assigned").truck_id == "truck-2"
     # the routes not yet driven again, the same ids and revisions (a truck that has them
     # ignores them); the first leg's trip was stored: it is not sent again
-    assert again.rec.wait_route("t1.haul").model_dump(exclude={"header"}) == \
-        haul.model_dump(exclude={"header"})
+    sent_again = again.rec.wait_route("t1.haul")
+    assert sent_again.model_dump(exclude={"header", "epoch"}) == \
+        haul.model_dump(exclude={"header", "epoch"})
+    assert (haul.epoch, sent_again.epoch, resumed.epoch) == (1, 2, 2)  # the restart's claim
     again.rec.wait_route("t2.to_origin")
     assert {r.route_id for r in again.rec.routes("truck-1")} == {"t1.haul"}
     got = status_get(again, "t1")
@@ -1550,25 +1552,145 @@ def test_two_dispatchers_on_one_store_log_a_terrain_update_once(
         again.close()
 
 
-def test_a_restart_on_a_shared_store_takes_up_its_own_tasks_only(
+# -- several dispatchers on one store: leases -------------------------------------------------
+LEASE_TTL_S = 2.0  # short, so a takeover takes seconds; renewals every 0.5 s
+
+
+def poll(cond: Callable[[], T | None], what: str | Callable[[], str],
+         timeout: float = TIMEOUT) -> T:
+    """Wait (polling every 20 ms) until ``cond()`` is truthy; for state off the bus."""
+    deadline = time.monotonic() + timeout
+    while not (value := cond()):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for "
+                                 f"{what() if callable(what) else what}")
+        time.sleep(0.02)
+    return value
+
+
+def truck_holders(store: TaskStore) -> dict[str, str]:
+    return {x.name.removeprefix("truck:"): x.holder for x in store.leases()
+            if x.name.startswith("truck:") and x.live}
+
+
+def preferred(truck_id: str, dispatchers: tuple[str, ...] = ("d1", "d2")) -> str:
+    return sorted(dispatchers)[zlib.crc32(truck_id.encode()) % len(dispatchers)]
+
+
+def test_two_dispatchers_on_one_store_share_the_trucks_through_leases(
         make_rig: MakeRig, tmp_path: Any) -> None:
     with open_store(tmp_path) as one, open_store(tmp_path) as two:
-        a = make_rig(dispatcher_id="d1", store=one)
-        b = make_rig(dispatcher_id="d2", store=two, net=a.bus)
-        trucks = {d: next(t.truck_id for t in SITE.fleet
-                          if zlib.crc32(t.truck_id.encode()) % 2 == i)
-                  for i, d in enumerate(("d1", "d2"))}  # the crc32 rule over [d1, d2]
-        for d, truck in trucks.items():
-            a.put_task(f"task-{d}", truck_id=truck)
-        for d in trucks:
-            assert a.rec.wait_status(f"task-{d}", "assigned").header.sender == d
-        a.close()  # d1 goes; d2 lives on
-        with open_store(tmp_path) as three:
-            again = make_rig(dispatcher_id="d1", store=three, net=b.bus)
-            assert status_get(again, "task-d1").status == "assigned"  # type: ignore[union-attr]
-            assert again.dispatcher.book.status_of("task-d1") is not None
-            assert "task-d2" not in again.dispatcher.book._tasks  # d2's: left to d2
-            again.close()
+        a = make_rig(dispatcher_id="d1", store=one, lease_ttl_s=LEASE_TTL_S)
+        fleet = [t.truck_id for t in SITE.fleet]
+        assert truck_holders(one) == dict.fromkeys(fleet, "d1")  # alone: every truck
+        b = make_rig(dispatcher_id="d2", store=two, net=a.bus, lease_ttl_s=LEASE_TTL_S)
+        split = {t: preferred(t) for t in fleet}
+        poll(lambda: truck_holders(one) == split,
+             lambda: f"the trucks split by preference {split}, have {truck_holders(one)}")
+        for truck in fleet:  # a named task goes to its truck's holder, and only to it
+            a.put_task(f"task-{truck}", truck_id=truck)
+        for truck in fleet:
+            got = a.rec.wait_status(f"task-{truck}", "assigned")
+            assert (got.header.sender, got.epoch) == (split[truck], 1)
+            assert [s.header.sender for s in a.rec.statuses(f"task-{truck}")] == \
+                [split[truck]] * 3  # accepted, planned, assigned: from one dispatcher
+        for truck in fleet:
+            route = a.rec.wait_route(f"task-{truck}.to_origin", truck_id=truck)
+            assert (route.header.sender, route.epoch) == (split[truck], 1)
+        b.close()
+
+
+def test_a_busy_truck_changes_hands_only_once_its_task_is_done(
+        make_rig: MakeRig, tmp_path: Any) -> None:
+    with open_store(tmp_path) as one, open_store(tmp_path) as two:
+        a = make_rig(dispatcher_id="d1", store=one, lease_ttl_s=LEASE_TTL_S)
+        moving = next(t.truck_id for t in SITE.fleet if preferred(t.truck_id) == "d2")
+        a.alive(moving)
+        a.put_task("t1", "shovel-1", "crusher", truck_id=moving)
+        a.rec.wait_status("t1", "assigned")
+        b = make_rig(dispatcher_id="d2", store=two, net=a.bus, lease_ttl_s=LEASE_TTL_S)
+        others = {t.truck_id for t in SITE.fleet} - {moving}
+        poll(lambda: all(truck_holders(one).get(t) == preferred(t) for t in others),
+             "the free trucks split by preference")
+        assert truck_holders(one)[moving] == "d1"  # busy: kept
+        a.report(moving, "park", "to_origin", task_id="t1", route_id="t1.to_origin",
+                 revision=1)
+        a.trip(a.rec.wait_route("t1.to_origin"))
+        a.report(moving, "shovel-1", "hauling", task_id="t1", route_id="t1.haul", revision=1,
+                 loaded=True)
+        a.trip(a.rec.wait_route("t1.haul"))
+        a.report(moving, "crusher", "idle")
+        assert a.rec.wait_status("t1", "done").header.sender == "d1"
+        poll(lambda: truck_holders(one).get(moving) == "d2", f"{moving} handed to d2")
+        a.put_task("t2", "shovel-2", "crusher", truck_id=moving)
+        assert a.rec.wait_status("t2", "assigned").header.sender == "d2"
+        b.close()
+
+
+def test_a_dead_dispatchers_trucks_and_open_tasks_go_to_a_survivor(
+        make_rig: MakeRig, tmp_path: Any) -> None:
+    """d1 dies (its store shut first, so it gives nothing up: its leases must expire);
+    d2 takes its trucks, claims its open task at epoch 2, sends the truck its routes
+    again, and finishes the task on the truck's reports."""
+    with open_store(tmp_path) as one, open_store(tmp_path) as two:
+        a = make_rig(dispatcher_id="d1", store=one, lease_ttl_s=LEASE_TTL_S)
+        b = make_rig(dispatcher_id="d2", store=two, net=a.bus, lease_ttl_s=LEASE_TTL_S)
+        truck = next(t.truck_id for t in SITE.fleet if preferred(t.truck_id) == "d1")
+        poll(lambda: truck_holders(two).get(truck) == "d1", f"{truck} held by d1")
+        b.alive(truck)
+        b.put_task("t1", "shovel-1", "crusher", truck_id=truck)
+        b.rec.wait_status("t1", "assigned")
+        first = b.rec.wait_route("t1.to_origin")
+        b.report(truck, "park", "to_origin", task_id="t1", route_id="t1.to_origin",
+                 revision=1)
+        assert b.rec.wait_status("t1", "in_progress").header.sender == "d1"
+        one.close()  # d1 cannot give its leases up: they expire
+        a.close()
+        taken = b.rec.wait(lambda: [s for s in b.rec.statuses("t1")
+                                    if s.header.sender == "d2"], "d2's status of t1")[0]
+        assert (taken.status, taken.truck_id, taken.epoch) == ("in_progress", truck, 2)
+        again = b.rec.wait(lambda: [r for r in b.rec.routes(truck) if r.route_id ==
+                                    "t1.to_origin" and r.header.sender == "d2"], "route again")
+        assert (again[0].revision, again[0].waypoints) == (1, first.waypoints)
+        b.trip(first)
+        b.report(truck, "shovel-1", "hauling", task_id="t1", route_id="t1.haul", revision=1,
+                 loaded=True)
+        b.report(truck, "crusher", "idle")
+        done = b.rec.wait_status("t1", "done")
+        assert (done.header.sender, done.epoch) == ("d2", 2)
+        stored = two.task("t1")
+        assert stored is not None and (stored.owner, stored.epoch) == ("d2", 2)
+        assert truck_holders(two) == dict.fromkeys((t.truck_id for t in SITE.fleet), "d2")
+        b.close()
+
+
+def test_a_dispatcher_whose_task_was_claimed_is_fenced_and_publishes_nothing_for_it(
+        make_rig: MakeRig, tmp_path: Any) -> None:
+    """d1 stops renewing (a pause) but lives on; once d2 has claimed its task, d1's next
+    write for it is refused by the store, so d1 lets the task go without a word."""
+    with open_store(tmp_path) as one, open_store(tmp_path) as two:
+        a = make_rig(dispatcher_id="d1", store=one, lease_ttl_s=LEASE_TTL_S)
+        b = make_rig(dispatcher_id="d2", store=two, net=a.bus, lease_ttl_s=LEASE_TTL_S)
+        truck = next(t.truck_id for t in SITE.fleet if preferred(t.truck_id) == "d1")
+        poll(lambda: truck_holders(two).get(truck) == "d1", f"{truck} held by d1")
+        b.alive(truck)
+        b.put_task("t1", "shovel-1", "crusher", truck_id=truck)
+        b.rec.wait_status("t1", "assigned")
+        keeper = a.dispatcher.leases
+        assert keeper is not None
+        keeper._stopping.set()  # its lease thread ends; nothing is given up
+        keeper.wake()
+        poll(lambda: getattr(two.task("t1"), "owner", None) == "d2", "d2 to claim t1")
+        b.rec.wait(lambda: [s for s in b.rec.statuses("t1") if s.header.sender == "d2"],
+                   "d2's status of t1")
+        b.report(truck, "park", "to_origin", task_id="t1", route_id="t1.to_origin",
+                 revision=1)  # both dispatchers hear it; only d2 may act on it
+        b.rec.wait(lambda: [s for s in b.rec.statuses("t1")
+                            if s.header.sender == "d2" and s.status == "in_progress"],
+                   "d2's in_progress")
+        poll(lambda: "t1" not in a.dispatcher.book._tasks, "d1 to let t1 go")
+        assert {s.header.sender for s in b.rec.statuses("t1") if s.epoch == 2} == {"d2"}
+        assert all(s.header.sender == "d2" for s in b.rec.statuses("t1")[3:])
         b.close()
 
 

@@ -801,8 +801,11 @@ def test_kill_9_then_a_restart_on_the_same_store_resumes_the_task(tmp_path: Path
             items = routes.wait_for(lambda i: len(i) == 4, wait_s, "its routes again")
             before = [decode(Route, p) for _, p in items[:2]]
             after = [decode(Route, p) for _, p in items[2:]]
-            assert [r.model_dump(exclude={"header"}) for r in after] == \
-                [r.model_dump(exclude={"header"}) for r in before]
+            assert [r.model_dump(exclude={"header", "epoch"}) for r in after] == \
+                [r.model_dump(exclude={"header", "epoch"}) for r in before]
+            # the same routes and revisions, under the epoch of the restart's claim
+            assert [(r.epoch, q.epoch) for r, q in zip(before, after, strict=True)] == \
+                [(1, 2), (1, 2)]
             got = one_reply(bus.get(KEYS.task_status("t1"), b"", timeout_s=GET_S))
             assert got.ok and decode(TaskStatus, got.payload).status == "assigned"
             bus.put(KEYS.task("t1"), task)  # the same task id again: not planned again
