@@ -17,6 +17,20 @@ not depend on wall speed.
 Every random draw comes from one seeded ``numpy.random.Generator``, drawn in
 event order: the same seed and the same dispatcher answers give the same
 report, number for number.
+
+A truck drives any task whose two legs it is sent, as a real truck would, also
+one this mine control did not issue (a *foreign* task: an operator's unnamed
+HaulTask the dispatcher gave to a sim truck). It loads at the known shovel
+nearest to where the ``to_origin`` leg ends and dumps at the known dump
+nearest to where the haul ends (see :meth:`Simulation.station_near`), and its
+load is recorded apart (``SimResult.foreign``), not in the feeds' tonnes. The
+sim does not wait for a foreign task's ``done``: it does not track the task,
+and in virtual time an outstanding wait would hold the clock. Such a run is
+not reproducible (when the dispatcher hands the task over depends on wall
+time). In named mode the sim's own task for a truck the dispatcher is handing
+a foreign task is refused ``conflict`` (a failed task); the virtual clock then
+waits up to :data:`FOREIGN_HOLD_S` for the foreign routes, and the truck's
+next own task is issued when it is free again.
 """
 
 from __future__ import annotations
@@ -35,6 +49,7 @@ import simpy
 import simpy.rt
 
 from dispatcher.protocol import (
+    ErrorCode,
     HaulTask,
     Header,
     Point,
@@ -64,6 +79,12 @@ or no ``done``) after which mine control sends it again: a task id is idempotent
 repeat either reaches a dispatcher that lost it (a put during its restart) or makes it
 publish the task's latest status again (a ``done`` sent while this session was cut off)."""
 
+FOREIGN_HOLD_S = 2.0
+"""Wall seconds the virtual clock waits for the routes of a task this mine control did not
+issue, once the dispatcher refused an own task for a truck the sim has idle as busy
+(``conflict``): it is handing the truck a foreign task. Without routes by then the clock
+goes on (the truck may be held by a task of an earlier run: see docs/FLEET_SIM.md)."""
+
 EPOCH = datetime(2026, 1, 1, tzinfo=UTC)
 """Default wall-clock stamp of sim time 0 (headers carry ``start_time + now``)."""
 
@@ -83,6 +104,9 @@ class _Station:
     def __init__(self, env: simpy.Environment, spec: StationSpec) -> None:
         self.spec = spec
         self.resource = simpy.Resource(env, capacity=1)
+
+
+Kind = Literal["shovel", "dump"]
 
 
 class _Truck:
@@ -142,9 +166,10 @@ class _Truck:
         legs[route.leg] = route
         if fresh and len(legs) == 2:
             self.ready.append(route.task_id)
-            self.sim.routes_arrived(route.task_id, self.id)
+            self.sim.routes_arrived(route.task_id, self.id, legs)
             if self.wake is not None and not self.wake.triggered:
                 self.wake.succeed()
+                self.sim.trucks_waiting -= 1
 
     # -- state ------------------------------------------------------------------------
     def state(self) -> TruckState:
@@ -169,6 +194,11 @@ class _Truck:
         self.status, self.status_since = status, now
         self.sim.link.publish_state(self.state())
 
+    @property
+    def awaiting_work(self) -> bool:
+        """Idle and waiting for a task with both legs (parked trucks too)."""
+        return self.wake is not None and not self.ready
+
     def time_in_status(self, until: float) -> dict[str, float]:
         """Sim seconds spent in each status from 0 to ``until`` (the open interval closed)."""
         out = dict(self.status_s)
@@ -181,33 +211,63 @@ class _Truck:
         while True:
             while not self.ready:
                 self.wake = env.event()
+                sim.trucks_waiting += 1  # until on_route wakes it
                 yield self.wake
             self.wake = None
             task_id = self.ready.pop(0)
             legs = self.legs.pop(task_id)
             info = sim.tasks.get(task_id)
             if info is None:
-                log.warning("truck %s: task %s is not one this mine control issued; ignored",
-                            self.id, task_id)
+                yield from self._foreign(task_id, legs)
                 continue
-            self.task_id = task_id
-            shovel = sim.stations_for(info.feed.shovel, "shovel")
-            dump = sim.stations_for(info.feed.destination, "dump")
-            depart = env.now
-            empty_s = yield from self._drive(legs["to_origin"].route_id, loaded=False)
-            q_shovel, load_s = yield from self._serve(shovel, "loading")
-            self.loaded = True
-            haul_s = yield from self._drive(legs["haul"].route_id, loaded=True)
-            q_dump, dump_s = yield from self._serve(dump, "dumping")
-            self.loaded = False
-            sim.dumps.append(DumpRecord(self.id, task_id, info.feed.shovel, info.feed.destination,
-                                        self.spec.payload_t, env.now, q_shovel, load_s, q_dump,
-                                        dump_s, depart, empty_s, haul_s))
+            rec = yield from self._cycle(task_id, legs, info)
+            sim.dumps.append(rec)
             sim.control_delivered(info, self.spec.payload_t)
-            self.task_id = None
             self.set_status("idle")
             yield sim.task_done(task_id)
             sim.truck_free(self)
+
+    def _foreign(self, task_id: str, legs: dict[str, Route]) -> Any:
+        """Drive a task this mine control did not issue; record it apart; no ``done`` awaited.
+
+        The dispatcher sees the same states and TripReports as for an own task,
+        so it marks the task done on the idle state published at the end.
+        """
+        log.info("truck %s: task %s is not one this mine control issued; driving it "
+                 "(foreign task)", self.id, task_id)
+        rec = yield from self._cycle(task_id, legs, None)
+        self.sim.foreign.append(rec)
+        self.set_status("idle")
+        self.sim.foreign_done(self)
+
+    def _cycle(self, task_id: str, legs: dict[str, Route], info: _TaskInfo | None) -> Any:
+        """Drive to the origin, queue and load, haul, queue and dump; return the DumpRecord.
+
+        The stations are the feed's for an own task (``info``), else the nearest
+        known ones to where each leg ends, chosen on arrival.
+        """
+        env = self.sim.env
+        self.task_id = task_id
+        depart = env.now
+        empty_s = yield from self._drive(legs["to_origin"].route_id, loaded=False)
+        shovel = self._station(info, "shovel")
+        q_shovel, load_s = yield from self._serve(shovel, "loading")
+        self.loaded = True
+        haul_s = yield from self._drive(legs["haul"].route_id, loaded=True)
+        dump = self._station(info, "dump")
+        q_dump, dump_s = yield from self._serve(dump, "dumping")
+        self.loaded = False
+        self.task_id = None
+        names = ((info.feed.shovel, info.feed.destination) if info is not None
+                 else (shovel.spec.name, dump.spec.name))
+        return DumpRecord(self.id, task_id, *names, self.spec.payload_t, env.now, q_shovel,
+                          load_s, q_dump, dump_s, depart, empty_s, haul_s)
+
+    def _station(self, info: _TaskInfo | None, kind: Kind) -> _Station:
+        if info is None:
+            return self.sim.station_near(self.pos, kind, self.id, self.task_id)
+        return self.sim.stations_for(info.feed.shovel if kind == "shovel"
+                                     else info.feed.destination, kind)
 
     def _serve(self, station: _Station, status: TruckStatus) -> Any:
         """Queue at ``station`` (one truck at a time), be served; return (queue_s, service_s)."""
@@ -313,11 +373,19 @@ class Simulation:
         self.tasks: dict[str, _TaskInfo] = {}
         self.trips: list[TripRecord] = []
         self.dumps: list[DumpRecord] = []
+        self.foreign: list[DumpRecord] = []  # loads of tasks this mine control did not issue
+        # where stations are (world m), learnt from own tasks' routes: kind -> name -> point
+        self._station_points: dict[Kind, dict[str, tuple[float, float, float]]] = {
+            "shovel": {}, "dump": {}}
         self.services: list[ServiceRecord] = []
         self._paths: dict[tuple[Any, Any, bool], list[Any]] = {}
         self._legs: dict[tuple[tuple[tuple[float, float, float], ...],
                                tuple[float, float, float], VehicleProfile], LegTimes] = {}
         self.failed_tasks = 0
+        self._retries: dict[str, int] = {}  # truck -> retries of failed own tasks scheduled
+        self._holds: dict[str, float] = {}  # truck -> wall deadline for foreign routes to it
+        self.trucks_waiting = 0  # trucks idle and waiting for a task with both legs
+        self._held_in_vain: set[str] = set()  # trucks whose last hold ended without routes
         self._awaiting_routes: set[str] = set()
         self._heard: dict[str, float] = {}  # outstanding task -> wall time it was last heard of
         self._done_events: dict[str, simpy.Event] = {}
@@ -371,11 +439,46 @@ class Simulation:
         else:
             entry[1] += 1
 
-    def stations_for(self, name: str, kind: Literal["shovel", "dump"]) -> _Station:
+    def stations_for(self, name: str, kind: Kind) -> _Station:
         st = self.stations.get(name)
         if st is None:
             st = self.stations[name] = _Station(self.env, self.plan.station(name, kind))
         return st
+
+    def station_near(self, point: tuple[float, float, float], kind: Kind, truck_id: str,
+                     task_id: str | None) -> _Station:
+        """The known station of ``kind`` horizontally nearest to ``point`` (for a foreign task).
+
+        Notes
+        -----
+        A station's place is learnt from this mine control's own tasks: where
+        their ``to_origin`` legs (shovels) and hauls (dumps) end, from the
+        first routes received. So only the plan's feeds' stations can be
+        known, and only once a task for them has been routed. There is no
+        distance limit: a foreign load far from every shovel still queues at
+        the nearest one. With no station of that kind known, the truck is
+        served at once (a station of its own, ``(no shovel)`` or ``(no dump)``:
+        no queue) in the plan's default time for that kind (a shovel's
+        ``ceil(payload / 40) * 30 s``, 60 s at a dump), said in a log line.
+        """
+        known = self._station_points[kind]
+        if not known:
+            spec = self.plan.station(f"(no {kind})", kind)
+            log.warning("truck %s: task %s: no %s station known near (%.1f, %.1f); served "
+                        "with no queue in the default time", truck_id, task_id, kind,
+                        point[0], point[1])
+            return _Station(self.env, spec)
+        name = min(known, key=lambda n: (known[n][0] - point[0]) ** 2
+                   + (known[n][1] - point[1]) ** 2)
+        return self.stations_for(name, kind)
+
+    def _learn_stations(self, feed: Feed, legs: dict[str, Route]) -> None:
+        """Note where the feed's shovel and dump are: where its first routes to them end."""
+        ends: tuple[tuple[Kind, str, str], ...] = (("shovel", feed.shovel, "to_origin"),
+                                                   ("dump", feed.destination, "haul"))
+        for kind, name, leg in ends:
+            x, y, z = legs[leg].waypoints[-1]
+            self._station_points[kind].setdefault(name, (float(x), float(y), float(z)))
 
     def ignore(self, route: Route, truck_id: str, why: str) -> None:
         log.warning("truck %s: route %s rev %d (task %s) ignored: %s", truck_id, route.route_id,
@@ -383,8 +486,20 @@ class Simulation:
 
     @property
     def outstanding(self) -> int:
-        """Requests to the dispatcher not yet answered (virtual time waits for them)."""
-        return len(self._awaiting_routes) + len(self._done_events)
+        """Requests to the dispatcher not yet answered (virtual time waits for them).
+
+        In dispatcher mode an own task awaiting routes counts only while some
+        truck waits for work: the dispatcher gives an unnamed task to a free
+        truck only, and with every truck busy (one of them on a foreign task,
+        the only way it happens) waiting would hold the clock for ever. Without
+        foreign tasks there is always a waiting truck per such task, so this
+        changes nothing. A truck held for foreign routes (:data:`FOREIGN_HOLD_S`)
+        counts too.
+        """
+        routes = len(self._awaiting_routes)
+        if routes and self.plan.mode == "dispatcher":
+            routes = min(routes, self.trucks_waiting)
+        return routes + len(self._done_events) + len(self._holds)
 
     # -- mine control -----------------------------------------------------------------
     def _start(self) -> Any:
@@ -431,15 +546,74 @@ class Simulation:
                          task_id, RESEND_S)
                 self.link.send_task(self.tasks[task_id].task)
 
+    def _own_tasks_waiting(self, truck: _Truck) -> int:
+        """Own tasks issued and not yet routed (or failed, a retry scheduled) that ``truck``
+        could take: named for it (named mode), or any (dispatcher mode)."""
+        if self.plan.mode == "named":
+            return (sum(self.tasks[t].task.truck_id == truck.id for t in self._awaiting_routes)
+                    + self._retries.get(truck.id, 0))
+        return len(self._awaiting_routes) + sum(self._retries.values())
+
+    def foreign_done(self, truck: _Truck) -> None:
+        """``truck`` has dumped a foreign task's load: issue it an own task unless one is due.
+
+        Notes
+        -----
+        Each truck has one own task in flight, issued when it last came free;
+        a foreign task took the truck while that one waited. In named mode it
+        was refused ``conflict`` (the truck was busy) and its retry comes within
+        ``retry_s``, so the truck may stand idle that long. In dispatcher mode
+        it waits in the dispatcher's queue (or went to another truck, whose own
+        task waits instead). So a new own task is issued only when fewer own
+        tasks wait (:meth:`_own_tasks_waiting`) than trucks wait for work,
+        this one included: the own tasks in flight stay one per truck. A truck
+        that already has its next task (routed while it drove the foreign one)
+        gets none now: after that task it asks as usual.
+        """
+        if truck.ready:  # its next task came while it drove this one; decide after that one
+            return
+        takers = 1 if self.plan.mode == "named" else 1 + sum(
+            t.awaiting_work for t in self.trucks.values() if t is not truck)
+        waiting = self._own_tasks_waiting(truck)
+        if waiting < takers:
+            self.truck_free(truck)
+        else:
+            log.info("truck %s: free after a foreign task; %d own task(s) already wait for "
+                     "%d truck(s)", truck.id, waiting, takers)
+
     def control_delivered(self, info: _TaskInfo, tonnes: float) -> None:
         self._delivered[info.feed] += tonnes
         self._inflight[info.feed] -= 1
 
-    def routes_arrived(self, task_id: str, truck_id: str) -> None:
+    def _hold_for_foreign(self, truck: _Truck) -> None:
+        """The dispatcher refused an own task for ``truck`` as busy (named mode) while the sim
+        has it idle: it is handing the truck a task this mine control did not issue. In
+        virtual time, hold the clock for its routes, at most :data:`FOREIGN_HOLD_S` of wall
+        time, and not again for this truck until it has had routes (a truck held by an
+        earlier run's task would cost that much on every retry)."""
+        if self.speedup is not None or not truck.awaiting_work or truck.id in self._held_in_vain:
+            return
+        log.info("truck %s: busy in the dispatcher, idle here: waiting up to %g s for a task "
+                 "this mine control did not issue", truck.id, FOREIGN_HOLD_S)
+        self._holds[truck.id] = time.monotonic() + min(FOREIGN_HOLD_S, self.reply_timeout_s / 2)
+
+    def _end_holds(self) -> None:
+        """Let the clock go on past each hold whose wall time is up (driver thread)."""
+        now = time.monotonic()
+        for truck_id, deadline in list(self._holds.items()):
+            if now >= deadline:
+                del self._holds[truck_id]
+                self._held_in_vain.add(truck_id)
+                log.info("truck %s: no routes came for it; the clock goes on", truck_id)
+
+    def routes_arrived(self, task_id: str, truck_id: str, legs: dict[str, Route]) -> None:
+        self._holds.pop(truck_id, None)
+        self._held_in_vain.discard(truck_id)
         self._awaiting_routes.discard(task_id)
         info = self.tasks.get(task_id)
         if info is not None:
             info.truck_id = truck_id
+            self._learn_stations(info.feed, legs)
 
     def task_done(self, task_id: str) -> simpy.Event:
         """An event that fires once the dispatcher has said the task is ``done``."""
@@ -451,7 +625,14 @@ class Simulation:
         return ev
 
     def _retry(self, truck: _Truck) -> Any:
+        """Issue a failed task's successor after ``retry_s``; in named mode, not for a truck
+        busy meanwhile (with a foreign task: :meth:`foreign_done` issues its next)."""
         yield self.env.timeout(self.plan.retry_s)
+        self._retries[truck.id] -= 1
+        if self.plan.mode == "named" and not truck.awaiting_work:
+            log.info("truck %s: busy with a task this mine control did not issue; its next "
+                     "task is issued when it is free", truck.id)
+            return
         self.truck_free(truck)
 
     def _on_status(self, status: TaskStatus) -> None:
@@ -473,7 +654,11 @@ class Simulation:
                         err.code.value if err else "?", err.message if err else "",
                         self.plan.retry_s)
             truck = self.trucks.get(info.task.truck_id or "") or next(iter(self.trucks.values()))
+            self._retries[truck.id] = self._retries.get(truck.id, 0) + 1
             self.env.process(self._retry(truck))
+            if err is not None and err.code == ErrorCode.CONFLICT and err.field == "truck_id" \
+                    and info.task.truck_id is not None:
+                self._hold_for_foreign(truck)
 
     def handle(self, msg: Incoming) -> None:
         """Apply one dispatcher message to the model (driver thread only)."""
@@ -519,6 +704,7 @@ class Simulation:
         return SimResult(
             duration_s=end, seed=self.seed, truck_ids=tuple(self.trucks),
             trips=tuple(self.trips), dumps=tuple(self.dumps), failed_tasks=self.failed_tasks,
+            foreign=tuple(self.foreign),
             services=tuple(self.services),
             status_s={t.id: t.time_in_status(end) for t in self.trucks.values()},
             shovels=tuple(dict.fromkeys(f.shovel for f in self.plan.feeds)),
@@ -552,8 +738,8 @@ class Simulation:
                 progress(float(env.now))
 
     def _answer(self, stop: threading.Event | None) -> Incoming | None:
-        """The next message from the dispatcher; None once ``stop`` is set (looked at every
-        ``STOP_POLL_S``).
+        """The next message from the dispatcher; None once ``stop`` is set or nothing is
+        outstanding any more (a hold for foreign routes ended; looked at every ``STOP_POLL_S``).
 
         Raises
         ------
@@ -567,13 +753,15 @@ class Simulation:
                 return self.inbox.get(timeout=max(0.0, min(left, STOP_POLL_S)))
             except queue.Empty:
                 self._resend_unanswered()
-                if stop is not None and stop.is_set():
+                self._end_holds()
+                if (stop is not None and stop.is_set()) or not self.outstanding:
                     return None
                 if time.monotonic() >= deadline:
                     raise DispatcherTimeout(
                         f"no answer from the dispatcher within {self.reply_timeout_s:g} s: "
                         f"tasks without routes {sorted(self._awaiting_routes)}, without "
-                        f"'done' {sorted(self._done_events)} (sim t={self.env.now:.1f} s)"
+                        f"'done' {sorted(self._done_events)}, trucks held for foreign "
+                        f"routes {sorted(self._holds)} (sim t={self.env.now:.1f} s)"
                     ) from None
 
     def _run_realtime(self, until: float, progress: Callable[[float], None] | None,

@@ -94,6 +94,13 @@ class SimResult:
     ``status_s[truck][status]`` is the sim time the truck spent in each
     :data:`~dispatcher.protocol.TruckStatus` within the shift (it sums to
     ``duration_s``); ``shovels`` are the loading units of the shift plan.
+
+    ``foreign`` are the loads of tasks this mine control did not issue (an
+    operator's task the dispatcher gave to a sim truck), with the stations
+    they were served at as ``shovel`` and ``destination``. They are not in
+    ``dumps``, so not in tonnes, trips, cycles or the match factor; their legs
+    are in ``trips`` and their time in ``status_s`` (travel, utilisation and
+    the stations' busy time count them: the trucks did drive them).
     """
 
     duration_s: float
@@ -106,14 +113,27 @@ class SimResult:
     status_s: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
     shovels: tuple[str, ...] = ()
     paths: tuple[PathUse, ...] = ()
+    foreign: tuple[DumpRecord, ...] = ()
 
     def report(self) -> dict[str, Any]:
-        """Per-truck, per-shovel and fleet KPIs (plain JSON); see :func:`fleet_sim.kpi.report`."""
+        """Per-truck, per-shovel and fleet KPIs (plain JSON): :func:`fleet_sim.kpi.report`,
+        and :meth:`foreign_report` under ``"foreign"``."""
         # kpi imports this module for the record types: import it when called, not at
-        # import time, so records stays the bottom layer (kpi.report(result) is the same)
+        # import time, so records stays the bottom layer
         from fleet_sim.kpi import report
 
-        return report(self)
+        return {**report(self), "foreign": self.foreign_report()}
+
+    def foreign_report(self) -> dict[str, Any]:
+        """``{"tasks", "tonnes", "trucks": {truck_id: {"tasks", "tonnes"}}}`` of the foreign
+        loads (trucks that delivered none are left out)."""
+        trucks: dict[str, dict[str, Any]] = {}
+        for d in self.foreign:
+            t = trucks.setdefault(d.truck_id, {"tasks": 0, "tonnes": 0.0})
+            t["tasks"] += 1
+            t["tonnes"] += d.tonnes
+        return {"tasks": len(self.foreign), "tonnes": float(sum(d.tonnes for d in self.foreign)),
+                "trucks": dict(sorted(trucks.items()))}
 
     def trip_rows(self) -> list[dict[str, Any]]:
         """The trips as plain dicts, one per leg (the rows of ``trips.csv``)."""

@@ -21,7 +21,6 @@ from dataclasses import fields
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from fleet_sim import kpi
 from fleet_sim.kpi import BREAKDOWN
 from fleet_sim.records import SimResult, TripRecord
 
@@ -58,7 +57,7 @@ def write_outputs(result: SimResult, out_dir: str | Path, *,
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    report = {"run": dict(meta or {}), **kpi.report(result)}
+    report = {"run": dict(meta or {}), **result.report()}
     (out / "report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     names = [f.name for f in fields(TripRecord)]
     with (out / "trips.csv").open("w", newline="") as fh:
@@ -263,6 +262,10 @@ def summary_table(report: Mapping[str, Any], *, trucks: bool | None = None) -> s
           ["queued (truck h)", _num(f["queued_s"] / 3600, ".2f")],
           ["eta error (%)", _num(f["eta_error_pct"], ".2f")],
           ["failed tasks", str(f["failed_tasks"])]]
+    foreign = report.get("foreign", {})
+    if foreign.get("tasks"):  # only when some came: the table is unchanged otherwise
+        kv += [["foreign tasks (not this mine control's)", str(foreign["tasks"])],
+               ["foreign tonnes (not in tonnes)", _num(foreign["tonnes"], ",.0f")]]
     lines += _table(["fleet", "value"], kv)
     lines.append("")
     cycles = [*((n, c["cycle"]) for n, c in report.get("feeds", {}).items()), ("fleet", cyc)]
