@@ -69,6 +69,10 @@ def add(subparsers: Subparsers) -> None:
     p.add_argument("--store", metavar="URL",
                    help="task store URL instead of --data-dir: sqlite:///PATH or "
                         "postgresql://USER@HOST[:PORT]/DB (default: SQLite in --data-dir)")
+    p.add_argument("--lease-ttl", type=float, metavar="S",
+                   help=f"with a store: how long this dispatcher's leases last unrenewed; "
+                        f"survivors take a dead one's trucks and tasks after it (default "
+                        f"{d('lease_ttl_s'):g})")
     p.add_argument("--queue-bound", type=int, metavar="N",
                    help=f"plans in flight before 'overloaded' (default {d('queue_bound')})")
     p.add_argument("--plan-timeout", type=float, metavar="S",
@@ -90,7 +94,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
              "workers": args.workers, "queue_bound": args.queue_bound,
              "metrics_port": args.metrics_port, "plan_timeout_s": args.plan_timeout,
              "zenoh_config": args.zenoh_config, "data_dir": args.data_dir,
-             "store": args.store}
+             "store": args.store, "lease_ttl_s": args.lease_ttl}
     try:
         settings = build_settings(flags, settings_file=args.settings)
     except (ValidationError, SettingsFileError) as exc:
