@@ -117,7 +117,8 @@ class Dispatcher:
                                  request_timeout_s=request_timeout_s)
         self.routes = RouteDesk(planning=self.planning, terrains=self.terrains, cache=cache,
                                 metrics=metrics, keys=keys, headers=self.headers,
-                                retry=lambda q, t0: self._post("retry_plan", (q, t0)))
+                                retry=lambda q, t0: self._post("retry_plan", (q, t0)),
+                                answers=lambda key: self.book.peers.answers_request(key))
         self.leases = (LeaseKeeper(store, dispatcher_id, [t.truck_id for t in site.fleet],
                                    ttl_s=lease_ttl_s, post=lambda v: self._post("leases", (v,)))
                        if store is not None else None)

@@ -7,11 +7,16 @@ Owned by the control thread. Two ways to know (:mod:`dispatcher.service.ownershi
 - with a store, from the lease keeper's views (:meth:`Peers.on_view`): a
   truck is its lease holder's, and this dispatcher holds nothing before its
   first view.
+
+Route requests hold no state, so they are split by the liveliness tokens
+alone (a dead dispatcher's token goes in milliseconds; its lease takes
+seconds): :meth:`Peers.answers_request`, read on the transport's thread.
 """
 
 from __future__ import annotations
 
 import logging
+import zlib
 from collections.abc import Collection, Mapping
 
 from dispatcher.service.leases import LeaseView
@@ -30,6 +35,7 @@ class Peers:
         self.fleet = fleet
         self.leased = leased
         self.alive: set[str] = {me}  # dispatchers whose liveliness tokens are seen
+        self._answering: tuple[str, ...] = (me,)  # sorted alive: swapped whole (any thread)
         self.live: frozenset[str] = frozenset()  # members by their leases (leased only)
         self.holders: Mapping[str, str] = {}  # truck -> live holder (leased only)
         self.mine: set[str] = set()  # trucks whose leases this one holds (leased only)
@@ -49,6 +55,17 @@ class Peers:
         holders = self.holders if self.leased else None
         return task_owner(key_id, task_truck, self.fleet, self.members, holders) == self.me
 
+    def answers_request(self, key: bytes) -> bool:
+        """Whether this dispatcher answers the route request with this key (its request
+        id, or its bytes when it has none): ``crc32(key) % n`` of the sorted alive ids.
+
+        Any thread. While a token is still reaching some dispatchers, a request may
+        be answered twice (the client keeps the first) or not at all (the get ends
+        at once with no reply: the client asks again).
+        """
+        ids = self._answering
+        return ids[zlib.crc32(key) % len(ids)] == self.me
+
     def on_alive(self, other: str, alive: bool) -> bool:
         """A liveliness token came or went; whether the set changed."""
         before = set(self.alive)
@@ -56,6 +73,7 @@ class Peers:
             self.alive.add(other)
         elif other != self.me:
             self.alive.discard(other)
+        self._answering = tuple(sorted(self.alive))
         return self.alive != before
 
     def on_view(self, view: LeaseView) -> set[str]:

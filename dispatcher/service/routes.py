@@ -32,14 +32,21 @@ log = logging.getLogger(__name__)
 
 Retry = Callable[[Query, float], None]
 """``retry(query, t0)``: resolve the request again on the control thread."""
+Answers = Callable[[bytes], bool]
+"""``answers(key)``: whether this dispatcher answers the request with this key (any thread)."""
 
 
 class RouteDesk:
-    """The route-request path of one dispatcher."""
+    """The route-request path of one dispatcher.
+
+    With several dispatchers on a site each request is answered by one of them
+    (``answers``: :meth:`~dispatcher.service.peers.Peers.answers_request`); the
+    others end the query without a reply, so the load splits.
+    """
 
     def __init__(self, *, planning: Planning, terrains: TerrainVersions, cache: RouteCache,
                  metrics: DispatcherMetrics, keys: Keys, headers: Headers,
-                 retry: Retry) -> None:
+                 retry: Retry, answers: Answers = lambda key: True) -> None:
         self.planning = planning
         self.terrains = terrains
         self.cache = cache
@@ -47,12 +54,23 @@ class RouteDesk:
         self.keys = keys
         self.headers = headers
         self.retry = retry
+        self.answers = answers
 
     def on_query(self, query: Query, t0: float | None = None, retried: bool = False) -> None:
         """Answer a route request from the cache, refuse it, or hand it to the pool."""
         t0 = time.perf_counter() if t0 is None else t0
         try:
             req = decode(RouteRequest, query.payload)
+        except Exception as exc:  # one dispatcher refuses it: the one its bytes name
+            if self.answers(bytes(query.payload)):
+                self.refuse(query, to_error(exc, context="route request"), t0)
+            else:
+                query.finalize()
+            return
+        if not retried and not self.answers(req.request_id.encode()):
+            query.finalize()  # another dispatcher's
+            return
+        try:
             terrain = self.terrains.current
             start = cell_of_point(terrain, req.start, field="start")
             goal = cell_of_point(terrain, req.goal, field="goal")

@@ -325,6 +325,18 @@ class Recorder:
         self.wait(lambda: (key, alive) in self.alive, f"liveliness {key} -> {alive}")
 
 
+def poll(cond: Callable[[], T | None], what: str | Callable[[], str],
+         timeout: float = TIMEOUT) -> T:
+    """Wait (polling every 20 ms) until ``cond()`` is truthy; for state off the bus."""
+    deadline = time.monotonic() + timeout
+    while not (value := cond()):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout} s waiting for "
+                                 f"{what() if callable(what) else what}")
+        time.sleep(0.02)
+    return value
+
+
 # -- the rig: a dispatcher and a client ---------------------------------------------------------
 def loc(name: str) -> dict[str, Any]:
     return {"location": name}
@@ -1097,6 +1109,23 @@ def _truck_owner(task: str, truck_id: str | None) -> str:
     return _owner(truck_id) if truck_id is not None else _owner(task)
 
 
+def test_two_dispatchers_split_route_requests_each_answered_once(make_rig: MakeRig) -> None:
+    a = make_rig(dispatcher_id="d1")
+    b = make_rig(dispatcher_id="d2", net=a.bus)
+    for rig in (a, b):  # each has handled the other's token
+        poll(lambda rig=rig: rig.dispatcher.book.peers.alive == {"d1", "d2"}, "both alive")
+    ids = [f"r{i}" for i in range(40)]
+    answered = {rid: a.route(route_request("park", "shovel-1", rid)).header.sender
+                for rid in ids}  # Rig.request asserts exactly one reply to each
+    assert answered == {rid: sorted(("d1", "d2"))[zlib.crc32(rid.encode()) % 2]
+                        for rid in ids}
+    assert set(answered.values()) == {"d1", "d2"}  # the load splits
+    assert a.error(b"{not json").code == ErrorCode.BAD_REQUEST  # once, from one of them
+    b.close()
+    again = a.route(route_request("park", "shovel-1", "after-d2"))  # d2 gone: d1 answers all
+    assert again.header.sender == "d1"
+
+
 def test_two_dispatchers_plan_each_task_exactly_once(make_rig: MakeRig) -> None:
     d1 = make_rig(dispatcher_id="d1")
     d2 = make_rig(dispatcher_id="d2", net=d1.bus)
@@ -1554,18 +1583,6 @@ def test_two_dispatchers_on_one_store_log_a_terrain_update_once(
 
 # -- several dispatchers on one store: leases -------------------------------------------------
 LEASE_TTL_S = 2.0  # short, so a takeover takes seconds; renewals every 0.5 s
-
-
-def poll(cond: Callable[[], T | None], what: str | Callable[[], str],
-         timeout: float = TIMEOUT) -> T:
-    """Wait (polling every 20 ms) until ``cond()`` is truthy; for state off the bus."""
-    deadline = time.monotonic() + timeout
-    while not (value := cond()):
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout} s waiting for "
-                                 f"{what() if callable(what) else what}")
-        time.sleep(0.02)
-    return value
 
 
 def truck_holders(store: TaskStore) -> dict[str, str]:
