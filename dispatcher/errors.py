@@ -5,11 +5,13 @@
     DispatchError                 code (ErrorCode)
     ├── BadRequest                bad_request
     ├── Overloaded                overloaded
-    └── Conflict                  conflict
+    ├── Conflict                  conflict
+    └── Unavailable               unavailable (retryable: try again later)
 
-``to_error`` maps these, the planner's exception tree, pydantic validation
-errors and undecodable payloads; anything else becomes ``internal`` and is
-logged with its traceback.
+``to_error`` maps these (the store's :class:`~dispatcher.store.StoreError` is an
+``Unavailable``: the database is down or restarting), the planner's exception
+tree, pydantic validation errors and undecodable payloads; anything else
+becomes ``internal`` and is logged with its traceback.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from pydantic import ValidationError
 from dispatcher.protocol import Error, ErrorCode
 from planner.errors import PlannerError
 
-__all__ = ["BadRequest", "Conflict", "DispatchError", "Overloaded", "to_error"]
+__all__ = ["BadRequest", "Conflict", "DispatchError", "Overloaded", "Unavailable", "to_error"]
 
 log = logging.getLogger(__name__)
 
@@ -50,6 +52,10 @@ class Conflict(DispatchError):
     code = ErrorCode.CONFLICT
 
 
+class Unavailable(DispatchError):
+    code = ErrorCode.UNAVAILABLE
+
+
 _PLANNER_CODES: dict[str, ErrorCode] = {
     "bad_request": ErrorCode.BAD_REQUEST,
     "bad_terrain": ErrorCode.BAD_REQUEST,
@@ -65,6 +71,8 @@ _PLANNER_CODES: dict[str, ErrorCode] = {
 def to_error(exc: BaseException, *, context: str = "") -> Error:
     """The wire :class:`Error` for ``exc``; unknown ones are logged and become ``internal``."""
     if isinstance(exc, DispatchError):
+        if isinstance(exc, Unavailable):
+            log.warning("unavailable%s: %s", f" ({context})" if context else "", exc.message)
         return Error(code=exc.code, message=exc.message, field=exc.field)
     if isinstance(exc, PlannerError):
         code = _PLANNER_CODES.get(exc.code)

@@ -88,6 +88,8 @@ def error_of(exc: BaseException) -> tuple[ErrorCode, str]:
     from dispatcher.store import StoreError
     from fleet_sim.model import DispatcherTimeout  # only on the way out: not a cost of plan
 
+    if isinstance(exc, StoreError):  # at start: the configured store is not usable
+        return ErrorCode.BAD_REQUEST, one_line(str(exc) or type(exc).__name__)
     if isinstance(exc, DispatchError | PlannerError | ValidationError):
         err = to_error(exc)
         return err.code, one_line(err.message)
@@ -95,7 +97,7 @@ def error_of(exc: BaseException) -> tuple[ErrorCode, str]:
         return ErrorCode.TIMEOUT, one_line(str(exc) or "timed out")
     if isinstance(exc, ConnectionError):
         return ErrorCode.UNAVAILABLE, one_line(str(exc) or type(exc).__name__)
-    if isinstance(exc, ValueError | StoreError):
+    if isinstance(exc, ValueError):
         return ErrorCode.BAD_REQUEST, one_line(str(exc) or type(exc).__name__)
     err = to_error(exc, context="pitdispatch")
     return err.code, one_line(err.message)

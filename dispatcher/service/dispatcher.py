@@ -33,15 +33,15 @@ from typing import Any
 from dispatcher.errors import to_error
 from dispatcher.metrics import DispatcherMetrics
 from dispatcher.pool import PlannerPool
-from dispatcher.protocol import Error, ErrorCode, Keys, TerrainUpdate, decode, encode
+from dispatcher.protocol import Error, ErrorCode, Keys, encode
 from dispatcher.route_cache import RouteCache
 from dispatcher.service.leases import LeaseKeeper
 from dispatcher.service.planning import Headers, Planning
 from dispatcher.service.routes import RouteDesk
 from dispatcher.service.tasks import TaskBook
-from dispatcher.service.terrain import TerrainVersions, swap_in
+from dispatcher.service.terrain import Swap, TerrainVersions, TerrainWorker, install
 from dispatcher.site import Site
-from dispatcher.store import Fenced, StoreError, TaskStore
+from dispatcher.store import Fenced, TaskStore
 from dispatcher.transport import Bus, Closeable, Query
 
 __all__ = ["Dispatcher"]
@@ -110,6 +110,9 @@ class Dispatcher:
         self.store = store
         self.headers = Headers(dispatcher_id, clock)
         self.terrains = TerrainVersions(site.terrain)
+        self.terrain_worker = TerrainWorker(
+            site.terrain, pool, store, post=lambda swap: self._post("swap", (swap,)),
+            count=self._count_terrain, poll_s=lease_ttl_s / 4)
         self.cache = cache
         self.planning = Planning(site, pool, queue_bound=queue_bound,
                                  max_expansions_cap=max_expansions_cap,
@@ -137,13 +140,19 @@ class Dispatcher:
         """Catch up with the store, declare everything on the bus, start the threads.
 
         With a store, the terrain edit log is replayed first (so no request is
-        answered on an older version than the newest stored edit), then this
+        answered on an older version than the newest stored edit; the terrain
+        worker then follows the log, :class:`~dispatcher.service.terrain.TerrainWorker`), then this
         dispatcher joins through its leases: the first lease view, with the open
         tasks it claims (its own after a restart, a departed one's), is the
         first thing the control thread handles, before any message.
         """
         k = self.keys
-        self._replay_terrain()
+        for swap in self.terrain_worker.replay():  # before any request is answered
+            install(self.terrains, swap, self.cache)
+        self.terrains.release(())
+        log.info("dispatcher %s: terrain %s after the stored edits", self.dispatcher_id,
+                 self.terrains.current.version)
+        self.terrain_worker.start()
         self._threads = [threading.Thread(target=self._control_loop, name="dispatch-control",
                                           daemon=True),
                          threading.Thread(target=self._metrics_loop, name="dispatch-metrics",
@@ -162,7 +171,7 @@ class Dispatcher:
             self.bus.subscribe(k.tasks_all(), post("task")),
             self.bus.subscribe(k.truck_states_all(), post("state")),
             self.bus.subscribe(k.truck_trips_all(), post("trip")),
-            self.bus.subscribe(k.terrain_updates(), post("terrain")),
+            self.bus.subscribe(k.terrain_updates(), self.terrain_worker.submit),
             self.bus.subscribe(k.task_status_all(), post("status")),
             self.bus.queryable(k.task_status_all(), self._on_status_query),
             self.bus.queryable(k.plan(), self.routes.on_query, direct=True),
@@ -191,6 +200,7 @@ class Dispatcher:
         deadline = time.monotonic() + timeout_s
         while self.pool.in_flight() > 0 and time.monotonic() < deadline:
             time.sleep(0.01)  # bounded drain of planning jobs already accepted
+        self.terrain_worker.stop(max(0.1, deadline - time.monotonic()))
         self._inbox.put(None)
         self._stopping.set()
         for t in self._threads:
@@ -209,7 +219,7 @@ class Dispatcher:
             "task": b.on_task, "state": b.on_state, "trip": b.on_trip, "status": b.on_status,
             "truck_alive": b.on_truck_alive, "dispatcher_alive": b.on_dispatcher_alive,
             "planned": b.on_planned, "candidates": b.on_candidates,
-            "terrain": self._on_terrain, "leases": b.on_leases, "tick": b.on_tick,
+            "swap": self._on_swap, "leases": b.on_leases, "tick": b.on_tick,
             "retry_plan": lambda query, t0: self.routes.on_query(query, t0, retried=True),
         }
         while True:
@@ -226,42 +236,17 @@ class Dispatcher:
                 self.metrics.request(kind, err.code.value)
                 self.metrics.error(err.code.value)
 
-    def _on_terrain(self, key: str, payload: bytes) -> None:
-        try:
-            swap = swap_in(self.terrains, decode(TerrainUpdate, payload), self.pool, self.cache)
-        except Exception as exc:
-            err = to_error(exc, context="terrain update")
-            self.metrics.request("terrain", err.code.value)
-            self.metrics.error(err.code.value)
-            return
-        if swap is None:
-            self.metrics.request("terrain", "unchanged")
-            return
-        if self.store is not None:  # logged before anything is planned on it (once, when
-            # dispatchers on one store apply the same update: see add_terrain_update)
-            self.store.add_terrain_update(swap.update, swap.old.version, swap.new.version)
-        self.metrics.request("terrain", "applied")
+    def _on_swap(self, swap: Swap) -> None:
+        """A new terrain version (the worker logged it and gave it to the pool): install it,
+        then plan again the legs it touches."""
+        install(self.terrains, swap, self.cache)
         self.book.replan_crossing(swap.touched)
         self.book.release_versions()
 
-    def _replay_terrain(self) -> None:
-        """Apply the stored terrain edits to the site's terrain, in order (start only)."""
-        if self.store is None:
-            return
-        for edit in self.store.terrain_updates():
-            if edit.version_before != self.terrains.current.version:
-                raise StoreError(f"terrain edit {edit.seq} was made on version "
-                                 f"{edit.version_before}, the replay is at "
-                                 f"{self.terrains.current.version}: the store belongs to "
-                                 f"another site or terrain")
-            swap = swap_in(self.terrains, edit.update, self.pool, self.cache)
-            version = swap.new.version if swap is not None else self.terrains.current.version
-            if version != edit.version_after:
-                raise StoreError(f"terrain edit {edit.seq} gave version {version}, the store "
-                                 f"says {edit.version_after}")
-        self.terrains.release(())
-        log.info("dispatcher %s: terrain %s after the stored edits", self.dispatcher_id,
-                 self.terrains.current.version)
+    def _count_terrain(self, code: str) -> None:
+        self.metrics.request("terrain", code)
+        if code not in ("applied", "unchanged", "repeat"):
+            self.metrics.error(code)
 
     def _on_status_query(self, query: Query) -> None:
         """``get .../tasks/{id}/status``: the latest TaskStatus, or ``unknown_task``.

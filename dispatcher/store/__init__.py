@@ -30,6 +30,7 @@ from dispatcher.store.base import (
     StoredTerrainUpdate,
     StoreError,
     TaskStore,
+    terrain_digest,
 )
 from dispatcher.store.sqlite import STORE_FILE, SqliteStore, open_store
 
@@ -38,7 +39,7 @@ if TYPE_CHECKING:
 
 __all__ = ["LEGS", "STORE_FILE", "Cell", "Fence", "Fenced", "Lease", "PostgresStore",
            "SqliteStore", "StoreError", "StoredLeg", "StoredTask", "StoredTerrainUpdate",
-           "TaskStore", "open_store", "open_url"]
+           "TaskStore", "open_store", "open_url", "terrain_digest"]
 
 
 def __getattr__(name: str) -> Any:

@@ -20,27 +20,33 @@ itself raises becomes :class:`StoreError` at the implementation's boundary.
 
 from __future__ import annotations
 
+import hashlib
 from abc import ABC, abstractmethod
 from collections.abc import Collection, Iterable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Self
 
-from dispatcher.protocol import HaulTask, TaskStatus, TerrainUpdate
+from dispatcher.errors import Unavailable
+from dispatcher.protocol import HaulTask, TaskStatus, TerrainUpdate, encode
 
 __all__ = ["LEGS", "Cell", "Fence", "Fenced", "Lease", "StoreError", "StoredLeg", "StoredTask",
-           "StoredTerrainUpdate", "TaskStore"]
+           "StoredTerrainUpdate", "TaskStore", "terrain_digest"]
 
 Cell = tuple[int, int]
 LEGS = ("to_origin", "haul")
 """A task's legs, in the order they are driven (and listed in :attr:`StoredTask.legs`)."""
 
 
-class StoreError(Exception):
+class StoreError(Unavailable):
     """The store cannot be opened or used: not a store, a newer schema, an unwritable place.
 
     The message names the file (or, for a server, the database) and says what is wrong.
+    On the wire it is ``unavailable`` (:mod:`dispatcher.errors`): try again later.
     """
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message)
 
 
 class Fenced(Exception):
@@ -133,6 +139,16 @@ class StoredTerrainUpdate:
     version_before: str
     version_after: str
 
+    @property
+    def digest(self) -> str:
+        return terrain_digest(self.update)
+
+
+def terrain_digest(update: TerrainUpdate) -> str:
+    """What identifies a terrain update in the log: the SHA-256 of its wire JSON (the same
+    message sent twice is one edit; two with other ids, ops or headers are two)."""
+    return hashlib.sha256(encode(update)).hexdigest()
+
 
 class TaskStore(ABC):
     """Durable tasks, statuses, legs and terrain edits; a context manager that closes itself.
@@ -190,12 +206,15 @@ class TaskStore(ABC):
 
     @abstractmethod
     def add_terrain_update(self, update: TerrainUpdate, version_before: str,
-                           version_after: str) -> int:
-        """Append an applied terrain update; returns its ``seq`` (1, 2, 3 ...).
+                           version_after: str) -> int | None:
+        """Append a terrain update applied on ``version_before``; its ``seq`` (1, 2, 3 ...).
 
-        Atomic with a look at the last entry: when that is the same change (the
-        same versions before and after: another dispatcher on this store logged
-        the update it applied too), nothing is appended and its ``seq`` returned.
+        The log is the one order every dispatcher on the store applies edits in.
+        Atomic: when the update (:func:`terrain_digest`) is in the log already
+        (another dispatcher logged it), nothing is appended and its ``seq``
+        returned; when the last entry did not end at ``version_before`` (the log
+        has moved on: an empty one takes any), nothing is appended and None
+        returned: the caller applies the newer entries, then this update again.
         """
 
     @abstractmethod

@@ -39,6 +39,8 @@ MIGRATION_V2 = (
     "ALTER TABLE tasks ADD COLUMN epoch BIGINT NOT NULL DEFAULT 1",
     "ALTER TABLE tasks ADD COLUMN truck_id TEXT",        # the truck it is on, if any
     "ALTER TABLE tasks ADD COLUMN named_truck TEXT",     # the truck the task names, if any
+    "ALTER TABLE terrain_updates ADD COLUMN digest TEXT",  # terrain_digest(message)
+    "CREATE UNIQUE INDEX terrain_updates_digest ON terrain_updates (digest)",
     """CREATE TABLE leases (
         name TEXT PRIMARY KEY,           -- dispatcher:<id> or truck:<id>
         holder TEXT NOT NULL,
@@ -46,7 +48,8 @@ MIGRATION_V2 = (
         expires_at DOUBLE PRECISION NOT NULL  -- seconds on the store's clock
     )""",
 )
-"""Schema 1 -> 2: task ownership and leases (a new store runs schema 1, then these)."""
+"""Schema 1 -> 2: task ownership, leases, terrain edits known by their digest (a new store
+runs schema 1, then these)."""
 
 
 class Conn(Protocol):

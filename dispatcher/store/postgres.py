@@ -40,6 +40,7 @@ from dispatcher.store.base import (
     StoredTerrainUpdate,
     StoreError,
     TaskStore,
+    terrain_digest,
 )
 from dispatcher.store.leasing import MIGRATION_V2, OPEN
 from dispatcher.store.rows import cells_blob, tasks_of_rows, terrain_updates_of_rows
@@ -391,19 +392,24 @@ class PostgresStore(TaskStore):
 
     # -- terrain -----------------------------------------------------------------------------
     def add_terrain_update(self, update: TerrainUpdate, version_before: str,
-                           version_after: str) -> int:
+                           version_after: str) -> int | None:
         with self._transaction() as conn:
             # writers one at a time (readers go on): seq = max + 1 is then the commit order,
             # so a reader of terrain_updates(after_seq) never misses one committed late
             conn.execute("LOCK TABLE terrain_updates IN EXCLUSIVE MODE")
-            last = conn.execute("SELECT seq, version_before, version_after FROM terrain_updates "
+            digest = terrain_digest(update)
+            known = conn.execute("SELECT seq FROM terrain_updates WHERE digest = %s",
+                                 (digest,)).fetchone()
+            if known is not None:
+                return int(known[0])  # logged by another dispatcher
+            last = conn.execute("SELECT version_after FROM terrain_updates "
                                 "ORDER BY seq DESC LIMIT 1").fetchone()
-            if last is not None and tuple(last[1:]) == (version_before, version_after):
-                return int(last[0])  # the same change, logged by another dispatcher
+            if last is not None and last[0] != version_before:
+                return None  # the log has moved on
             seq, = _one(conn.execute(
-                "INSERT INTO terrain_updates (seq, message, version_before, version_after) "
-                "SELECT coalesce(max(seq), 0) + 1, %s, %s, %s FROM terrain_updates "
-                "RETURNING seq", (encode(update), version_before, version_after)))
+                "INSERT INTO terrain_updates (seq, message, version_before, version_after, "
+                "digest) SELECT coalesce(max(seq), 0) + 1, %s, %s, %s, %s FROM terrain_updates "
+                "RETURNING seq", (encode(update), version_before, version_after, digest)))
             return int(seq)
 
     def terrain_updates(self, after_seq: int = 0) -> list[StoredTerrainUpdate]:

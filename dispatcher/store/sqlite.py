@@ -34,6 +34,7 @@ from dispatcher.store.base import (
     StoredTerrainUpdate,
     StoreError,
     TaskStore,
+    terrain_digest,
 )
 from dispatcher.store.leasing import MIGRATION_V2, OPEN
 from dispatcher.store.rows import cells_blob, tasks_of_rows, terrain_updates_of_rows
@@ -326,15 +327,20 @@ class SqliteStore(TaskStore):
 
     # -- terrain -----------------------------------------------------------------------------
     def add_terrain_update(self, update: TerrainUpdate, version_before: str,
-                           version_after: str) -> int:
+                           version_after: str) -> int | None:
+        digest = terrain_digest(update)
         with self._transaction("BEGIN IMMEDIATE") as conn:
-            last = conn.execute("SELECT seq, version_before, version_after FROM terrain_updates "
+            known = conn.execute("SELECT seq FROM terrain_updates WHERE digest = ?",
+                                 (digest,)).fetchone()
+            if known is not None:
+                return int(known[0])  # logged by another dispatcher
+            last = conn.execute("SELECT version_after FROM terrain_updates "
                                 "ORDER BY seq DESC LIMIT 1").fetchone()
-            if last is not None and tuple(last[1:]) == (version_before, version_after):
-                return int(last[0])  # the same change, logged by another dispatcher
+            if last is not None and last[0] != version_before:
+                return None  # the log has moved on
             cur = conn.execute("INSERT INTO terrain_updates (message, version_before, "
-                               "version_after) VALUES (?, ?, ?)",
-                               (encode(update), version_before, version_after))
+                               "version_after, digest) VALUES (?, ?, ?, ?)",
+                               (encode(update), version_before, version_after, digest))
             assert cur.lastrowid is not None
             return cur.lastrowid
 

@@ -1561,6 +1561,90 @@ def test_a_route_request_carries_its_deadline_the_clients_capped_by_the_servers(
         assert rig.error(raw(json.dumps(payload, allow_nan=True).encode())).field == "timeout_s"
 
 
+def test_dispatchers_on_one_store_apply_terrain_updates_in_the_logs_order(
+        make_rig: MakeRig, tmp_path: Any) -> None:
+    """Two updates reach two dispatchers in opposite orders: both end on one version,
+    the log's, and each update is applied once."""
+    u1, u2 = block("u1", (30, 30, 32, 32)), block("u2", (40, 10, 41, 12))
+    with open_store(tmp_path) as one, open_store(tmp_path) as two:
+        a = make_rig(dispatcher_id="d1", store=one)
+        b = make_rig(dispatcher_id="d2", store=two, net=a.bus)
+        key = KEYS.terrain_updates()
+        a.dispatcher.terrain_worker.submit(key, raw(u1))  # as if the bus had reordered them
+        b.dispatcher.terrain_worker.submit(key, raw(u2))
+        a.dispatcher.terrain_worker.submit(key, raw(u2))
+        b.dispatcher.terrain_worker.submit(key, raw(u1))
+        both = edited(u2, edited(u1)).version
+        assert both == edited(u1, edited(u2)).version  # blocks commute: one final version
+        a.wait_terrain(both)
+        b.wait_terrain(both)
+        log_ = one.terrain_updates()
+        assert [e.update.update_id for e in log_] in (["u1", "u2"], ["u2", "u1"])
+        assert log_[0].version_before == SITE.terrain.version
+        assert log_[1].version_before == log_[0].version_after
+        assert log_[1].version_after == both
+
+
+def test_a_dispatcher_that_missed_an_update_catches_up_from_the_log(
+        make_rig: MakeRig, tmp_path: Any) -> None:
+    update = block("closure", (30, 30, 34, 34))
+    with open_store(tmp_path) as one, open_store(tmp_path) as two:
+        a = make_rig(dispatcher_id="d1", store=one, lease_ttl_s=2.0)
+        b = make_rig(dispatcher_id="d2", store=two, net=a.bus, lease_ttl_s=2.0)
+        a.dispatcher.terrain_worker.submit(KEYS.terrain_updates(), raw(update))  # b never gets it
+        a.wait_terrain(edited(update).version)
+        b.wait_terrain(edited(update).version)  # from the log, at its next look
+
+
+def test_a_late_joiner_answers_on_the_newest_logged_terrain(
+        make_rig: MakeRig, tmp_path: Any) -> None:
+    first = oracle("park", "shovel-1")
+    update = block("closure", block_across(first.cells))
+    with open_store(tmp_path) as one, open_store(tmp_path) as two:
+        a = make_rig(dispatcher_id="d1", store=one)
+        a.update_terrain(update)
+        a.wait_terrain(edited(update).version)
+        b = make_rig(dispatcher_id="d2", store=two, net=a.bus)  # joins after the closure
+        for rid in (f"late-{i}" for i in range(6)):  # answered by either: both are current
+            got = b.route(route_request("park", "shovel-1", rid))
+            assert got.terrain_version == edited(update).version
+            assert not set(route_cells(got)) & rect_cells(update["ops"][0]["region"]["rect"])
+
+
+def test_a_repeated_terrain_message_is_applied_once(rig: Rig) -> None:
+    raise_ = {"update_id": "raise", "ops": [{"op": "add_z", "region": {"rect": [5, 5, 6, 6]},
+                                            "z_m": 1.0}]}
+    rig.update_terrain(raise_)
+    rig.wait_terrain(edited(raise_).version)
+    rig.update_terrain(raise_)  # the same message again (a resend): not raised twice
+    m = rig.rec.wait_metrics(lambda m: m.requests.get("terrain:repeat", 0) == 1, "a repeat")
+    assert m.terrain_version == edited(raise_).version
+
+
+def test_a_slow_terrain_update_does_not_hold_the_control_thread(
+        make_rig: MakeRig, monkeypatch: pytest.MonkeyPatch) -> None:
+    import dispatcher.service.terrain as service_terrain
+
+    gate, entered = threading.Event(), threading.Event()
+    real = service_terrain.apply_update
+
+    def slow(terrain: Terrain, update: TerrainUpdate) -> Any:
+        entered.set()
+        assert gate.wait(TIMEOUT), "the test never opened the gate"
+        return real(terrain, update)
+
+    monkeypatch.setattr(service_terrain, "apply_update", slow)
+    rig = make_rig()
+    update = block("slow", (30, 30, 31, 31))
+    rig.update_terrain(update)
+    assert entered.wait(TIMEOUT)
+    rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-1")  # handled meanwhile
+    assert rig.rec.wait_status("t1", "assigned").truck_id == "truck-1"
+    assert rig.route(route_request("park", "shovel-1")).terrain_version == SITE.terrain.version
+    gate.set()
+    rig.wait_terrain(edited(update).version)
+
+
 def test_two_dispatchers_on_one_store_log_a_terrain_update_once(
         make_rig: MakeRig, tmp_path: Any) -> None:
     update = block("closure", (30, 30, 34, 34))

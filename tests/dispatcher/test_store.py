@@ -48,6 +48,7 @@ from dispatcher.store import (
     TaskStore,
     open_store,
     open_url,
+    terrain_digest,
 )
 from dispatcher.store import rows as store_rows
 from dispatcher.store import sqlite as store_sqlite
@@ -263,17 +264,27 @@ def test_terrain_updates_in_seq_order_after_a_seq(store: TaskStore) -> None:
     assert store.terrain_updates(after_seq=3) == []
 
 
-def test_the_same_change_logged_twice_in_a_row_is_logged_once(
+def test_the_terrain_log_is_one_chain_and_an_update_is_logged_once(
         store_factory: StoreFactory) -> None:
     one, two = store_factory(), store_factory()  # two dispatchers on one store
-    update = TerrainUpdate(update_id="u1", ops=(
-        TerrainOp(op="block", region=Region(rect=(0, 0, 2, 2))),))
-    results = _in_threads(2, lambda i: (one, two)[i].add_terrain_update(update, "v0", "v1"))
-    assert set(results.values()) == {1}
-    assert [(u.seq, u.version_after) for u in one.terrain_updates()] == [(1, "v1")]
-    # another change (or the same one later, on another version) is appended
-    assert two.add_terrain_update(update, "v1", "v2") == 2
-    assert one.add_terrain_update(update, "v0", "v1") == 3  # not the last entry: appended
+
+    def update(uid: str) -> TerrainUpdate:
+        return TerrainUpdate(update_id=uid, ops=(
+            TerrainOp(op="block", region=Region(rect=(0, 0, 2, 2))),))
+
+    u1, u2, u3 = update("u1"), update("u2"), update("u3")
+    results = _in_threads(2, lambda i: (one, two)[i].add_terrain_update(u1, "v0", "v1"))
+    assert set(results.values()) == {1}  # both applied u1: logged once
+    assert [(u.seq, u.version_after, u.digest) for u in one.terrain_updates()] == [
+        (1, "v1", terrain_digest(u1))]
+    assert two.add_terrain_update(u1, "v5", "v6") == 1  # the same message, wherever applied
+    assert one.add_terrain_update(u2, "v0", "v2") is None  # on v0, but the log is at v1
+    assert one.add_terrain_update(u2, "v1", "v2") == 2
+    assert two.add_terrain_update(u3, "v1", "v3") is None  # two had not caught up
+    assert [u.update for u in two.terrain_updates(after_seq=1)] == [u2]
+    assert two.add_terrain_update(u3, "v2", "v3") == 3
+    assert [(u.version_before, u.version_after) for u in one.terrain_updates()] == [
+        ("v0", "v1"), ("v1", "v2"), ("v2", "v3")]
 
 
 # -- durability, concurrency ------------------------------------------------------------------
