@@ -1,8 +1,10 @@
 """What a simulated shift produced: plain, frozen records of trips, cycles and services.
 
-:class:`~fleet_sim.model.Simulation` fills them in; :mod:`fleet_sim.kpi` and
-:mod:`fleet_sim.report` read them. They hold data only: no simpy, no
-dispatcher, no clock, so the KPI and report code does not depend on the model.
+The trucks write them (:class:`~fleet_sim.truck.Fleet` keeps the lists),
+:class:`~fleet_sim.model.Simulation` gathers them into a :class:`SimResult`, and
+:mod:`fleet_sim.kpi` and :mod:`fleet_sim.report` read them. They hold data only:
+no simpy, no dispatcher, no clock, so the KPI and report code does not depend
+on the model.
 """
 
 from __future__ import annotations

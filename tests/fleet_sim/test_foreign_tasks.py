@@ -29,7 +29,7 @@ from dispatcher.protocol import (
 from dispatcher.server import in_process
 from dispatcher.site import Site
 from dispatcher.transport import InMemoryBus
-from fleet_sim import model
+from fleet_sim import control
 from fleet_sim.config import Feed, ShiftPlan, StationSpec, TruckSpec, trucks_from_site
 from fleet_sim.kinematics import leg_times
 from fleet_sim.link import BusLink, DispatchLink, Incoming, RouteIn, StatusIn
@@ -167,7 +167,7 @@ def test_foreign_task_before_any_station_is_known(caplog: pytest.LogCaptureFixtu
     assert "no shovel station known" in caplog.text and "no dump station known" in caplog.text
     # the own task issued at t=0 went to the truck as soon as it was free: no other issued
     assert res.dumps[0].task_id == "sim-00001" and res.dumps[0].depart_s == f.t_s
-    assert len(sim.tasks) - len(res.dumps) <= 1
+    assert len(sim.control.tasks) - len(res.dumps) <= 1
     rep = res.report()
     assert rep["foreign"] == {"tasks": 1, "tonnes": 220.0,
                               "trucks": {"truck-1": {"tasks": 1, "tonnes": 220.0}}}
@@ -209,7 +209,7 @@ def test_foreign_task_uses_the_nearest_known_stations_then_the_queued_own_task()
     assert (first.task_id, second.task_id) == ("sim-00001", "sim-00002")
     assert [t.task_id for t in res.trips[:6]] == ["sim-00001"] * 2 + ["op-1"] * 2 + \
         ["sim-00002"] * 2
-    assert len(sim.tasks) - len(res.dumps) <= 1  # one own task in flight, not two
+    assert len(sim.control.tasks) - len(res.dumps) <= 1  # one own task in flight, not two
     assert res.failed_tasks == 0
 
 
@@ -218,7 +218,7 @@ def test_a_truck_held_by_an_earlier_run_holds_the_clock_once(
     """Named mode: the dispatcher refuses every task for the truck as busy, and no routes
     ever come (a task of an earlier run holds it). The clock waits for foreign routes once,
     then goes on; the retries every ``retry_s`` fail without waiting again."""
-    monkeypatch.setattr(model, "FOREIGN_HOLD_S", 0.3)
+    monkeypatch.setattr(control, "FOREIGN_HOLD_S", 0.3)
     link = FakeDispatcher()
     link.held.add("truck-1")
     sim = Simulation(one_truck(), plan("named"), link, seed=0, reply_timeout_s=5.0)
@@ -291,7 +291,7 @@ def test_operator_task_on_the_bus_is_driven_and_the_truck_works_on(
     assert all(d.task_id.startswith("sim-") for d in res.dumps)
     assert sum(fd["tonnes"] for fd in rep["feeds"].values()) == fleet["tonnes"]
     # no own tasks piled up: one in flight per truck at most (named: refusals aside)
-    assert len(sim.tasks) - len(res.dumps) - res.failed_tasks <= 3
+    assert len(sim.control.tasks) - len(res.dumps) - res.failed_tasks <= 3
     # named: the sim's task for the truck, refused as busy while the foreign one was given
     assert res.failed_tasks == (0 if mode == "dispatcher" else 1)
     # no double assignment: between the foreign task's hand-over and its `done`, the

@@ -1,0 +1,406 @@
+"""The trucks: each one's simpy process and the routes it is sent, and what they share.
+
+A :class:`Truck` takes the Routes the dispatcher sends it (:meth:`Truck.on_route`:
+stale, misaddressed and already-driven ones are logged and ignored), and once
+it has both legs of a task drives them: to the shovel empty, queue and load,
+haul loaded, queue and dump, at the planner's slope speeds
+(:func:`~fleet_sim.kinematics.leg_times`). It publishes a TruckState on every
+status change and a TripReport at the end of every leg. A higher revision of
+the route being driven is ``process.interrupt(route)``: the truck drives on
+from where it is.
+
+What a truck needs of mine control is the small :class:`TaskDesk` (is a task
+one it issued, and for which feed; a load delivered; the event of a task's
+``done``; "this truck is free"), so this module does not know how tasks are
+issued, resent or retried (:mod:`fleet_sim.control`). A task the desk did not
+issue (a *foreign* task) is driven like an own one, at the known stations
+nearest to where its legs end (:meth:`fleet_sim.stations.Stations.near`); its
+load is recorded apart and no ``done`` is awaited for it.
+
+:class:`Fleet` holds what the trucks share: the clock, the one random
+generator, the link, the stations, the records of what they did (trips,
+services, own and foreign loads, paths driven), the header stamp and the
+leg-times memo, and the count of trucks waiting for work.
+
+Notes
+-----
+Only the driver thread may call into a truck. ``state()`` and ``set_status``
+are the hot path of a shift (one per status change, and one per truck every
+state period with periodic states): keep them free of numpy scalars and of
+extra validation.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from datetime import datetime, timedelta
+from typing import Any, Protocol
+
+import numpy as np
+import simpy
+
+from dispatcher.protocol import Header, Route, TripReport, TruckState, TruckStatus
+from fleet_sim.config import Feed, TruckSpec
+from fleet_sim.kinematics import LegTimes, leg_times
+from fleet_sim.link import DispatchLink
+from fleet_sim.records import DumpRecord, PathUse, ServiceRecord, TripRecord
+from fleet_sim.stations import Kind, Place, Station, Stations
+from planner.vehicle import VehicleProfile
+
+__all__ = ["Fleet", "TaskDesk", "Truck", "ignore_route"]
+
+log = logging.getLogger(__name__)
+
+Waypoints = tuple[tuple[float, float, float], ...]
+
+
+def ignore_route(route: Route, truck_id: str, why: str) -> None:
+    """Log that ``route`` (sent to ``truck_id``) is ignored, and why."""
+    log.warning("truck %s: route %s rev %d (task %s) ignored: %s", truck_id, route.route_id,
+                route.revision, route.task_id, why)
+
+
+class TaskDesk(Protocol):
+    """Mine control as a truck sees it (:class:`fleet_sim.control.MineControl`)."""
+
+    def own_feed(self, task_id: str) -> Feed | None:
+        """The feed of a task this mine control issued; None for any other (foreign) task."""
+
+    def routes_arrived(self, task_id: str, truck_id: str) -> None:
+        """Both legs of ``task_id`` have come to ``truck_id``."""
+
+    def delivered(self, task_id: str, tonnes: float) -> None:
+        """The load of own task ``task_id`` is dumped."""
+
+    def task_done(self, task_id: str) -> simpy.Event:
+        """An event that fires once the dispatcher has said the task is ``done``."""
+
+    def truck_free(self, truck: Truck) -> None:
+        """``truck`` has finished an own task (its ``done`` came): issue the next."""
+
+    def foreign_done(self, truck: Truck) -> None:
+        """``truck`` has dumped a foreign task's load."""
+
+
+class Fleet:
+    """The trucks and what they share; :meth:`add` makes each truck and starts its process.
+
+    Parameters
+    ----------
+    env
+        The one clock.
+    rng
+        The one random generator (service times with jitter, drawn in event order).
+    link
+        Where the trucks' states and TripReports go.
+    stations
+        The shovels and dumps they queue at.
+    start_time
+        UTC stamp of sim time 0 in message headers.
+    """
+
+    def __init__(self, env: simpy.Environment, rng: np.random.Generator, link: DispatchLink,
+                 stations: Stations, start_time: datetime) -> None:
+        self.env = env
+        self.rng = rng
+        self.link = link
+        self.stations = stations
+        self.start_time = start_time
+        self.trucks: dict[str, Truck] = {}
+        self.waiting = 0  # trucks idle and waiting for a task with both legs
+        self.trips: list[TripRecord] = []
+        self.services: list[ServiceRecord] = []
+        self.dumps: list[DumpRecord] = []  # loads of own tasks
+        self.foreign: list[DumpRecord] = []  # loads of tasks this mine control did not issue
+        self._paths: dict[tuple[Any, Any, bool], list[Any]] = {}
+        self._legs: dict[tuple[Waypoints, Place, VehicleProfile], LegTimes] = {}
+        self._stamp_at, self._stamp = 0.0, start_time
+
+    def add(self, spec: TruckSpec, desk: TaskDesk) -> Truck:
+        """Make the truck of ``spec`` (its process starts at once) working for ``desk``."""
+        truck = self.trucks[spec.truck_id] = Truck(self, desk, spec)
+        return truck
+
+    def publish_states(self) -> None:
+        """Publish every truck's state, in fleet order."""
+        for truck in self.trucks.values():
+            self.link.publish_state(truck.state())
+
+    def report_states(self, period_s: float) -> Any:
+        """A process: publish every truck's state each ``period_s`` sim seconds."""
+        while True:
+            yield self.env.timeout(period_s)
+            self.publish_states()
+
+    def header(self, sender: str, seq: int) -> Header:
+        """A message header stamped ``start_time + now``."""
+        now = float(self.env.now)
+        if now != self._stamp_at:  # many messages share a sim time (the periodic states)
+            self._stamp_at, self._stamp = now, self.start_time + timedelta(seconds=now)
+        return Header(sender=sender, seq=seq, stamp=self._stamp)
+
+    def leg_times(self, waypoints: Waypoints, pos: Place, profile: VehicleProfile) -> LegTimes:
+        """:func:`~fleet_sim.kinematics.leg_times` of driving from ``pos`` along ``waypoints``.
+
+        A connector step from ``pos`` to the first waypoint is prepended when
+        they differ (by more than 1 nm on an axis). Results are memoised by the
+        waypoints (their values: a route from the bus is a new object each time,
+        and a shift drives the same few routes again and again), start point and
+        profile, at most 256 of them.
+        """
+        key = (waypoints, pos, profile)
+        hit = self._legs.get(key)
+        if hit is not None:
+            return hit
+        first = waypoints[0]
+        if any(abs(float(a) - b) > 1e-9 for a, b in zip(first, pos, strict=True)):
+            pts: Sequence[Sequence[float]] = (pos, *waypoints)  # drive to the route's start
+        else:
+            pts = waypoints
+        lt = leg_times(pts, profile)
+        if len(self._legs) >= 256:  # bounded: a long shift with re-plans sees many routes
+            self._legs.clear()
+        self._legs[key] = lt
+        return lt
+
+    def path_used(self, waypoints: Waypoints, loaded: bool) -> None:
+        """Count a finished leg for the routes plot (by its end points and load state)."""
+        key = (tuple(waypoints[0]), tuple(waypoints[-1]), loaded)
+        entry = self._paths.get(key)
+        if entry is None:
+            self._paths[key] = [waypoints, 1]
+        else:
+            entry[1] += 1
+
+    def paths(self) -> tuple[PathUse, ...]:
+        """The distinct paths driven, in the order first driven, with their leg counts."""
+        return tuple(PathUse(tuple(w), loaded, n)
+                     for (_, _, loaded), (w, n) in self._paths.items())
+
+
+class Truck:
+    """One truck's state and process (made by :meth:`Fleet.add`)."""
+
+    def __init__(self, fleet: Fleet, desk: TaskDesk, spec: TruckSpec) -> None:
+        self.fleet = fleet
+        self.desk = desk
+        self.env = fleet.env
+        self.spec = spec
+        self.id = spec.truck_id
+        self.pos: Place = tuple(map(float, spec.start))  # type: ignore[assignment]
+        self.status: TruckStatus = "idle"
+        self.loaded = False
+        self.task_id: str | None = None
+        self.route: Route | None = None  # the route being driven
+        self.drive: LegTimes | None = None
+        self.drive_t0 = 0.0
+        self.latest: dict[str, Route] = {}  # newest revision seen per route_id
+        self.driven: set[str] = set()  # route ids already driven to the end
+        self.legs: dict[str, dict[str, Route]] = {}  # task_id -> leg -> route, not started
+        self.ready: list[str] = []  # tasks with both legs, in arrival order
+        self.wake: simpy.Event | None = None
+        self.seq = 0
+        self.status_since = 0.0
+        self.status_s: dict[str, float] = {}  # sim time spent per status, closed intervals
+        self.proc = self.env.process(self._run())
+
+    # -- messages ---------------------------------------------------------------------
+    def on_route(self, route: Route) -> None:
+        """Take a Route sent to this truck: store it, wake the truck, or re-route it."""
+        rid = route.route_id
+        if route.truck_id is not None and route.truck_id != self.id:
+            ignore_route(route, self.id, f"it is for truck {route.truck_id}")
+            return
+        if not route.waypoints:
+            ignore_route(route, self.id, "it has no waypoints")
+            return
+        if route.task_id is None or route.leg is None:
+            ignore_route(route, self.id, "it is not a task leg (no task_id or leg)")
+            return
+        known = self.latest.get(rid)
+        if known is not None and route.revision <= known.revision:
+            ignore_route(route, self.id, f"stale revision {route.revision} "
+                                         f"(have {known.revision})")
+            return
+        if rid in self.driven:
+            ignore_route(route, self.id, "that leg has been driven already")
+            return
+        self.latest[rid] = route
+        if self.route is not None and self.route.route_id == rid:
+            log.info("truck %s: route %s rev %d replaces rev %d mid-trip (task %s)", self.id,
+                     rid, route.revision, self.route.revision, route.task_id)
+            self.proc.interrupt(route)
+            return
+        if route.task_id == self.task_id:
+            return  # a later leg of the task under way: _drive reads self.latest
+        legs = self.legs.setdefault(route.task_id, {})
+        fresh = route.leg not in legs
+        legs[route.leg] = route
+        if fresh and len(legs) == 2:
+            self.ready.append(route.task_id)
+            self.desk.routes_arrived(route.task_id, self.id)
+            feed = self.desk.own_feed(route.task_id)
+            if feed is not None:
+                self.fleet.stations.learn(feed, legs)
+            if self.wake is not None and not self.wake.triggered:
+                self.wake.succeed()
+                self.fleet.waiting -= 1
+
+    # -- state ------------------------------------------------------------------------
+    def state(self) -> TruckState:
+        """The truck's TruckState now (position and progress interpolated while driving)."""
+        now = self.env.now
+        speed, progress = 0.0, 0.0
+        pos = self.pos
+        if self.drive is not None and self.route is not None:
+            pos, speed, dist = self.drive.sample(now - self.drive_t0)
+            length = self.drive.length_m
+            progress = min(1.0, dist / length) if length > 0 else 1.0
+        self.seq += 1
+        return TruckState(
+            header=self.fleet.header(self.id, self.seq), truck_id=self.id, x=pos[0], y=pos[1],
+            z=pos[2], speed_mps=speed, status=self.status, loaded=self.loaded,
+            payload_t=self.spec.payload_t if self.loaded else 0.0, task_id=self.task_id,
+            route_id=self.route.route_id if self.route else None,
+            revision=self.route.revision if self.route else None, progress=progress)
+
+    def set_status(self, status: TruckStatus) -> None:
+        now = self.env.now
+        self.status_s[self.status] = self.status_s.get(self.status, 0.0) + now - self.status_since
+        self.status, self.status_since = status, now
+        self.fleet.link.publish_state(self.state())
+
+    @property
+    def awaiting_work(self) -> bool:
+        """Idle and waiting for a task with both legs (parked trucks too)."""
+        return self.wake is not None and not self.ready
+
+    @property
+    def has_next_task(self) -> bool:
+        """Both legs of a task it has not started yet have come."""
+        return bool(self.ready)
+
+    def time_in_status(self, until: float) -> dict[str, float]:
+        """Sim seconds spent in each status from 0 to ``until`` (the open interval closed)."""
+        out = dict(self.status_s)
+        out[self.status] = out.get(self.status, 0.0) + max(0.0, until - self.status_since)
+        return out
+
+    # -- behaviour --------------------------------------------------------------------
+    def _run(self) -> Any:
+        fleet, desk, env = self.fleet, self.desk, self.env
+        while True:
+            while not self.ready:
+                self.wake = env.event()
+                fleet.waiting += 1  # until on_route wakes it
+                yield self.wake
+            self.wake = None
+            task_id = self.ready.pop(0)
+            legs = self.legs.pop(task_id)
+            feed = desk.own_feed(task_id)
+            if feed is None:
+                yield from self._foreign(task_id, legs)
+                continue
+            rec = yield from self._cycle(task_id, legs, feed)
+            fleet.dumps.append(rec)
+            desk.delivered(task_id, self.spec.payload_t)
+            self.set_status("idle")
+            yield desk.task_done(task_id)
+            desk.truck_free(self)
+
+    def _foreign(self, task_id: str, legs: dict[str, Route]) -> Any:
+        """Drive a task this mine control did not issue; record it apart; no ``done`` awaited.
+
+        The dispatcher sees the same states and TripReports as for an own task,
+        so it marks the task done on the idle state published at the end.
+        """
+        log.info("truck %s: task %s is not one this mine control issued; driving it "
+                 "(foreign task)", self.id, task_id)
+        rec = yield from self._cycle(task_id, legs, None)
+        self.fleet.foreign.append(rec)
+        self.set_status("idle")
+        self.desk.foreign_done(self)
+
+    def _cycle(self, task_id: str, legs: dict[str, Route], feed: Feed | None) -> Any:
+        """Drive to the origin, queue and load, haul, queue and dump; return the DumpRecord.
+
+        The stations are the feed's for an own task (``feed``), else the nearest
+        known ones to where each leg ends, chosen on arrival.
+        """
+        env = self.env
+        self.task_id = task_id
+        depart = env.now
+        empty_s = yield from self._drive(legs["to_origin"].route_id, loaded=False)
+        shovel = self._station(feed, "shovel")
+        q_shovel, load_s = yield from self._serve(shovel, "loading")
+        self.loaded = True
+        haul_s = yield from self._drive(legs["haul"].route_id, loaded=True)
+        dump = self._station(feed, "dump")
+        q_dump, dump_s = yield from self._serve(dump, "dumping")
+        self.loaded = False
+        self.task_id = None
+        names = ((feed.shovel, feed.destination) if feed is not None
+                 else (shovel.spec.name, dump.spec.name))
+        return DumpRecord(self.id, task_id, *names, self.spec.payload_t, env.now, q_shovel,
+                          load_s, q_dump, dump_s, depart, empty_s, haul_s)
+
+    def _station(self, feed: Feed | None, kind: Kind) -> Station:
+        stations = self.fleet.stations
+        if feed is None:
+            return stations.near(self.pos, kind, self.id, self.task_id)
+        return stations.get(feed.shovel if kind == "shovel" else feed.destination, kind)
+
+    def _serve(self, station: Station, status: TruckStatus) -> Any:
+        """Queue at ``station`` (one truck at a time), be served; return (queue_s, service_s)."""
+        env = self.env
+        q0 = env.now
+        self.set_status("queued")
+        with station.resource.request() as req:
+            yield req
+            queued = env.now - q0
+            service = station.spec.service_time_s(self.spec.payload_t, self.fleet.rng)
+            self.set_status(status)
+            self.fleet.services.append(ServiceRecord(station.spec.name, station.spec.kind,
+                                                     self.id, env.now, env.now + service))
+            yield env.timeout(service)
+        return queued, service
+
+    def _drive(self, route_id: str, *, loaded: bool) -> Any:
+        """Drive the newest revision of ``route_id`` (re-routing on interrupts); return the
+        travel time."""
+        env, fleet = self.env, self.fleet
+        route = self.latest[route_id]
+        depart, first_eta, replans = env.now, route.eta_s, 0
+        self.set_status("hauling" if loaded else "to_origin")
+        length = 0.0
+        while True:
+            lt = fleet.leg_times(route.waypoints, self.pos, self.spec.profile(loaded))
+            self.route, self.drive, self.drive_t0 = route, lt, env.now
+            try:
+                yield env.timeout(lt.total_s)
+                length += lt.length_m
+                break
+            except simpy.Interrupt as intr:
+                self.pos, _, driven = lt.sample(env.now - self.drive_t0)
+                length += driven
+                assert isinstance(intr.cause, Route)  # only on_route interrupts a truck
+                route = intr.cause
+                replans += 1
+                fleet.link.publish_state(self.state())
+        end = route.waypoints[-1]
+        self.pos = (float(end[0]), float(end[1]), float(end[2]))
+        self.route, self.drive = None, None
+        self.driven.add(route_id)
+        fleet.path_used(route.waypoints, loaded)
+        trip = TripRecord(self.id, route.task_id or "", route.route_id, route.revision,
+                          route.leg or "", loaded, depart, env.now, first_eta, env.now - depart,
+                          length, replans)
+        fleet.trips.append(trip)
+        self.seq += 1
+        fleet.link.publish_trip(TripReport(
+            header=fleet.header(self.id, self.seq), truck_id=self.id,
+            route_id=route.route_id, revision=route.revision, task_id=route.task_id,
+            leg=route.leg, loaded=loaded, planned_eta_s=first_eta,
+            travel_time_s=trip.travel_time_s, length_m=length))
+        return trip.travel_time_s
