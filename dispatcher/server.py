@@ -94,6 +94,7 @@ class Server:
                 finished_tasks_kept=s.finished_tasks_kept,
                 max_expansions_cap=s.max_expansions, plan_timeout_s=s.plan_timeout_s,
                 request_timeout_s=s.request_timeout_s, truck_silence_s=s.truck_silence_s,
+                progress_deadline_s=s.progress_deadline_s,
                 lease_ttl_s=s.lease_ttl_s,
                 metrics_interval_s=s.metrics_interval_s, store=self.store)
             self.dispatcher.start()

@@ -159,6 +159,12 @@ class ServiceSettings(BaseSettings):
         description="cap on request budgets; None = the site's budget is the only limit")
     plan_timeout_s: float = Field(default=2.0, gt=0, allow_inf_nan=False,
                                   description="cap on any search's time budget")
+    progress_deadline_s: float = Field(
+        default=120.0, gt=0, allow_inf_nan=False,
+        description="a task whose truck is online and on its way but has neither moved nor "
+                    "changed status this long gets its leg planned again from the truck; the "
+                    "second time it is taken off the truck (unnamed: another truck; named: "
+                    "failed 'timeout')")
     truck_silence_s: float = Field(
         default=30.0, gt=0, allow_inf_nan=False,
         description="a task whose truck has been offline this long is taken off it: an "

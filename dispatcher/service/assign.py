@@ -44,6 +44,8 @@ class TruckLike(Protocol):
     def task_id(self) -> str | None: ...
     @property
     def foreign_task(self) -> str | None: ...
+    @property
+    def stuck(self) -> bool: ...
 
 
 @dataclass(frozen=True)
@@ -69,9 +71,10 @@ Decision = Assign | Retry | Fail
 
 
 def is_free(truck: TruckLike, owns: Callable[[str], bool]) -> bool:
-    """Alive, owned by this dispatcher, and without a task of any dispatcher."""
+    """Alive, owned by this dispatcher, without a task of any dispatcher, and not stuck
+    (a task was taken off it for getting nowhere, and it has not moved since)."""
     return (truck.alive and not truck.offline and truck.task_id is None
-            and truck.foreign_task is None and owns(truck.truck_id))
+            and truck.foreign_task is None and not truck.stuck and owns(truck.truck_id))
 
 
 def next_task(pending: MutableSequence[str], priority: Mapping[str, int]) -> str | None:

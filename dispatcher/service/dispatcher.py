@@ -79,6 +79,10 @@ class Dispatcher:
     truck_silence_s
         A task whose truck's liveliness token has been gone this long is taken off
         it (see :meth:`~dispatcher.service.tasks.TaskBook.on_tick`).
+    progress_deadline_s
+        A task whose truck is online but gets nowhere this long has its leg planned
+        again; the second time, it is taken off the truck
+        (:mod:`dispatcher.service.deadlines`).
     lease_ttl_s
         With a store: how long this dispatcher's leases last unrenewed
         (:mod:`dispatcher.service.leases`).
@@ -99,7 +103,8 @@ class Dispatcher:
                  plan_timeout_s: float = 2.0, metrics_interval_s: float = 1.0,
                  clock: Callable[[], datetime] = utc_now, store: TaskStore | None = None,
                  finished_tasks_kept: int = 1000, request_timeout_s: float = 10.0,
-                 truck_silence_s: float = 30.0, lease_ttl_s: float = 5.0) -> None:
+                 truck_silence_s: float = 30.0, progress_deadline_s: float = 120.0,
+                 lease_ttl_s: float = 5.0) -> None:
         self.site = site
         self.bus = bus
         self.pool = pool
@@ -129,7 +134,7 @@ class Dispatcher:
                              planning=self.planning, terrains=self.terrains, cache=cache,
                              metrics=metrics, headers=self.headers, post=self._post,
                              store=store, leases=self.leases, finished_kept=finished_tasks_kept,
-                             truck_silence_s=truck_silence_s)
+                             truck_silence_s=truck_silence_s, progress_s=progress_deadline_s)
         self._inbox: queue.SimpleQueue[tuple[str, tuple[Any, ...]] | None] = queue.SimpleQueue()
         self._handles: list[Closeable] = []
         self._stopping = threading.Event()

@@ -13,6 +13,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from dispatcher.protocol import Error, HaulTask, TaskState, TaskStatus, TruckState
+from dispatcher.service.deadlines import Progress
 from dispatcher.store import StoredLeg, StoredTask
 from planner import Cell, VehicleProfile
 
@@ -51,6 +52,7 @@ class TaskRecord:
     last_status: TaskStatus | None = None  # the latest published
     loaded_seen: bool = False  # its truck reported itself loaded on it
     epoch: int = 1  # its fencing epoch in the store (up by one each time it is claimed)
+    progress: Progress | None = None  # since it was assigned (dispatcher.service.deadlines)
 
 
 @dataclass(eq=False)
@@ -66,6 +68,12 @@ class TruckRecord:
     foreign_task: str | None = None
     foreign_started: bool = False
     offline_since: float | None = None  # time.monotonic() when its token went
+    stuck_at: tuple[float, float, str] | None = None  # where it got nowhere (x, y, status)
+
+    @property
+    def stuck(self) -> bool:
+        """A task was taken off it for getting nowhere, and it has not moved since."""
+        return self.stuck_at is not None
     @property
     def offline(self) -> bool:
         """Seen alive once, and its token has gone since."""

@@ -53,7 +53,7 @@ from dispatcher.protocol import (
 )
 from dispatcher.protocol.route_body import planned_part, route_json
 from dispatcher.route_cache import CacheKey, RouteCache
-from dispatcher.service import assign
+from dispatcher.service import assign, deadlines
 from dispatcher.service.leases import LeaseKeeper, LeaseView
 from dispatcher.service.peers import Peers
 from dispatcher.service.planning import Headers, Planning
@@ -84,7 +84,7 @@ class TaskBook:
                  terrains: TerrainVersions, cache: RouteCache, metrics: DispatcherMetrics,
                  headers: Headers, post: Post, store: TaskStore | None = None,
                  leases: LeaseKeeper | None = None, finished_kept: int = 1000,
-                 truck_silence_s: float = 30.0) -> None:
+                 truck_silence_s: float = 30.0, progress_s: float = 120.0) -> None:
         self.me = dispatcher_id
         self.bus = bus
         self.keys = keys
@@ -99,6 +99,7 @@ class TaskBook:
         self.leases = leases
         self.finished_kept = finished_kept
         self.truck_silence_s = truck_silence_s
+        self.progress_s = progress_s
         self._finished: deque[str] = deque()  # done or failed, oldest first (see _retire)
         self._tasks: dict[str, TaskRecord] = {}
         self._pending: list[str] = []  # tasks waiting for a free truck, oldest first
@@ -456,6 +457,7 @@ class TaskBook:
             for each in rec.legs:
                 self._publish_route(each)
             rec.status = "assigned"
+            rec.progress = deadlines.Progress(at=time.monotonic())
             self._publish_status(rec)
         self.release_versions()
 
@@ -483,6 +485,8 @@ class TaskBook:
         self.terrains.current.cell_of_world(state.x, state.y, field="truck_state")
         was_new = truck.state is None
         truck.state = state
+        if truck.stuck_at is not None and deadlines.moved(truck.stuck_at, state):
+            truck.stuck_at, was_new = None, True  # it moves again: free for work
         freed = self._note_foreign_state(truck, state)
         rec = self._tasks.get(state.task_id) if state.task_id else None
         if (rec is not None and rec.status == "assigned" and rec.truck_id == state.truck_id
@@ -491,10 +495,12 @@ class TaskBook:
             self._publish_status(rec)
         if rec is not None and rec.truck_id == state.truck_id and state.loaded:
             rec.loaded_seen = True  # it has its load: once empty and idle again, it dumped
+        mine = self._tasks.get(truck.task_id) if truck.task_id else None
+        if mine is not None and mine.progress is not None and mine.truck_id == truck.truck_id:
+            mine.progress.seen(state, time.monotonic())
         if truck.truck_id in self._waiting:
             self._start_waiting(truck)
             return
-        mine = self._tasks.get(truck.task_id) if truck.task_id else None
         if mine is not None and _past_the_load(mine) and state.done_with(mine.task.task_id):
             self._finish(mine)
         elif was_new or freed:
@@ -532,30 +538,54 @@ class TaskBook:
             log.info("truck %s offline", truck.truck_id)
 
     def on_tick(self, now: float) -> None:
-        """Once a second: a task whose truck has been silent ``truck_silence_s`` is taken off it.
+        """Once a second: the deadlines of :mod:`dispatcher.service.deadlines`.
 
-        An unnamed task goes back to the queue, first in line, for another truck
-        (whose routes carry the same route ids, from revision 1, on its own route
-        key); a named one fails ``unavailable``, its truck named in the reason.
+        A task whose truck has been silent ``truck_silence_s``, or online but
+        getting nowhere for ``progress_s`` twice (its leg planned again from the
+        truck in between), is taken off the truck: an unnamed one goes back to
+        the queue, first in line, for another truck (whose routes carry the same
+        route ids, from revision 1, on its own route key); a named one fails
+        (``unavailable`` or ``timeout``), its truck named in the reason.
         """
         for truck in self._trucks.values():
             rec = self._tasks.get(truck.task_id) if truck.task_id else None
-            if (rec is None or truck.offline_since is None or rec.status not in _LIVE
-                    or now - truck.offline_since < self.truck_silence_s):
+            if rec is None or rec.status not in _LIVE:
                 continue
-            why = (f"truck {truck.truck_id} has been offline for "
-                   f"{now - truck.offline_since:.0f} s")
-            if rec.task.truck_id is not None:
-                self._fail(rec, Error(code=ErrorCode.UNAVAILABLE, message=why,
-                                      field="truck_id"))
-                continue
-            log.info("task %s taken off its truck: %s", rec.task.task_id, why)
-            self._release_truck(rec)
-            rec.status, rec.truck_id, rec.eta_s, rec.loaded_seen = "accepted", None, None, False
-            rec.legs, rec.hauled = [], False
-            self._publish_status(rec)
-            self._pending.insert(0, rec.task.task_id)
+            if rec.progress is None:  # taken up after a restart or a takeover: from now
+                rec.progress = deadlines.Progress(at=now)
+            what = deadlines.verdict(rec.progress, offline_since=truck.offline_since, now=now,
+                                     silence_s=self.truck_silence_s, progress_s=self.progress_s)
+            if what == "replan":
+                leg = next((leg for leg in rec.legs if not leg.done), None)
+                if leg is not None:
+                    log.info("task %s: truck %s has got nowhere for %.0f s; leg %s planned "
+                             "again from it", rec.task.task_id, truck.truck_id,
+                             now - rec.progress.at, leg.route_id)
+                    self._plan_leg(leg, self._truck_cell(truck))
+                rec.progress.replanned, rec.progress.at = True, now
+            elif what != "ok":
+                why, code = ((f"truck {truck.truck_id} has been offline for "
+                              f"{now - (truck.offline_since or now):.0f} s", ErrorCode.UNAVAILABLE)
+                             if what == "off_silent" else
+                             (f"truck {truck.truck_id} has got nowhere for "
+                              f"{now - rec.progress.at:.0f} s, its route sent again",
+                              ErrorCode.TIMEOUT))
+                if what == "off_stuck" and truck.state is not None:  # no work till it moves
+                    truck.stuck_at = (truck.state.x, truck.state.y, truck.state.status)
+                self._take_off(rec, Error(code=code, message=why, field="truck_id"))
         self.dispatch_pending()
+
+    def _take_off(self, rec: TaskRecord, error: Error) -> None:
+        """Take a task off its truck: a named one fails; an unnamed one is queued again."""
+        if rec.task.truck_id is not None:
+            self._fail(rec, error)
+            return
+        log.info("task %s taken off its truck: %s", rec.task.task_id, error.message)
+        self._release_truck(rec)
+        rec.status, rec.truck_id, rec.eta_s, rec.loaded_seen = "accepted", None, None, False
+        rec.legs, rec.hauled, rec.progress = [], False, None
+        self._publish_status(rec)
+        self._pending.insert(0, rec.task.task_id)
 
     def _send_again(self, truck: TruckRecord) -> None:
         """A truck (re)appeared: its task's status and routes once more, in case it missed

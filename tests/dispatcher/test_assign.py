@@ -32,6 +32,7 @@ class Truck:
     offline: bool = False
     task_id: str | None = None
     foreign_task: str | None = None
+    stuck: bool = False
 
 
 # -- ownership ------------------------------------------------------------------------------
@@ -91,6 +92,7 @@ def test_next_task_is_the_highest_priority_then_the_oldest(prios) -> None:
     (Truck("t1", alive=False, offline=True), True, False),
     (Truck("t1", task_id="a"), True, False),             # busy, or reserved for a candidate
     (Truck("t1", foreign_task="b"), True, False),        # another dispatcher gave it a task
+    (Truck("t1", stuck=True), True, False),              # got nowhere on its last task
 ])
 def test_is_free(truck: Truck, owned: bool, free: bool) -> None:
     assert is_free(truck, lambda _: owned) is free

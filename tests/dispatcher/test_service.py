@@ -33,7 +33,7 @@ import zlib
 from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from typing import Any, TypeVar
 
 import numpy as np
@@ -1845,6 +1845,51 @@ def test_a_silent_trucks_named_task_fails_unavailable(make_rig: MakeRig) -> None
     failed = rig.rec.wait_status("t1", "failed")
     assert failed.error is not None and failed.error.code == ErrorCode.UNAVAILABLE
     assert "truck-3" in failed.error.message and failed.error.field == "truck_id"
+
+
+def test_a_truck_that_gets_nowhere_has_its_leg_sent_again_then_loses_its_task(
+        make_rig: MakeRig) -> None:
+    rig = make_rig(progress_deadline_s=0.5)
+    rig.alive("truck-3")
+    rig.put_task("t1", truck_id="truck-3")
+    rig.rec.wait_status("t1", "assigned")
+    stuck = {"task_id": "t1", "route_id": "t1.to_origin", "revision": 1}
+    rig.report("truck-3", "park", "to_origin", **stuck)  # online, "driving", never moving
+    again = rig.rec.wait_route("t1.to_origin", revision=2)  # planned again from the truck
+    assert route_cells(again)[0] == LOC["park"]
+    rig.report("truck-3", "park", "to_origin", **stuck)
+    failed = rig.rec.wait_status("t1", "failed")
+    assert failed.error is not None and failed.error.code == ErrorCode.TIMEOUT
+    assert "truck-3" in failed.error.message and failed.error.field == "truck_id"
+
+
+def test_a_stuck_trucks_unnamed_task_goes_to_another_truck(make_rig: MakeRig) -> None:
+    rig = make_rig(progress_deadline_s=0.5)
+    rig.alive("truck-1")
+    rig.put_task("t1", "shovel-1", "crusher")  # unnamed: truck-1 is the only one alive
+    assert rig.rec.wait_status("t1", "assigned").truck_id == "truck-1"
+    rig.report("truck-1", "park", "idle")  # it never sets off
+    rig.rec.wait_route("t1.to_origin", revision=2)
+    rig.alive("truck-2")
+    rig.report("truck-2", "park", "idle")
+    assert rig.rec.wait_status("t1", "assigned", count=2).truck_id == "truck-2"
+    rig.put_task("t2", "shovel-2", "crusher")  # truck-1 is free but stuck: t2 waits
+    assert rig.barrier("t2").status == "accepted"
+    rig.report("truck-1", "shovel-3", "idle")  # it moved: work for it again
+    assert rig.rec.wait_status("t2", "assigned").truck_id == "truck-1"
+
+
+def test_a_long_wait_at_the_shovel_is_not_a_stuck_truck(make_rig: MakeRig) -> None:
+    rig = make_rig(progress_deadline_s=0.3)
+    rig.alive("truck-3")
+    rig.put_task("t1", truck_id="truck-3")
+    rig.rec.wait_status("t1", "assigned")
+    rig.report("truck-3", "shovel-1", "queued", task_id="t1")
+    rig.rec.wait_status("t1", "in_progress")
+    rig.rec.wait_metrics(lambda m: m.header.stamp > rig.rec.statuses("t1")[-1].header.stamp
+                         + timedelta(seconds=1.5), "1.5 s later (5 deadlines)", "d1")
+    assert rig.barrier("t1").status == "in_progress"
+    assert [r.revision for r in rig.rec.routes("truck-3")] == [1, 1]
 
 
 def test_a_restart_that_missed_the_haul_trip_ends_the_task_on_the_trucks_idle_report(
