@@ -135,6 +135,7 @@ class Dispatcher:
                              metrics=metrics, headers=self.headers, post=self._post,
                              store=store, leases=self.leases, finished_kept=finished_tasks_kept,
                              truck_silence_s=truck_silence_s, progress_s=progress_deadline_s)
+        self._retries: list[tuple[Query, float]] = []  # requests waiting for a swap
         self._inbox: queue.SimpleQueue[tuple[str, tuple[Any, ...]] | None] = queue.SimpleQueue()
         self._handles: list[Closeable] = []
         self._stopping = threading.Event()
@@ -225,7 +226,7 @@ class Dispatcher:
             "truck_alive": b.on_truck_alive, "dispatcher_alive": b.on_dispatcher_alive,
             "planned": b.on_planned, "candidates": b.on_candidates,
             "swap": self._on_swap, "leases": b.on_leases, "tick": b.on_tick,
-            "retry_plan": lambda query, t0: self.routes.on_query(query, t0, retried=True),
+            "retry_plan": self._retry_plan,
         }
         while True:
             item = self._inbox.get()
@@ -243,10 +244,22 @@ class Dispatcher:
 
     def _on_swap(self, swap: Swap) -> None:
         """A new terrain version (the worker logged it and gave it to the pool): install it,
-        then plan again the legs it touches."""
+        then plan again the legs it touches, then the requests that waited for it."""
         install(self.terrains, swap, self.cache)
         self.book.replan_crossing(swap.touched)
         self.book.release_versions()
+        if self.terrains.current is self.terrain_worker.latest:
+            waiting, self._retries = self._retries, []
+            for query, t0 in waiting:
+                self.routes.on_query(query, t0, retried=True)
+
+    def _retry_plan(self, query: Query, t0: float) -> None:
+        """A request the pool refused for a newer terrain: again once that one is installed
+        (the worker gives the pool a version before it posts the swap)."""
+        if self.terrains.current is self.terrain_worker.latest:
+            self.routes.on_query(query, t0, retried=True)
+        else:
+            self._retries.append((query, t0))
 
     def _count_terrain(self, code: str) -> None:
         self.metrics.request("terrain", code)
