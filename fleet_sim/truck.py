@@ -192,6 +192,7 @@ class Truck:
         self.status: TruckStatus = "idle"
         self.loaded = False
         self.task_id: str | None = None
+        self.last_task: str | None = None  # the last task whose load it dumped
         self.route: Route | None = None  # the route being driven
         self.drive: LegTimes | None = None
         self.drive_t0 = 0.0
@@ -262,6 +263,7 @@ class Truck:
             header=self.fleet.header(self.id, self.seq), truck_id=self.id, x=pos[0], y=pos[1],
             z=pos[2], speed_mps=speed, status=self.status, loaded=self.loaded,
             payload_t=self.spec.payload_t if self.loaded else 0.0, task_id=self.task_id,
+            last_task=self.last_task,
             route_id=self.route.route_id if self.route else None,
             revision=self.route.revision if self.route else None, progress=progress)
 
@@ -339,7 +341,7 @@ class Truck:
         dump = self._station(feed, "dump")
         q_dump, dump_s = yield from self._serve(dump, "dumping")
         self.loaded = False
-        self.task_id = None
+        self.task_id, self.last_task = None, task_id
         names = ((feed.shovel, feed.destination) if feed is not None
                  else (shovel.spec.name, dump.spec.name))
         return DumpRecord(self.id, task_id, *names, self.spec.payload_t, env.now, q_shovel,

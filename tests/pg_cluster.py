@@ -156,6 +156,16 @@ class PgCluster:
             self.port = None
             shutil.rmtree(base, ignore_errors=True)
 
+    def restart(self) -> None:
+        """Restart the server on the same port and data (``pg_ctl restart -m fast``).
+
+        Fast mode ends every session at once (their next statement fails with a lost
+        connection); it returns once the server accepts connections again.
+        """
+        assert self._base is not None and self.port is not None, "the cluster is not started"
+        self._run("pg_ctl", "restart", "-D", str(self._data), "-m", "fast", "-w",
+                  "-t", str(_TIMEOUT_S), "-l", str(self._base / "server.log"))
+
     def url(self, dbname: str = "postgres") -> str:
         """``postgresql://pitdispatch:PASSWORD@127.0.0.1:PORT/dbname``."""
         assert self.port is not None, "the cluster is not started"

@@ -269,6 +269,9 @@ class TruckState(Message):
     route_id: Id | None = None
     revision: Revision | None = None
     progress: Fraction = 0.0
+    last_task: Id | None = None
+    """The last task whose load this truck has dumped: proof it is done, even when every
+    TripReport of the task was lost (a cut of the truck's or the dispatcher's link)."""
 
     def done_with(self, task_id: str) -> bool:
         """Whether this state shows the truck done with ``task_id``: idle, empty, on no task.

@@ -41,7 +41,7 @@ from dispatcher.service.routes import RouteDesk
 from dispatcher.service.tasks import TaskBook
 from dispatcher.service.terrain import Swap, TerrainVersions, TerrainWorker, install
 from dispatcher.site import Site
-from dispatcher.store import Fenced, TaskStore
+from dispatcher.store import Fenced, StoreError, TaskStore
 from dispatcher.transport import Bus, Closeable, Query
 
 __all__ = ["Dispatcher"]
@@ -237,6 +237,11 @@ class Dispatcher:
                 handlers[kind](*args)
             except Fenced as exc:  # a task or a truck became another dispatcher's
                 b.on_fenced(exc)
+            except StoreError as exc:  # the database down or restarting: unavailable
+                b.on_store_error(exc)
+                err = to_error(exc, context=f"control {kind}")
+                self.metrics.request(kind, err.code.value)
+                self.metrics.error(err.code.value)
             except Exception as exc:
                 err = to_error(exc, context=f"control {kind}")
                 self.metrics.request(kind, err.code.value)

@@ -94,7 +94,9 @@ def resumed_task(stored: StoredTask, profile_for: Callable[[str, bool], VehicleP
     """The record of a stored task, as it was when it was last written.
 
     ``profile_for(truck_id, loaded)`` gives a leg's vehicle profile (the site's
-    for the truck). A task whose haul leg was driven is ``hauled``.
+    for the truck). A task whose haul leg was driven is ``hauled``. Legs stored
+    for an unnamed task whose assignment was never recorded (a store failure
+    between the two writes) are left out: it is planned again.
     """
     status = stored.status
     rec = TaskRecord(task=stored.task, content=stored.content,
@@ -103,10 +105,12 @@ def resumed_task(stored: StoredTask, profile_for: Callable[[str, bool], VehicleP
                      error=status.error if status is not None else None,
                      eta_s=status.eta_s if status is not None else None)
     rec.last_status, rec.epoch = status, stored.epoch
+    truck_id = rec.truck_id or stored.task.truck_id
     for s in stored.legs:
-        assert rec.truck_id is not None, f"task {stored.task.task_id}: legs without a truck"
-        rec.legs.append(Leg(s.route_id, stored.task.task_id, rec.truck_id, s.leg, s.goal,
-                            profile_for(rec.truck_id, s.leg == "haul"), revision=s.revision,
+        if truck_id is None:  # planned but never assigned: planned again
+            break
+        rec.legs.append(Leg(s.route_id, stored.task.task_id, truck_id, s.leg, s.goal,
+                            profile_for(truck_id, s.leg == "haul"), revision=s.revision,
                             eta_s=s.eta_s, terrain_version=s.terrain_version, cells=s.cells,
                             done=s.done, start=s.start, message=s.message))
     rec.hauled = any(leg.leg == "haul" and leg.done for leg in rec.legs)

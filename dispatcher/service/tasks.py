@@ -27,7 +27,8 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -60,7 +61,7 @@ from dispatcher.service.planning import Headers, Planning
 from dispatcher.service.points import cell_of_point
 from dispatcher.service.records import Leg, TaskRecord, TruckRecord, resumed_task, stored_leg
 from dispatcher.service.terrain import TerrainVersions, crosses
-from dispatcher.store import Fence, Fenced, StoredTask, TaskStore
+from dispatcher.store import Fence, Fenced, StoredTask, StoreError, TaskStore
 from dispatcher.transport import Bus
 from planner import Cell, Terrain
 
@@ -109,6 +110,7 @@ class TaskBook:
         self._planning_legs: dict[CacheKey, list[Leg]] = {}  # legs waiting for one plan
         # truck -> a named task, accepted, planned once the truck is this one's and has reported
         self._waiting: dict[str, str] = {}
+        self._take_up_later: set[str] = set()  # let go on a store failure (on_store_error)
 
     # -- what the metrics read --------------------------------------------------------------
     def trucks_alive(self) -> int:
@@ -227,6 +229,50 @@ class TaskBook:
         if self.leases is not None:
             self.leases.wake()
 
+    @contextmanager
+    def _writing(self, task_id: str) -> Iterator[None]:
+        """A store write for ``task_id``: a StoreError raised in it names the task."""
+        try:
+            yield
+        except StoreError as exc:
+            exc.task_id = task_id
+            raise
+
+    def on_store_error(self, exc: StoreError) -> None:
+        """A store write failed (the database down, restarting): the task it was for is
+        let go from memory and taken up again from the store once it answers (on_tick),
+        so a passing outage neither fails a task nor strands it."""
+        task_id = exc.task_id
+        if task_id is None:
+            return
+        rec = self._tasks.get(task_id)
+        if rec is not None and rec.status not in ("done", "failed"):
+            self._let_go(rec, f"the store failed: {exc}")
+        self._take_up_later.add(task_id)
+
+    def _ours_to_take_up(self, stored: StoredTask) -> bool:
+        """An open stored task this dispatcher may take up but does not hold."""
+        open_ = stored.status is None or stored.status.status not in ("done", "failed")
+        return (open_ and stored.task.task_id not in self._tasks
+                and stored.owner in (self.me, None) and self.store is not None)
+
+    def _take_up(self, stored: StoredTask) -> None:
+        self._adopt(stored)
+        truck = self._trucks.get(stored.task.truck_id or "")
+        if truck is not None:
+            self._start_waiting(truck)
+        self.dispatch_pending()
+
+    def _take_up_again(self) -> None:
+        """The tasks let go on a store failure, from the store (on_tick; bounded by them)."""
+        assert self.store is not None
+        for task_id in sorted(self._take_up_later):
+            stored = self.store.task(task_id)  # a StoreError: still down, next tick
+            self._take_up_later.discard(task_id)
+            if stored is not None and self._ours_to_take_up(stored):
+                log.info("task %s taken up again after a store failure", task_id)
+                self._take_up(stored)
+
     def _start_waiting(self, truck: TruckRecord) -> None:
         """Plan the named task waiting for ``truck`` once the truck is ours and has reported."""
         task_id = self._waiting.get(truck.truck_id)
@@ -238,6 +284,8 @@ class TaskBook:
             return
         try:
             self._assign(rec, truck)
+        except (StoreError, Fenced):
+            raise  # the store's, not the task's: see on_store_error
         except Exception as exc:
             self._fail(rec, to_error(exc, context=f"task {task_id}"))
 
@@ -270,7 +318,12 @@ class TaskBook:
             return
         known: TaskRecord | StoredTask | None = self._tasks.get(task.task_id)
         if known is None and self.store is not None:
-            known = self.store.add_task(task, owner=self.me)  # None: new, and now stored
+            with self._writing(task.task_id):
+                known = self.store.add_task(task, owner=self.me)  # None: new, and now stored
+            if isinstance(known, StoredTask) and self._ours_to_take_up(known) \
+                    and known.content == task.content_key():
+                self._take_up(known)  # stored, never (or no longer) in hand: a write failed
+                return
         if known is not None:  # a repeat: in memory, or finished before a restart
             if known.content == task.content_key():
                 self.metrics.request("task", "repeat")
@@ -303,6 +356,8 @@ class TaskBook:
                 self._waiting[truck.truck_id] = task.task_id
                 return
             self._assign(rec, truck)
+        except (StoreError, Fenced):
+            raise  # the store's, not the task's: see on_store_error
         except Exception as exc:
             self._fail(rec, to_error(exc, context=f"task {task.task_id}"))
 
@@ -362,6 +417,8 @@ class TaskBook:
         else:
             try:
                 self._assign(rec, self._trucks[decision.truck_id])
+            except (StoreError, Fenced):
+                raise  # the store's, not the task's: see on_store_error
             except Exception as exc:  # e.g. overloaded: fail it, as the named-truck path does
                 self._fail(rec, to_error(exc, context=f"task {task_id}"))
         self.dispatch_pending()
@@ -446,7 +503,8 @@ class TaskBook:
             terrain_version=terrain.version, planned=outcome.planned_json, cache_hit=cached,
             epoch=rec.epoch if self.leases is not None else None)
         if self.store is not None:
-            self.store.put_leg(leg.task_id, stored_leg(leg), fence=self._fence(rec))
+            with self._writing(leg.task_id):
+                self.store.put_leg(leg.task_id, stored_leg(leg), fence=self._fence(rec))
         self.terrains.hold(terrain)
         if leg.revision > 1:
             self._publish_route(leg)
@@ -501,7 +559,8 @@ class TaskBook:
         if truck.truck_id in self._waiting:
             self._start_waiting(truck)
             return
-        if mine is not None and _past_the_load(mine) and state.done_with(mine.task.task_id):
+        if mine is not None and state.done_with(mine.task.task_id) and (
+                _past_the_load(mine) or state.last_task == mine.task.task_id):
             self._finish(mine)
         elif was_new or freed:
             self.dispatch_pending()
@@ -516,7 +575,8 @@ class TaskBook:
             if leg.route_id == trip.route_id and not leg.done:
                 leg.done = True
                 if self.store is not None:
-                    self.store.leg_done(leg.route_id, fence=self._fence(rec))
+                    with self._writing(rec.task.task_id):
+                        self.store.leg_done(leg.route_id, fence=self._fence(rec))
         if trip.leg == "haul" and rec.status not in ("failed", "done"):
             rec.hauled = True  # at the dump: done once the truck reports it has dumped
             truck = self._trucks[trip.truck_id]
@@ -547,6 +607,8 @@ class TaskBook:
         route ids, from revision 1, on its own route key); a named one fails
         (``unavailable`` or ``timeout``), its truck named in the reason.
         """
+        if self._take_up_later:
+            self._take_up_again()
         for truck in self._trucks.values():
             rec = self._tasks.get(truck.task_id) if truck.task_id else None
             if rec is None or rec.status not in _LIVE:
@@ -697,8 +759,14 @@ class TaskBook:
             header=self.headers.next(), task_id=task_id, status="failed", error=error)))
 
     def _republish(self, known: TaskRecord | StoredTask) -> None:
-        """Publish a known task's latest status again (for a repeat), with a new header."""
-        if isinstance(known, TaskRecord):
+        """Publish a known task's latest status again (for a repeat), with a new header; a
+        task under way, its routes not yet driven too (the sender may have missed them: a
+        put during a cut is lost; a truck that has them ignores them)."""
+        truck = self._trucks.get(known.truck_id or "") if isinstance(known, TaskRecord) else None
+        if isinstance(known, TaskRecord) and truck is not None and truck.task_id == \
+                known.task.task_id and known.status in ("assigned", "in_progress"):
+            self._send_again(truck)
+        elif isinstance(known, TaskRecord):
             self._publish_status(known)
         elif known.status is not None:
             self.bus.put(self.keys.task_status(known.task.task_id), encode(
@@ -734,7 +802,8 @@ class TaskBook:
                             eta_s=rec.eta_s, error=rec.error,
                             epoch=rec.epoch if self.leases is not None else None)
         if self.store is not None:  # written before it is published
-            self.store.record_status(status, fence=self._fence(rec))
+            with self._writing(rec.task.task_id):
+                self.store.record_status(status, fence=self._fence(rec))
         rec.last_status = status
         self.bus.put(self.keys.task_status(rec.task.task_id), encode(status))
 

@@ -45,6 +45,9 @@ class StoreError(Unavailable):
     On the wire it is ``unavailable`` (:mod:`dispatcher.errors`): try again later.
     """
 
+    task_id: str | None = None
+    """Set by the task book on a write for a task (which task to take up again)."""
+
     def __init__(self, message: str) -> None:
         super().__init__(message)
 

@@ -28,6 +28,7 @@ import copy
 import json
 import math
 import threading
+import time
 from collections.abc import Callable, Iterator
 from datetime import UTC, datetime
 from typing import Any
@@ -490,5 +491,8 @@ def test_numbers_in_range_but_off_the_site_are_out_of_bounds_not_internal(
                                         "origin": {"cell": [0, -MAX_CELL_INDEX]}}))
     error = service.wait_failed("t1")  # accepted first: its points are checked once taken
     assert error.code == ErrorCode.OUT_OF_BOUNDS and error.field == "origin", error
+    deadline = time.monotonic() + 30.0  # the terrain update is counted on its own thread
+    while service.errors(ErrorCode.OUT_OF_BOUNDS) < 4 + 3 and time.monotonic() < deadline:
+        time.sleep(0.02)
     assert service.errors(ErrorCode.INTERNAL) == 0
     assert service.errors(ErrorCode.OUT_OF_BOUNDS) == 4 + 3

@@ -60,7 +60,7 @@ from dispatcher.protocol import (
 from dispatcher.route_cache import RouteCache
 from dispatcher.service import Dispatcher
 from dispatcher.site import MIN_EXPANSION_BUDGET, PlannerDefaults, Site, builtin_site
-from dispatcher.store import TaskStore, open_store
+from dispatcher.store import SqliteStore, StoreError, TaskStore, open_store
 from dispatcher.terrain_edit import apply_update
 from dispatcher.transport import Closeable, InMemoryBus, key_matches
 from planner import Cell, PlanResult, Terrain, plan
@@ -864,8 +864,10 @@ def test_a_repeat_with_the_same_content_is_not_planned_twice(rig: Rig) -> None:
     # a later task's routes come after anything a repeat could have caused
     rig.put_task("t2", truck_id="truck-2")
     rig.rec.wait_status("t2", "assigned")
-    assert sorted(r.route_id for r in rig.rec.routes()) == \
-        ["t1.haul", "t1.to_origin", "t2.haul", "t2.to_origin"]
+    # planned once: a repeat sends the same routes again (the sender may have missed them)
+    assert sorted({(r.route_id, r.revision) for r in rig.rec.routes()}) == [
+        ("t1.haul", 1), ("t1.to_origin", 1), ("t2.haul", 1), ("t2.to_origin", 1)]
+    assert len({(r.route_id, r.waypoints) for r in rig.rec.routes()}) == 4
     m = rig.rec.wait_metrics(lambda m: m.requests.get("task:accepted") == 2, "two tasks")
     assert m.requests.get("task:repeat") == 1 and m.errors == {}
 
@@ -884,7 +886,8 @@ def test_a_repeat_with_other_content_is_refused_and_the_original_stands(rig: Rig
     assert original.status == "assigned" and original.truck_id == "truck-1"
     assert [s.status for s in rig.rec.statuses("t1")] == ["accepted", "planned", "assigned",
                                                           "assigned"]
-    assert len(rig.rec.routes()) == 2
+    assert {(r.route_id, r.revision) for r in rig.rec.routes()} == {
+        ("t1.to_origin", 1), ("t1.haul", 1)}  # the original's, sent again with its status
     # still the original: the haul goes to the crusher
     haul = rig.rec.wait_route("t1.haul")
     assert route_cells(haul)[-1] == LOC["crusher"]
@@ -1811,6 +1814,60 @@ def test_a_lost_haul_trip_report_does_not_park_the_truck(rig: Rig) -> None:
     rig.rec.wait_status("t2", "assigned")
 
 
+def test_a_truck_whose_whole_cycle_was_lost_is_done_on_its_last_task(rig: Rig) -> None:
+    """A cut of the link while the truck drove, loaded, hauled and dumped: every trip report
+    and state of it lost; its next state names the task it last dumped."""
+    rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    rig.report("truck-1", "park", "to_origin", task_id="t1", route_id="t1.to_origin",
+               revision=1)
+    rig.rec.wait_status("t1", "in_progress")
+    rig.report("truck-1", "crusher", "idle", last_task="t0")  # another task's: not proof
+    assert rig.barrier("t1").status == "in_progress"
+    rig.report("truck-1", "crusher", "idle", last_task="t1")
+    assert rig.rec.wait_status("t1", "done").truck_id == "truck-1"
+
+
+class FlakyStore(SqliteStore):
+    """A real SQLite store whose next ``fail`` writes raise StoreError (the database gone)."""
+
+    fail = 0
+
+    def _flake(self) -> None:
+        if self.fail > 0:
+            self.fail -= 1
+            raise StoreError(f"{self.path}: terminating connection (a test's outage)")
+
+    def record_status(self, status: TaskStatus, **kw: Any) -> None:
+        self._flake()
+        super().record_status(status, **kw)
+
+    def put_leg(self, task_id: str, leg: Any, **kw: Any) -> None:
+        self._flake()
+        super().put_leg(task_id, leg, **kw)
+
+
+@pytest.mark.parametrize("failures", [1, 2, 3])
+def test_a_store_outage_while_a_task_is_taken_neither_fails_nor_strands_it(
+        make_rig: MakeRig, tmp_path: Any, failures: int) -> None:
+    store = FlakyStore(tmp_path / "flaky.sqlite3")
+    try:
+        rig = make_rig(store=store)
+        rig.alive("truck-1")
+        rig.report("truck-1", "park", "idle")
+        store.fail = failures  # the accepted status, then the legs or the planned status
+        rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-1")
+        assigned = rig.rec.wait_status("t1", "assigned")  # taken up again, on a tick
+        assert assigned.truck_id == "truck-1"
+        assert "failed" not in rig.rec.states("t1")
+        m = rig.rec.wait_metrics(lambda m: m.requests.get("task:unavailable", 0) >= 1,
+                                 "the outage counted")
+        assert m.errors.get("internal", 0) == 0
+        rig.close()
+    finally:
+        store.close()
+
+
 def test_an_idle_report_before_the_load_does_not_end_the_task(rig: Rig) -> None:
     rig.put_task("t1", "shovel-1", "crusher", truck_id="truck-1")
     rig.rec.wait_status("t1", "assigned")
@@ -1889,7 +1946,7 @@ def test_a_long_wait_at_the_shovel_is_not_a_stuck_truck(make_rig: MakeRig) -> No
     rig.rec.wait_metrics(lambda m: m.header.stamp > rig.rec.statuses("t1")[-1].header.stamp
                          + timedelta(seconds=1.5), "1.5 s later (5 deadlines)", "d1")
     assert rig.barrier("t1").status == "in_progress"
-    assert [r.revision for r in rig.rec.routes("truck-3")] == [1, 1]
+    assert {r.revision for r in rig.rec.routes("truck-3")} == {1}  # never planned again
 
 
 def test_a_restart_that_missed_the_haul_trip_ends_the_task_on_the_trucks_idle_report(

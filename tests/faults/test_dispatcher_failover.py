@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import json
 import signal
-import threading
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import pytest
 from cli_child import CliProcess
+from shift_checks import StatusLog, assert_shift_complete
 
-from dispatcher.protocol import Keys, TaskStatus, decode
+from dispatcher.protocol import Keys
 from dispatcher.transport.zenoh_bus import ZenohBus, client_config
 
 if TYPE_CHECKING:
@@ -29,35 +29,6 @@ START_S = 60.0
 SHIFT_WALL_S = 300.0  # 1 h of sim time at 60x is 60 s; generous for a busy machine
 LEASE_TTL_S = 3.0
 KEYS = Keys("mine", "demo")
-
-
-class StatusLog:
-    """Every TaskStatus in arrival order; checks that no truck holds two open tasks."""
-
-    def __init__(self) -> None:
-        self.cond = threading.Condition()
-        self.done_by: dict[str, str] = {}  # task -> the dispatcher that said done
-        self.holding: dict[str, str] = {}  # truck -> its open task
-        self.overlaps: list[str] = []
-
-    def on_status(self, key: str, payload: bytes) -> None:
-        s = decode(TaskStatus, payload)
-        with self.cond:
-            if s.truck_id is not None and s.status in ("assigned", "in_progress"):
-                held = self.holding.get(s.truck_id)
-                if held not in (None, s.task_id):
-                    self.overlaps.append(f"{s.truck_id}: {s.task_id} while {held} is open")
-                self.holding[s.truck_id] = s.task_id
-            elif s.status in ("done", "failed"):
-                if s.truck_id is not None and self.holding.get(s.truck_id) == s.task_id:
-                    del self.holding[s.truck_id]
-                if s.status == "done":
-                    self.done_by[s.task_id] = s.header.sender
-            self.cond.notify_all()
-
-    def wait(self, cond: object, timeout: float) -> bool:
-        with self.cond:
-            return self.cond.wait_for(cond, timeout)  # type: ignore[arg-type]
 
 
 @pytest.mark.postgres
@@ -100,14 +71,8 @@ def test_kill_9_of_one_of_two_dispatchers_on_one_store_mid_shift(
     assert code == 0, survivor[-4000:]
     assert "took the leases of" in survivor and "claimed" in survivor, survivor[-4000:]
     with log.cond:
-        assert log.overlaps == []
         after = {t: d for t, d in list(log.done_by.items())[before:]}
     # after the kill, the survivor (d1's last few may have been on the wire at the kill)
     assert list(after.values()).count("d2") >= 12, after
     assert list(after.values()).count("d1") <= 3, after
-    fleet = report["fleet"]
-    assert fleet["failed_tasks"] == 0
-    assert fleet["tonnes"] == pytest.approx(fleet["trips"] * 220.0)
-    trips = {t: r["trips"] for t, r in report["trucks"].items()}
-    assert len(trips) == 12 and min(trips.values()) >= 3, trips
-    assert max(trips.values()) - min(trips.values()) <= 3, trips
+    assert_shift_complete(report, log)
