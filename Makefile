@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # an editable install is being made, on every install (the filter matches that text only)
 QUIET_EDITABLE := PYTHONWARNINGS='ignore:Editable installation'
 
-.PHONY: demo test lint bench bench-dispatcher bench-sim bench-memory paper clean
+.PHONY: demo test lint bench bench-dispatcher bench-sim bench-memory bench-reliability paper clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -40,6 +40,9 @@ bench-sim: $(STAMP)
 
 bench-memory: $(STAMP)
 	$(BIN)/python -m bench.memory
+
+bench-reliability: $(STAMP)
+	$(BIN)/python -m bench.reliability
 
 paper: $(STAMP)
 	$(BIN)/python -m bench.paper

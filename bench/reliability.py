@@ -23,7 +23,8 @@ status and route as it arrives.
     (distinct random free cells of the demo site), 16 in flight; requests per
     second, and how many replies each request got (goal: exactly 1).
 (d) overload: one ``serve`` on a 2000 x 2000 synthetic pit; 1,024 uncached
-    requests at once, each with ``timeout_s = 10``; how many were answered
+    requests at once, each with ``timeout_s = 8`` (the client's get gives up at
+    10 s); how many were answered
     with a route, ``timeout``, ``overloaded``, how many answers came after
     their deadline (goal 0), and the server's CPU in the 20 s after the last
     answer (goal: idle: no planning for nobody).
@@ -269,7 +270,7 @@ def part_split(tmp: Path, router: str, n_requests: int = 600,
     return out
 
 
-def part_overload(tmp: Path, router: str, n: int = 1024, timeout_s: float = 10.0,
+def part_overload(tmp: Path, router: str, n: int = 1024, timeout_s: float = 8.0,
                   seed: int = 0) -> dict[str, Any]:
     from dispatcher.protocol import Error, Point, RouteRequest, decode, encode
 
@@ -290,8 +291,11 @@ def part_overload(tmp: Path, router: str, n: int = 1024, timeout_s: float = 10.0
 
         def one(p: bytes) -> None:
             nonlocal late
-            kind, data, ms = client.timed_get(p)
-            code = kind if kind != "err" else decode(Error, data).code.value
+            kind, data, ms = client.timed_get(p)  # zenoh gives up at 10 s: "no reply"
+            try:
+                code = kind if kind != "err" else decode(Error, data).code.value
+            except ValueError:
+                code = "no reply"
             with lock:
                 counts[code] = counts.get(code, 0) + 1
                 e2e.append(ms)

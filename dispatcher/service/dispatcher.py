@@ -207,6 +207,7 @@ class Dispatcher:
         while self.pool.in_flight() > 0 and time.monotonic() < deadline:
             time.sleep(0.01)  # bounded drain of planning jobs already accepted
         self.terrain_worker.stop(max(0.1, deadline - time.monotonic()))
+        self.planning.deadlines.stop()
         self._inbox.put(None)
         self._stopping.set()
         for t in self._threads:

@@ -16,6 +16,7 @@ from typing import Any
 from dispatcher.errors import BadRequest, Overloaded
 from dispatcher.pool import PlanJob, PlannerPool, PlanOutcome
 from dispatcher.protocol import Header
+from dispatcher.service.expiry import DeadlineWatch, Once
 from dispatcher.site import Site
 from planner import Cell, PlanOptions, Terrain, VehicleProfile
 from planner.errors import PlannerError
@@ -74,6 +75,8 @@ class Planning:
         self.default_budget = site.planner.expansion_budget(site.terrain.shape)
         self._job_ids = itertools.count(1)
         self._memo: dict[tuple[Any, ...], PlanOptions] = {}
+        self.deadlines = DeadlineWatch()  # its thread starts with the first deadline
+        self._admitting = threading.Lock()  # admission and submission as one step
 
     def options(self, algorithm: str | None = None, alpha: Any = None,
                 heuristic: str | None = None, max_expansions: int | None = None) -> PlanOptions:
@@ -113,14 +116,25 @@ class Planning:
 
     def submit(self, terrain: Terrain, start: Cell, goal: Cell, profile: VehicleProfile,
                options: PlanOptions, done: Callable[[PlanOutcome], None], *,
-               deadline: float | None = None) -> None:
+               deadline: float | None = None, admit: bool = False) -> None:
         """Plan ``start`` to ``goal`` on ``terrain``; ``done`` runs on a pool thread.
 
-        ``deadline`` (``time.monotonic()``): not planned past it (see :class:`PlanJob`).
+        ``deadline`` (``time.monotonic()``): not planned past it (see :class:`PlanJob`),
+        and answered ``timeout`` at it if still waiting (:mod:`dispatcher.service.expiry`).
+        ``admit``: :meth:`admit` first, in one step with the submission (requests on
+        several threads at once cannot all pass the bound).
         """
-        self.pool.submit(PlanJob(job_id=next(self._job_ids), terrain_version=terrain.version,
-                                 start=start, goal=goal, profile=profile, options=options,
-                                 deadline=deadline), done)
+        job_id = next(self._job_ids)
+        once = Once(done) if deadline is not None else done
+        job = PlanJob(job_id=job_id, terrain_version=terrain.version, start=start, goal=goal,
+                      profile=profile, options=options, deadline=deadline)
+        with self._admitting:
+            if admit:
+                self.admit()
+            self.pool.submit(job, once)
+        if deadline is not None:
+            assert isinstance(once, Once)
+            self.deadlines.add(deadline, job_id, once)
 
     def deadline(self, client_timeout_s: float | None) -> float:
         """When a route request stops being worth planning: the client's wait, capped by

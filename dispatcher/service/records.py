@@ -17,7 +17,10 @@ from dispatcher.service.deadlines import Progress
 from dispatcher.store import StoredLeg, StoredTask
 from planner import Cell, VehicleProfile
 
-__all__ = ["Leg", "TaskRecord", "TruckRecord", "resumed_task", "stored_leg"]
+__all__ = ["LIVE", "Leg", "TaskRecord", "TruckRecord", "resumed_task", "stored_leg"]
+
+LIVE: tuple[TaskState, ...] = ("planned", "assigned", "in_progress")
+"""The statuses of a task that has its truck and is not finished."""
 
 
 @dataclass(eq=False)

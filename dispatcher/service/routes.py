@@ -105,9 +105,8 @@ class RouteDesk:
                     self.refuse(query, outcome.error or Error(
                         code=ErrorCode.INTERNAL, message="the planner gave no result"), t0)
 
-            self.planning.admit()
             self.planning.submit(terrain, start, goal, profile, options, done,
-                                 deadline=self.planning.deadline(req.timeout_s))
+                                 deadline=self.planning.deadline(req.timeout_s), admit=True)
         except Exception as exc:  # every failure becomes one Error reply
             self.refuse(query, to_error(exc, context="route request"), t0)
 

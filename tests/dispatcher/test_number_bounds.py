@@ -471,9 +471,12 @@ def test_hostile_numbers_through_the_service_are_bad_request_and_never_internal(
     for i in range(len(HOSTILE_TASKS) + 1):
         error = service.wait_failed(f"t{i}")
         assert error.code == ErrorCode.BAD_REQUEST, (f"t{i}", error)
-    assert service.errors(ErrorCode.INTERNAL) == 0
     counted = (len(HOSTILE_PLANS) + len(HOSTILE_TASKS) + 1 + len(HOSTILE_STATES)
                + len(HOSTILE_TRIPS) + len(HOSTILE_UPDATES))
+    deadline = time.monotonic() + 30.0  # terrain updates are counted on their own thread
+    while service.errors(ErrorCode.BAD_REQUEST) < counted and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert service.errors(ErrorCode.INTERNAL) == 0
     assert service.errors(ErrorCode.BAD_REQUEST) == counted
     assert service.dispatcher.terrains.current.version == SITE.terrain.version  # none applied
 

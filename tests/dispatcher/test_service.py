@@ -1537,6 +1537,21 @@ def test_finished_tasks_leave_memory_past_the_retention_and_the_store_still_answ
         assert len(rig.held.submitted) == jobs and "t1" not in rig.dispatcher.book._tasks
 
 
+def test_a_queued_request_is_answered_timeout_at_its_deadline_and_only_once(
+        make_rig: MakeRig) -> None:
+    rig = make_rig(pool=HeldPool)
+    payload = {**route_request("park", "crusher", "late"), "timeout_s": 0.5}
+    sent = time.monotonic()
+    got = rig.error(payload)  # answered while its job is still held in the queue
+    assert got.code == ErrorCode.TIMEOUT and "not planned" in got.message
+    assert time.monotonic() - sent < TIMEOUT
+    (job,) = rig.held.wait_held(1)
+    assert job.deadline is not None and time.monotonic() >= job.deadline
+    rig.held.pass_through()  # the pool drops it unplanned; no second answer goes out
+    m = rig.rec.wait_metrics(lambda m: m.queue_depth == 0, "the queue empty")
+    assert m.requests.get("route:timeout") == 1 and m.nodes_expanded == 0
+
+
 def test_a_route_request_carries_its_deadline_the_clients_capped_by_the_servers(
         make_rig: MakeRig) -> None:
     rig = make_rig(pool=HeldPool, request_timeout_s=30.0)
