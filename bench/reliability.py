@@ -197,7 +197,8 @@ def shift(tmp: Path, name: str, serves: list[list[str]], router: str,
         survivor = "d2" if len(serves) > 1 else "d1"
         first_route = next((t for t, r in routes if r.header.sender == survivor
                             and r.truck_id in held), float("nan"))
-        first_done = next((t for t, s in statuses if s.status == "done"
+        after = again.serving_at if again is not None else t_kill  # not the dead one's last
+        first_done = next((t for t, s in statuses if s.status == "done" and t > after
                            and s.header.sender == survivor and s.task_id in had), float("nan"))
         out["first_route_s"] = first_route - t_kill
         out["first_done_s"] = first_done - t_kill
