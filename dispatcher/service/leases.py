@@ -36,7 +36,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Collection, Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from dispatcher.service.ownership import truck_owner, trucks_to_take
 from dispatcher.store import StoredTask, StoreError, TaskStore
@@ -72,7 +72,6 @@ class LeaseView:
     mine: frozenset[str]
     claimed: tuple[StoredTask, ...] = ()
     joined: bool = False
-    departed: frozenset[str] = field(default_factory=frozenset)
 
 
 class LeaseKeeper:
@@ -219,4 +218,4 @@ class LeaseKeeper:
             log.info("dispatcher %s claimed %d open tasks: %s", self.me, len(claimed),
                      ", ".join(t.task.task_id for t in claimed[:10]))
         return LeaseView(live=frozenset(live), holders=holders, mine=frozenset(self._mine),
-                         claimed=tuple(claimed), joined=joined, departed=frozenset(departed))
+                         claimed=tuple(claimed), joined=joined)
