@@ -23,13 +23,15 @@ hosts need no synchronised clocks. The statements use ``%s`` placeholders;
 
 from __future__ import annotations
 
+from abc import abstractmethod
 from collections.abc import Collection, Iterable
+from contextlib import AbstractContextManager
 from typing import Any, Protocol
 
-from dispatcher.store.base import Fence, Fenced, Lease
+from dispatcher.store.base import Fence, Fenced, Lease, StoredTask
 
-__all__ = ["MIGRATION_V2", "OPEN", "Conn", "acquire", "check_fence", "claim", "leases",
-           "release", "renew", "sql"]
+__all__ = ["MIGRATION_V2", "OPEN", "Conn", "LeasedStore", "acquire", "check_fence", "claim",
+           "leases", "release", "renew", "sql"]
 
 OPEN = "t.status IS NULL OR t.status NOT IN ('done', 'failed')"
 """An open task, over ``tasks t`` (word for word in the stores' partial index)."""
@@ -154,3 +156,53 @@ def claim(conn: Conn, ph: str, to: str, *, trucks: Collection[str],
         f"AND ({on_truck} OR (truck_id IS NULL AND (owner IS NULL{gone}))) "
         "RETURNING seq, task_id", ph), (to, *trucks, *departed)).fetchall()
     return [str(task_id) for _, task_id in sorted(rows)]
+
+
+class LeasedStore:
+    """The lease methods of :class:`~dispatcher.store.base.TaskStore`, written once for both
+    stores over four hooks: their placeholder, their write and read transactions, their
+    clock (on the connection: the server's for PostgreSQL), and how they read tasks by id."""
+
+    PLACEHOLDER = "%s"
+
+    @abstractmethod
+    def _write(self) -> AbstractContextManager[Any]: ...
+
+    @abstractmethod
+    def _read(self) -> AbstractContextManager[Any]: ...
+
+    @abstractmethod
+    def _clock(self, conn: Any) -> float: ...
+
+    @abstractmethod
+    def _tasks_by_id(self, conn: Any, ids: list[str]) -> list[StoredTask]: ...
+
+    def acquire_leases(self, holder: str, names: Iterable[str], ttl_s: float) -> dict[str, int]:
+        with self._write() as conn:
+            return acquire(conn, self.PLACEHOLDER, holder, names, ttl_s, self._clock(conn))
+
+    def renew_leases(self, holder: str, names: Collection[str], ttl_s: float) -> set[str]:
+        with self._write() as conn:
+            return renew(conn, self.PLACEHOLDER, holder, names, ttl_s, self._clock(conn))
+
+    def release_leases(self, holder: str, names: Collection[str]) -> None:
+        with self._write() as conn:
+            release(conn, self.PLACEHOLDER, holder, names)
+
+    def leases(self) -> list[Lease]:
+        with self._read() as conn:
+            return leases(conn, self._clock(conn))
+
+    def claim_tasks(self, to: str, *, trucks: Collection[str],
+                    departed: Collection[str]) -> list[StoredTask]:
+        with self._write() as conn:
+            ids = claim(conn, self.PLACEHOLDER, to, trucks=trucks, departed=departed)
+            return self._tasks_by_id(conn, ids) if ids else []
+
+    def _require_task(self, conn: Any, task_id: str, fence: Fence | None) -> None:
+        """KeyError for an unknown task; with a fence, :func:`check_fence`."""
+        if fence is not None:
+            check_fence(conn, self.PLACEHOLDER, task_id, fence, self._clock(conn))
+        elif conn.execute(sql("SELECT 1 FROM tasks WHERE task_id = %s", self.PLACEHOLDER),
+                          (task_id,)).fetchone() is None:
+            raise KeyError(task_id)

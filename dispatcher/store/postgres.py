@@ -19,8 +19,8 @@ from __future__ import annotations
 import logging
 import os
 import threading
-from collections.abc import Collection, Iterable, Iterator
-from contextlib import contextmanager, suppress
+from collections.abc import Iterator
+from contextlib import AbstractContextManager, contextmanager, suppress
 from typing import Any, NoReturn
 from urllib.parse import unquote
 
@@ -30,11 +30,9 @@ from psycopg.conninfo import conninfo_to_dict
 from pydantic import ValidationError
 
 from dispatcher.protocol import HaulTask, TaskStatus, TerrainUpdate, decode, encode
-from dispatcher.store import leasing
 from dispatcher.store.base import (
     LEGS,
     Fence,
-    Lease,
     StoredLeg,
     StoredTask,
     StoredTerrainUpdate,
@@ -42,7 +40,7 @@ from dispatcher.store.base import (
     TaskStore,
     terrain_digest,
 )
-from dispatcher.store.leasing import MIGRATION_V2, OPEN
+from dispatcher.store.leasing import MIGRATION_V2, OPEN, LeasedStore
 from dispatcher.store.rows import cells_blob, tasks_of_rows, terrain_updates_of_rows
 
 __all__ = ["CONNECT_TIMEOUT_S", "LOCK_TIMEOUT_S", "SCHEMA_VERSION", "PostgresStore",
@@ -145,7 +143,7 @@ def _secrets(url: str) -> set[str]:
     return {s for raw in found if raw for s in (raw, unquote(raw))}
 
 
-class PostgresStore(TaskStore):
+class PostgresStore(LeasedStore, TaskStore):
     """A :class:`TaskStore` in a PostgreSQL database; constructing it connects.
 
     Connecting creates the schema in a database (its current schema) that has
@@ -419,36 +417,26 @@ class PostgresStore(TaskStore):
                                 (after_seq,)).fetchall()
             return terrain_updates_of_rows(rows)
 
-    # -- leases -----------------------------------------------------------------------------
-    def acquire_leases(self, holder: str, names: Iterable[str], ttl_s: float) -> dict[str, int]:
-        with self._transaction() as conn:
-            return leasing.acquire(conn, "%s", holder, names, ttl_s, _now(conn))
-
-    def renew_leases(self, holder: str, names: Collection[str], ttl_s: float) -> set[str]:
-        with self._transaction() as conn:
-            return leasing.renew(conn, "%s", holder, names, ttl_s, _now(conn))
-
-    def release_leases(self, holder: str, names: Collection[str]) -> None:
-        with self._transaction() as conn:
-            leasing.release(conn, "%s", holder, names)
-
-    def leases(self) -> list[Lease]:
-        with self._transaction(read_only=True) as conn:
-            return leasing.leases(conn, _now(conn))
-
-    def claim_tasks(self, to: str, *, trucks: Collection[str],
-                    departed: Collection[str]) -> list[StoredTask]:
-        with self._transaction() as conn:
-            ids = leasing.claim(conn, "%s", to, trucks=trucks, departed=departed)
-            if not ids:
-                return []
-            return self._tasks(conn, "t.task_id = ANY(%s)", (ids,))
-
     def close(self) -> None:
         with self._lock:
             conn, self._conn = self._conn, None
         if conn is not None:
             conn.close()
+
+    # -- the hooks of LeasedStore ------------------------------------------------------------
+    def _write(self) -> AbstractContextManager[psycopg.Connection[Any]]:
+        return self._transaction()
+
+    def _read(self) -> AbstractContextManager[psycopg.Connection[Any]]:
+        return self._transaction(read_only=True)
+
+    def _clock(self, conn: psycopg.Connection[Any]) -> float:
+        """The server's clock in seconds: leases need one clock for every host."""
+        now, = _one(conn.execute("SELECT extract(epoch FROM clock_timestamp())::float8"))
+        return float(now)
+
+    def _tasks_by_id(self, conn: psycopg.Connection[Any], ids: list[str]) -> list[StoredTask]:
+        return self._tasks(conn, "t.task_id = ANY(%s)", (ids,))
 
     # -- helpers -----------------------------------------------------------------------------
     def _read_tasks(self, where: str, params: tuple[Any, ...]) -> list[StoredTask]:
@@ -456,26 +444,11 @@ class PostgresStore(TaskStore):
             return self._tasks(conn, where, params)
 
     @staticmethod
-    def _require_task(conn: psycopg.Connection[Any], task_id: str, fence: Fence | None) -> None:
-        """KeyError for an unknown task; with a fence, :func:`leasing.check_fence`."""
-        if fence is not None:
-            leasing.check_fence(conn, "%s", task_id, fence, _now(conn))
-        elif conn.execute("SELECT 1 FROM tasks WHERE task_id = %s",
-                          (task_id,)).fetchone() is None:
-            raise KeyError(task_id)
-
-    @staticmethod
     def _tasks(conn: psycopg.Connection[Any], where: str,
                params: tuple[Any, ...]) -> list[StoredTask]:
         """The tasks matching ``where`` (over ``tasks t``) with their legs, oldest first."""
         legs = conn.execute(_LEG_SQL.format(where=where), params).fetchall()
         return tasks_of_rows(conn.execute(_TASK_SQL.format(where=where), params), legs)
-
-
-def _now(conn: psycopg.Connection[Any]) -> float:
-    """The server's clock in seconds: leases need one clock for every host."""
-    now, = _one(conn.execute("SELECT extract(epoch FROM clock_timestamp())::float8"))
-    return float(now)
 
 
 def _one(cur: psycopg.Cursor[Any]) -> tuple[Any, ...]:

@@ -16,19 +16,17 @@ import os
 import sqlite3
 import threading
 import time
-from collections.abc import Collection, Iterable, Iterator
-from contextlib import contextmanager
+from collections.abc import Iterator
+from contextlib import AbstractContextManager, contextmanager
 from pathlib import Path
 from typing import Any
 
 from pydantic import ValidationError
 
 from dispatcher.protocol import HaulTask, TaskStatus, TerrainUpdate, decode, encode
-from dispatcher.store import leasing
 from dispatcher.store.base import (
     LEGS,
     Fence,
-    Lease,
     StoredLeg,
     StoredTask,
     StoredTerrainUpdate,
@@ -36,7 +34,7 @@ from dispatcher.store.base import (
     TaskStore,
     terrain_digest,
 )
-from dispatcher.store.leasing import MIGRATION_V2, OPEN
+from dispatcher.store.leasing import MIGRATION_V2, OPEN, LeasedStore
 from dispatcher.store.rows import cells_blob, tasks_of_rows, terrain_updates_of_rows
 
 __all__ = ["BUSY_TIMEOUT_S", "SCHEMA_VERSION", "STORE_FILE", "SqliteStore", "open_store"]
@@ -132,7 +130,7 @@ def _wal(conn: sqlite3.Connection) -> str:
             time.sleep(0.01)  # bounded retry of a lock with no wait of its own
 
 
-class SqliteStore(TaskStore):
+class SqliteStore(LeasedStore, TaskStore):
     """A :class:`TaskStore` in one SQLite file; constructing it opens the file.
 
     Opening sets WAL mode, ``synchronous=NORMAL``, foreign keys and a busy
@@ -351,47 +349,28 @@ class SqliteStore(TaskStore):
                                 (after_seq,)).fetchall()
             return terrain_updates_of_rows(rows)
 
-    # -- leases -----------------------------------------------------------------------------
-    def acquire_leases(self, holder: str, names: Iterable[str], ttl_s: float) -> dict[str, int]:
-        with self._transaction("BEGIN IMMEDIATE") as conn:
-            return leasing.acquire(conn, "?", holder, names, ttl_s, time.time())
-
-    def renew_leases(self, holder: str, names: Collection[str], ttl_s: float) -> set[str]:
-        with self._transaction("BEGIN IMMEDIATE") as conn:
-            return leasing.renew(conn, "?", holder, names, ttl_s, time.time())
-
-    def release_leases(self, holder: str, names: Collection[str]) -> None:
-        with self._transaction("BEGIN IMMEDIATE") as conn:
-            leasing.release(conn, "?", holder, names)
-
-    def leases(self) -> list[Lease]:
-        with self._transaction("BEGIN") as conn:
-            return leasing.leases(conn, time.time())
-
-    def claim_tasks(self, to: str, *, trucks: Collection[str],
-                    departed: Collection[str]) -> list[StoredTask]:
-        with self._transaction("BEGIN IMMEDIATE") as conn:
-            ids = leasing.claim(conn, "?", to, trucks=trucks, departed=departed)
-            if not ids:
-                return []
-            return self._tasks(conn, f"t.task_id IN ({', '.join('?' * len(ids))})", tuple(ids))
-
     def close(self) -> None:
         with self._lock:
             conn, self._conn = self._conn, None
         if conn is not None:
             conn.close()
 
-    # -- helpers -----------------------------------------------------------------------------
-    @staticmethod
-    def _require_task(conn: sqlite3.Connection, task_id: str, fence: Fence | None) -> None:
-        """KeyError for an unknown task; with a fence, :func:`leasing.check_fence`."""
-        if fence is not None:
-            leasing.check_fence(conn, "?", task_id, fence, time.time())
-        elif conn.execute("SELECT 1 FROM tasks WHERE task_id = ?",
-                          (task_id,)).fetchone() is None:
-            raise KeyError(task_id)
+    # -- the hooks of LeasedStore ------------------------------------------------------------
+    PLACEHOLDER = "?"
 
+    def _write(self) -> AbstractContextManager[sqlite3.Connection]:
+        return self._transaction("BEGIN IMMEDIATE")
+
+    def _read(self) -> AbstractContextManager[sqlite3.Connection]:
+        return self._transaction("BEGIN")
+
+    def _clock(self, conn: sqlite3.Connection) -> float:
+        return time.time()  # one host: the file is never on a network filesystem
+
+    def _tasks_by_id(self, conn: sqlite3.Connection, ids: list[str]) -> list[StoredTask]:
+        return self._tasks(conn, f"t.task_id IN ({', '.join('?' * len(ids))})", tuple(ids))
+
+    # -- helpers -----------------------------------------------------------------------------
     @staticmethod
     def _tasks(conn: sqlite3.Connection, where: str, params: tuple[Any, ...]) -> list[StoredTask]:
         """The tasks matching ``where`` (over ``tasks t``) with their legs, oldest first."""
