@@ -19,6 +19,13 @@ pitdispatch_queue_depth             gauge      plans in flight
 pitdispatch_trucks_alive            gauge      trucks with a live liveliness token
 pitdispatch_tasks_active            gauge      tasks not yet done or failed
 pitdispatch_workers                 gauge      planning workers
+pitdispatch_plans_total             counter    method: plans by how they were answered
+                                               (search, field, landmarks)
+pitdispatch_route_gap_pct           histogram  a planned route's cost over the proven
+                                               optimum, in %, where a field knows it
+pitdispatch_fields                  gauge      state (ready, pending, skipped): distance
+                                               fields of the current terrain version
+pitdispatch_field_bytes             gauge      memory of the ready fields
 ==================================  =========  ===================================
 
 Histogram buckets run from 0.1 ms to 5 s. The ``Metrics`` message carries
@@ -61,13 +68,17 @@ LATENCY_BUCKETS_S: tuple[float, ...] = (
     0.0001, 0.00025, 0.0005, 0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5,
     1.0, 2.5, 5.0)
 """Histogram bucket bounds in seconds, 0.1 ms to 5 s (plus +Inf)."""
+GAP_BUCKETS_PCT: tuple[float, ...] = (0.0, 0.01, 0.1, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0)
+"""Bucket bounds of the route gap histogram, in % over the optimum (plus +Inf)."""
+METHODS: tuple[str, ...] = ("search", "field", "landmarks")
 
 METRIC_NAMES: tuple[str, ...] = (
     "pitdispatch_requests_total", "pitdispatch_errors_total", "pitdispatch_cache_hits_total",
     "pitdispatch_cache_misses_total", "pitdispatch_routes_published_total",
     "pitdispatch_nodes_expanded_total", "pitdispatch_plan_seconds", "pitdispatch_e2e_seconds",
     "pitdispatch_queue_depth", "pitdispatch_trucks_alive", "pitdispatch_tasks_active",
-    "pitdispatch_workers")
+    "pitdispatch_workers", "pitdispatch_plans_total", "pitdispatch_route_gap_pct",
+    "pitdispatch_fields", "pitdispatch_field_bytes")
 """Every series name this module exposes (histograms as their base name)."""
 
 Clock = Callable[[], float]
@@ -189,6 +200,19 @@ class DispatcherMetrics:
                             registry=r).labels(**me)
         self._workers = Gauge("pitdispatch_workers", "Planning workers", d,
                               registry=r).labels(**me)
+        self._plans = Counter("pitdispatch_plans", "Plans by how they were answered",
+                              (*d, "method"), registry=r)
+        self._gap = Histogram("pitdispatch_route_gap_pct",
+                              "A route's cost over the proven optimum, %", d,
+                              buckets=GAP_BUCKETS_PCT, registry=r).labels(**me)
+        self._fields = Gauge("pitdispatch_fields", "Distance fields of the current terrain",
+                             (*d, "state"), registry=r)
+        self._field_bytes = Gauge("pitdispatch_field_bytes", "Memory of the ready fields",
+                                  d, registry=r).labels(**me)
+        for method in METHODS:
+            self._plans.labels(dispatcher=dispatcher_id, method=method)
+        for state in ("ready", "pending", "skipped"):
+            self._fields.labels(dispatcher=dispatcher_id, state=state)
         for code in ErrorCode:  # every code's series exists from the start, at 0
             self._errors.labels(dispatcher=dispatcher_id, code=code.value)
         if process_metrics:
@@ -198,9 +222,12 @@ class DispatcherMetrics:
         self._n_errors: dict[str, int] = {}
         self._n_hits = self._n_misses = self._n_nodes = self._n_published = 0
         self._queue_depth = self._trucks_alive = self._tasks_active = 0
+        self._n_methods: dict[str, int] = {}
+        self._field_counts = (0, 0, 0, 0)  # ready, pending, skipped, bytes
         self._route_ok: Any = None  # the requests{kind="route",outcome="ok"} child, once used
         self._plan_window = LatencyWindow(clock, max_samples=window_samples, max_age_s=window_s)
         self._e2e_window = LatencyWindow(clock, max_samples=window_samples, max_age_s=window_s)
+        self._gap_window = LatencyWindow(clock, max_samples=window_samples, max_age_s=window_s)
 
     # -- events ---------------------------------------------------------------------------
     def request(self, kind: str, outcome: str) -> None:
@@ -231,13 +258,28 @@ class DispatcherMetrics:
             self._errors.labels(self.dispatcher_id, value).inc()
             self._n_errors[value] = self._n_errors.get(value, 0) + 1
 
-    def plan_done(self, plan_ms: float, nodes: int) -> None:
-        """A search finished in ``plan_ms`` after expanding ``nodes``."""
+    def plan_done(self, plan_ms: float, nodes: int, method: str = "search",
+                  gap_pct: float | None = None) -> None:
+        """A plan finished in ``plan_ms`` after expanding ``nodes``, answered by ``method``,
+        ``gap_pct`` over the proven optimum where known."""
         with self._lock:
             self._plan.observe(max(0.0, plan_ms) / 1e3)
             self._nodes.inc(max(0, int(nodes)))
             self._n_nodes += max(0, int(nodes))
             self._plan_window.add(plan_ms)
+            self._plans.labels(self.dispatcher_id, method).inc()
+            self._n_methods[method] = self._n_methods.get(method, 0) + 1
+            if gap_pct is not None:
+                self._gap.observe(max(0.0, gap_pct))
+                self._gap_window.add(max(0.0, gap_pct))
+
+    def set_fields(self, ready: int, pending: int, skipped: int, nbytes: int) -> None:
+        """The distance fields of the current terrain version: ready, pending, left out."""
+        with self._lock:
+            self._field_counts = (ready, pending, skipped, nbytes)
+            for state, n in (("ready", ready), ("pending", pending), ("skipped", skipped)):
+                self._fields.labels(self.dispatcher_id, state).set(n)
+            self._field_bytes.set(nbytes)
 
     def e2e(self, ms: float) -> None:
         """A request was answered ``ms`` after it arrived."""
@@ -305,7 +347,9 @@ class DispatcherMetrics:
                 cache_hits=self._n_hits, cache_misses=self._n_misses,
                 queue_depth=self._queue_depth, nodes_expanded=self._n_nodes,
                 routes_published=self._n_published, trucks_alive=self._trucks_alive,
-                tasks_active=self._tasks_active)
+                tasks_active=self._tasks_active, plans=dict(self._n_methods),
+                gap_pct=self._gap_window.percentiles(), fields_ready=self._field_counts[0],
+                fields_pending=self._field_counts[1], field_mb=self._field_counts[3] / 1e6)
 
     def text(self) -> bytes:
         """The registry in Prometheus text exposition format."""

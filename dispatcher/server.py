@@ -19,6 +19,7 @@ from types import TracebackType
 
 from dispatcher.metrics import DispatcherMetrics, MetricsServer
 from dispatcher.pool import PlannerPool, ProcessPool, ThreadPool, warm_kernels
+from dispatcher.pool.fields import FieldPolicy, field_policy
 from dispatcher.protocol import Keys
 from dispatcher.route_cache import RouteCache
 from dispatcher.service import Dispatcher
@@ -35,6 +36,15 @@ log = logging.getLogger(__name__)
 def _grade_limits(site: Site) -> tuple[float, ...]:
     """The grade limits of the site's profiles: the move graphs every pool prepares."""
     return tuple(sorted({p.grade_limit for p in site.profiles.values()}))
+
+
+def site_fields(site: Site) -> FieldPolicy:
+    """The distance fields a site's dispatcher keeps: its profiles, its memory cap.
+
+    Built by one background thread per two cores (at least one), so planning keeps the rest.
+    """
+    return field_policy(list(site.profiles.values()), site.planner.field_memory_mb,
+                        threads=(os.cpu_count() or 1) // 2)
 
 
 class Server:
@@ -82,7 +92,8 @@ class Server:
             self.store = open_url(s.store, s.data_dir)
             warm_kernels()  # load the compiled kernels once, before any request or worker
             self.pool = (ThreadPool(site.terrain, workers=os.cpu_count() or 1,
-                                    grade_limits=_grade_limits(site))
+                                    grade_limits=_grade_limits(site),
+                                    fields=site_fields(site))
                          if s.workers == 0 else
                          ProcessPool(site.terrain, workers=s.workers,
                                      grade_limits=_grade_limits(site)))
@@ -152,7 +163,8 @@ def in_process(site: Site, *, prefix: str = "mine", dispatcher_id: str = "embedd
     """
     bus = InMemoryBus()
     client = bus.connect()
-    pool = ThreadPool(site.terrain, workers=threads, grade_limits=_grade_limits(site))
+    pool = ThreadPool(site.terrain, workers=threads, grade_limits=_grade_limits(site),
+                      fields=site_fields(site))
     dispatcher = Dispatcher(site, bus, pool, keys=Keys(prefix, site.name),
                             dispatcher_id=dispatcher_id,
                             cache=RouteCache(cache_entries, max_bytes=int(cache_mb * 1e6)),

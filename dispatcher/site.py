@@ -53,6 +53,7 @@ errors, so a typo never passes silently; each table is a pydantic model below
     heuristic = "eq7"              # eq7 | elevation
     # max_expansions = 2000000     # unset: max(2,000,000, 2 x the terrain's cells)
     max_time_s = 2.0
+    field_memory_mb = 512.0        # distance fields of the named places (0: none; 8 B a cell)
 
     [shift]                        # kept raw for the shift simulation (fleet_sim)
 
@@ -156,6 +157,8 @@ class PlannerDefaults:
     heuristic: str = "eq7"
     max_expansions: int | None = None
     max_time_s: float = 2.0
+    field_memory_mb: float = 512.0
+    """The memory the distance fields of the named locations may take (0: no fields)."""
 
     def expansion_budget(self, shape: tuple[int, int]) -> int:
         """The expansion budget of a request that names none, on a terrain of ``shape``.
@@ -478,6 +481,7 @@ class _Planner(_Table):
     heuristic: Literal["eq7", "elevation"] | None = None
     max_expansions: _PositiveInt | None = None
     max_time_s: _Positive | None = None
+    field_memory_mb: Annotated[float, Field(ge=0, le=1_000_000, allow_inf_nan=False)] | None = None
 
     @model_validator(mode="after")
     def _plannable(self) -> Self:

@@ -1,45 +1,86 @@
 """Distance fields: one exact search from a named place, then any route to or from it read out.
 
 :func:`build_field` runs one compiled single-source search over the whole
-move graph of a profile (``planner.kernels.field_kernel``): the exact eq. 6
-cost between ``source`` and every cell. The cost of a move is symmetric in
-``|dz|`` and the move graph is symmetric, so one field serves routes *to* and
-*from* its source. :func:`route_from_field` reads a route out of it by
+move graph of a profile (``planner.field_kernels.field_kernel``): the exact
+eq. 6 cost between ``source`` and every cell. The cost of a move is symmetric
+in ``|dz|`` and the move graph is symmetric, so one field serves routes *to*
+and *from* its source. :func:`route_from_field` reads a route out of it by
 descending the field, with no search: the optimum (ties broken by move
 order, so the cells may differ from another optimal route's, never the cost).
 
-Memory: 8 bytes a cell (float64) of the padded grid, ``(rows + 2) x (cols + 2)``.
-A field belongs to one terrain version and one profile's grade limit and
-rolling resistance; :func:`route_from_field` refuses another terrain.
+A field depends on the terrain version, the profile's grade limit and
+rolling resistance, and the connectivity: not on the truck's mass or power,
+so a loaded and an empty truck with the same grade limit and rolling
+resistance share one field (:func:`field_key`); the ETA of a route read out
+of it is computed for the truck asked about.
 
-Issue 12's first step: fields are built and read here, in the pure planner;
-the dispatcher does not use them yet.
+Memory: 8 bytes a cell (float64) of the padded grid, ``(rows + 2) x (cols + 2)``:
+32 MB for 2000 x 2000 cells.
 
->>> import numpy as np
+Where fields live: :func:`fields_of` gives the :class:`FieldSet` kept with a
+:class:`~planner.terrain.Terrain` object, beside its move graphs. A new terrain
+version is a new object with an empty set, so a field of an older version is
+never found for a newer one. :func:`build_fields` fills a set (in threads: the
+kernel releases the GIL), within a memory cap.
+
 >>> from planner.search import PlanOptions, plan
 >>> t = Terrain(np.array([[0.0, 0.1, 0.2, 0.3]]), locations={"a": (0, 0), "b": (3, 0)})
 >>> f = build_field(t, "b")
 >>> r = route_from_field(f, t, "a")
->>> r.cells == plan(t, "a", "b", options=PlanOptions(algorithm="exact")).cells, r.optimal
-(True, True)
+>>> r.cells == plan(t, "a", "b", options=PlanOptions(algorithm="exact")).cells, r.method
+(True, 'field')
+>>> route_from_field(f, t, "a", reverse=True).cells
+((3, 0), (2, 0), (1, 0), (0, 0))
 """
 
 from __future__ import annotations
 
+import logging
+import threading
 import time
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
-from planner import kernels
-from planner.errors import InvalidOptions, StartBlocked, Unreachable
+from planner import field_kernels
+from planner.errors import GoalBlocked, InvalidOptions, StartBlocked, Unreachable
 from planner.graph import move_graph
-from planner.search import PlanResult, Point, path_metrics, resolve_point
+from planner.search import PlanResult, Point, path_metrics, resolve_point, route_arrays
 from planner.terrain import Cell, Terrain
 from planner.vehicle import VehicleProfile
 
-__all__ = ["DistanceField", "build_field", "route_from_field"]
+__all__ = [
+    "BuildReport",
+    "DistanceField",
+    "FieldKey",
+    "FieldSet",
+    "build_field",
+    "build_fields",
+    "field_bytes",
+    "field_key",
+    "fields_of",
+    "route_from_field",
+]
+
+log = logging.getLogger(__name__)
+
+FieldKey = tuple[Cell, float, float, int]
+"""``(source cell, grade limit, rolling resistance, connectivity)``: what a field depends on
+beside the terrain version."""
+
+
+def field_key(source: Cell, profile: VehicleProfile, connectivity: int = 8) -> FieldKey:
+    """The key of the field of ``source`` that serves ``profile``."""
+    return ((int(source[0]), int(source[1])), float(profile.grade_limit),
+            float(profile.rolling_resistance), int(connectivity))
+
+
+def field_bytes(terrain: Terrain) -> int:
+    """The memory of one field of ``terrain`` (8 bytes a cell of the padded grid)."""
+    return (terrain.rows + 2) * (terrain.cols + 2) * 8
 
 
 @dataclass(frozen=True, eq=False)
@@ -47,7 +88,8 @@ class DistanceField:
     """The exact cost between ``source`` and every cell, for one terrain version and profile.
 
     ``cost`` is over the padded flat grid of the profile's move graph
-    (``inf``: not reachable from ``source``); ``build_ms`` and ``expanded``
+    (``inf``: not reachable from ``source``), read-only; ``name`` is the
+    location's name where the source is one; ``build_ms`` and ``expanded``
     say what building it took.
     """
 
@@ -58,15 +100,35 @@ class DistanceField:
     cost: NDArray[np.float64] = field(repr=False)
     build_ms: float
     expanded: int
+    name: str | None = None
+
+    @property
+    def key(self) -> FieldKey:
+        return field_key(self.source, self.profile, self.connectivity)
 
     @property
     def nbytes(self) -> int:
         return int(self.cost.nbytes)
 
+    def serves(self, profile: VehicleProfile, connectivity: int) -> bool:
+        """Whether the field's costs are ``profile``'s (same grade limit, rolling resistance)."""
+        return (self.profile.grade_limit == profile.grade_limit
+                and self.profile.rolling_resistance == profile.rolling_resistance
+                and self.connectivity == connectivity)
+
     def cost_from(self, terrain: Terrain, cell: Cell) -> float:
         """The optimal cost between ``cell`` and the source (``inf`` if unreachable)."""
         graph = move_graph(terrain, self.profile.grade_limit, self.connectivity)
         return float(self.cost[graph.index(*cell)])
+
+    def describe(self) -> dict[str, object]:
+        """What a listing shows of the field (no costs)."""
+        return {"source": self.name or list(self.source), "cell": list(self.source),
+                "grade_limit": self.profile.grade_limit,
+                "rolling_resistance": self.profile.rolling_resistance,
+                "connectivity": self.connectivity, "terrain_version": self.terrain_version,
+                "mb": round(self.nbytes / 1e6, 3), "build_ms": round(self.build_ms, 3),
+                "expanded": self.expanded}
 
 
 def build_field(terrain: Terrain, source: Point, profile: VehicleProfile | None = None, *,
@@ -84,50 +146,206 @@ def build_field(terrain: Terrain, source: Point, profile: VehicleProfile | None 
     if terrain.blocked[cell[1], cell[0]]:
         raise StartBlocked(f"source cell {cell} is blocked", field="source")
     graph = move_graph(terrain, profile.grade_limit, connectivity)
-    cost, expanded = kernels.field_kernel(
+    cost, expanded = field_kernels.field_kernel(
         graph.z, graph.moves, graph.offsets, graph.step_xy, graph.width, graph.cell_x,
         graph.cell_y, graph.index(*cell), 1.0 / profile.rolling_resistance,
         graph.connectivity == 8)
+    cost.setflags(write=False)
     return DistanceField(cell, profile, connectivity, terrain.version, cost,
-                         (time.perf_counter() - t0) * 1e3, int(expanded))
+                         (time.perf_counter() - t0) * 1e3, int(expanded),
+                         source if isinstance(source, str) else None)
 
 
-def route_from_field(f: DistanceField, terrain: Terrain, start: Point) -> PlanResult:
-    """The optimal route from ``start`` to the field's source, read out of ``f``.
+def route_from_field(f: DistanceField, terrain: Terrain, point: Point,
+                     profile: VehicleProfile | None = None, *,
+                     reverse: bool = False) -> PlanResult:
+    """The optimal route from ``point`` to the field's source (``reverse``: from the source
+    to ``point``), read out of ``f`` with no search.
 
-    For the route *from* the source to ``start``, reverse the cells: the cost is
-    the same (symmetric), the ETA is not (uphill and downhill speeds differ), so
-    compute it with :func:`planner.search.path_metrics` on the reversed cells.
+    ``profile`` (default the field's) is the truck the ETA is for; it must share
+    the field's grade limit and rolling resistance. The cost is the same both
+    ways (symmetric), the ETA is not (uphill and downhill speeds differ).
+    ``nodes_expanded`` is 0 and ``optimal_cost`` the cost.
 
     Raises
     ------
     InvalidOptions
-        ``f`` was built on another terrain version.
-    UnknownLocation, OutOfBounds, StartBlocked, Unreachable
-        For ``start``, as :func:`planner.plan` does.
+        ``f`` was built on another terrain version, or for another grade limit
+        or rolling resistance than ``profile``'s.
+    UnknownLocation, OutOfBounds, StartBlocked, GoalBlocked, Unreachable
+        For ``point`` (the start, or with ``reverse`` the goal), as :func:`planner.plan` does.
     """
     t0 = time.perf_counter()
+    profile = profile or f.profile
     if f.terrain_version != terrain.version:
         raise InvalidOptions(f"the field of {f.source} was built on terrain "
                              f"{f.terrain_version}, not {terrain.version}", field="field")
-    cell = resolve_point(terrain, start, field="start")
+    if not f.serves(profile, f.connectivity):
+        raise InvalidOptions(f"the field of {f.source} is for grade limit "
+                             f"{f.profile.grade_limit:g} and rolling resistance "
+                             f"{f.profile.rolling_resistance:g}, not {profile.name}'s",
+                             field="profile")
+    role = "goal" if reverse else "start"
+    cell = resolve_point(terrain, point, field=role)
     if terrain.blocked[cell[1], cell[0]]:
-        raise StartBlocked(f"start cell {cell} is blocked", field="start")
+        blocked = GoalBlocked if reverse else StartBlocked
+        raise blocked(f"{role} cell {cell} is blocked", field=role)
     graph = move_graph(terrain, f.profile.grade_limit, f.connectivity)
-    path = kernels.field_path_kernel(graph.z, graph.moves, graph.offsets, graph.step_xy,
-                                     1.0 / f.profile.rolling_resistance, f.cost,
-                                     graph.index(*cell), graph.index(*f.source))
+    path = field_kernels.field_path_kernel(graph.z, graph.moves, graph.offsets, graph.step_xy,
+                                           1.0 / f.profile.rolling_resistance, f.cost,
+                                           graph.index(*cell), graph.index(*f.source))
     if path.size == 0:
-        raise Unreachable(f"no route from {cell} to {f.source} with {f.connectivity} moves "
-                          f"and grades up to {f.profile.grade_limit * 100:g} %", field="start")
-    cells = graph.cells(path)
-    length, _, eta, max_grade = path_metrics(terrain, cells, f.profile)
-    world = np.column_stack([terrain.origin[0] + cells[:, 0] * terrain.cell_x,
-                             terrain.origin[1] + cells[:, 1] * terrain.cell_y,
-                             terrain.z[cells[:, 1], cells[:, 0]]])
+        raise Unreachable(f"no route between {cell} and {f.source} with {f.connectivity} moves"
+                          f" and grades up to {f.profile.grade_limit * 100:g} %", field=role)
+    cost = float(f.cost[path[0]])
+    if reverse:
+        path = path[::-1]
+    cells, world = route_arrays(terrain, graph, path)
+    length, _, eta, max_grade = path_metrics(terrain, cells, profile)
     return PlanResult(
-        cells=tuple(map(tuple, cells.tolist())), waypoints=tuple(map(tuple, world.tolist())),
-        length_m=length, cost=float(f.cost[path[0]]), eta_s=eta, max_grade_pct=max_grade,
-        nodes_expanded=0, plan_ms=(time.perf_counter() - t0) * 1e3, algorithm="exact",
-        optimal=True, alpha=0.0, heuristic="field", terrain_version=terrain.version,
-        profile=f.profile.name)
+        path=cells, points=world, length_m=length, cost=cost, eta_s=eta,
+        max_grade_pct=max_grade, nodes_expanded=0,
+        plan_ms=(time.perf_counter() - t0) * 1e3, algorithm="exact", optimal=True, alpha=0.0,
+        heuristic="field", terrain_version=terrain.version, profile=profile.name,
+        method="field", optimal_cost=cost)
+
+
+class FieldSet:
+    """The distance fields of one terrain version, looked up by :func:`field_key`.
+
+    Safe to read from any thread while another adds (one lock around the map);
+    a field once added is never changed or removed while the set lives.
+    """
+
+    def __init__(self, terrain_version: str) -> None:
+        self.terrain_version = terrain_version
+        self._lock = threading.Lock()
+        self._fields: dict[FieldKey, DistanceField] = {}
+
+    def add(self, f: DistanceField) -> None:
+        """Keep ``f``; raises ``ValueError`` for a field of another terrain version."""
+        if f.terrain_version != self.terrain_version:
+            raise ValueError(f"field of terrain {f.terrain_version} added to the fields of "
+                             f"{self.terrain_version}")
+        with self._lock:
+            self._fields[f.key] = f
+
+    def get(self, cell: Cell, profile: VehicleProfile,
+            connectivity: int = 8) -> DistanceField | None:
+        """The field of ``cell`` that serves ``profile``, if built."""
+        with self._lock:
+            return self._fields.get(field_key(cell, profile, connectivity))
+
+    def serving(self, profile: VehicleProfile, connectivity: int = 8) -> list[DistanceField]:
+        """Every field that serves ``profile`` (the landmarks of a landmark search)."""
+        with self._lock:
+            return [f for f in self._fields.values() if f.serves(profile, connectivity)]
+
+    def __iter__(self) -> Iterator[DistanceField]:
+        with self._lock:
+            return iter(list(self._fields.values()))
+
+    def __len__(self) -> int:
+        with self._lock:
+            return len(self._fields)
+
+    @property
+    def nbytes(self) -> int:
+        return sum(f.nbytes for f in self)
+
+
+def fields_of(terrain: Terrain) -> FieldSet:
+    """The :class:`FieldSet` kept with ``terrain`` (empty until fields are built for it)."""
+    found: FieldSet | None = terrain._derived.get("fields")
+    if found is None:
+        found = terrain._derived.setdefault("fields", FieldSet(terrain.version))
+    return found
+
+
+@dataclass
+class BuildReport:
+    """What :func:`build_fields` did: the fields built, skipped for memory, failed; its time."""
+
+    built: list[DistanceField] = field(default_factory=list)
+    skipped: list[tuple[Point, str]] = field(default_factory=list)
+    """``(source, reason)`` of each field not built: over the memory cap, a blocked
+    source, stopped."""
+    wall_ms: float = 0.0
+
+    @property
+    def nbytes(self) -> int:
+        return sum(f.nbytes for f in self.built)
+
+
+Progress = Callable[[int, int, DistanceField], None]
+"""``progress(done, total, field)`` after each field."""
+
+
+def build_fields(terrain: Terrain, sources: Sequence[Point], profiles: Sequence[VehicleProfile],
+                 *, connectivity: int = 8, threads: int = 2, max_bytes: int | None = None,
+                 into: FieldSet | None = None, progress: Progress | None = None,
+                 stop: threading.Event | None = None) -> BuildReport:
+    """Build the field of every source for every distinct :func:`field_key` of ``profiles``.
+
+    Fields go into ``into`` (default :func:`fields_of` the terrain) as each is
+    done, so a reader may use the first before the last is built. Sources are
+    taken in order; a field that would take the set's memory past ``max_bytes``
+    is skipped, as is one whose source cell is blocked (listed in the report,
+    never raised). ``threads`` fields are built at once. ``stop`` set: no
+    further field is started.
+
+    Raises
+    ------
+    UnknownLocation, OutOfBounds
+        For a source that is not on the terrain (before anything is built).
+    """
+    t0 = time.perf_counter()
+    into = into if into is not None else fields_of(terrain)
+    if into.terrain_version != terrain.version:
+        raise ValueError(f"fields of terrain {into.terrain_version} cannot take terrain "
+                         f"{terrain.version}'s")
+    cells = [(s, resolve_point(terrain, s, field="source")) for s in sources]
+    distinct: dict[tuple[float, float], VehicleProfile] = {}
+    for p in profiles:
+        distinct.setdefault((p.grade_limit, p.rolling_resistance), p)
+    report = BuildReport()
+    budget = None if max_bytes is None else max_bytes - into.nbytes
+    todo: list[tuple[Point, VehicleProfile]] = []
+    for source, cell in cells:
+        for p in distinct.values():
+            if into.get(cell, p, connectivity) is not None:
+                continue
+            if terrain.blocked[cell[1], cell[0]]:
+                report.skipped.append((source, "blocked"))
+                continue
+            if budget is not None and budget < field_bytes(terrain):
+                report.skipped.append((source, "memory cap"))
+                continue
+            if budget is not None:
+                budget -= field_bytes(terrain)
+            todo.append((source, p))
+    lock = threading.Lock()
+
+    def one(job: tuple[Point, VehicleProfile]) -> None:
+        source, p = job
+        if stop is not None and stop.is_set():
+            with lock:
+                report.skipped.append((source, "stopped"))
+            return
+        f = build_field(terrain, source, p, connectivity=connectivity)
+        into.add(f)
+        with lock:
+            report.built.append(f)
+            done = len(report.built)
+        if progress is not None:
+            progress(done, len(todo), f)
+
+    if threads <= 1 or len(todo) <= 1:
+        for job in todo:
+            one(job)
+    else:
+        with ThreadPoolExecutor(max_workers=threads,
+                                thread_name_prefix="pitdispatch-fields") as ex:
+            list(ex.map(one, todo))
+    report.wall_ms = (time.perf_counter() - t0) * 1e3
+    return report

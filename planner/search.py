@@ -30,7 +30,8 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
+from functools import cached_property
 from typing import Literal, cast
 
 import numpy as np
@@ -48,7 +49,8 @@ from planner.graph import MoveGraph, move_graph
 from planner.terrain import Cell, Terrain
 from planner.vehicle import VehicleProfile
 
-__all__ = ["ALGORITHMS", "HEURISTICS", "PlanOptions", "PlanResult", "Point", "path_metrics", "plan"]
+__all__ = ["ALGORITHMS", "HEURISTICS", "PlanOptions", "PlanResult", "Point", "path_metrics", "plan",
+           "route_arrays"]
 
 Algorithm = Literal["astar", "bidirectional", "improved", "exact"]
 ALGORITHMS: tuple[str, ...] = ("astar", "bidirectional", "improved", "exact")
@@ -146,19 +148,27 @@ class PlanOptions:
                                              and self.effective_alpha == 0.0)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class PlanResult:
     """A planned route.
 
-    ``cells`` run from start to goal inclusive; ``waypoints`` are their world
-    ``(x, y, z)`` centres. ``cost`` is eq. 6 summed (metres weighted by the
-    slope factor), ``length_m`` the 3-D length, ``eta_s`` the travel time of
-    the profile, ``max_grade_pct`` the steepest |slope| on the route.
+    ``path`` holds the route's cells from start to goal inclusive as ``(col, row)``
+    rows of a read-only ``(n, 2)`` int64 array, ``points`` their world
+    ``(x, y, z)`` centres (``(n, 3)`` float64); :attr:`cells` and
+    :attr:`waypoints` are the same as tuples, made on first use (about 0.3 µs a
+    cell: a caller that needs speed reads the arrays). ``cost`` is eq. 6
+    summed (metres weighted by the slope factor), ``length_m`` the 3-D length,
+    ``eta_s`` the travel time of the profile, ``max_grade_pct`` the steepest |slope| on the route.
     ``optimal`` is true only when the search proves the cost minimal.
+    ``method`` says how it was answered: ``"search"`` (a search from start to
+    goal), ``"field"`` (read out of a distance field, :mod:`planner.fields`)
+    or ``"landmarks"`` (A* with distance fields as landmarks).
+    ``optimal_cost`` is the proven optimum of the same query where one is
+    known (a field covers an endpoint), else None; :attr:`gap_pct` compares.
     """
 
-    cells: tuple[Cell, ...]
-    waypoints: tuple[tuple[float, float, float], ...]
+    path: NDArray[np.int64] = field(repr=False)
+    points: NDArray[np.float64] = field(repr=False)
     length_m: float
     cost: float
     eta_s: float
@@ -171,15 +181,52 @@ class PlanResult:
     heuristic: str
     terrain_version: str
     profile: str = field(default="loaded")
+    method: str = "search"
+    optimal_cost: float | None = None
+
+    def __eq__(self, other: object) -> bool:
+        """Equal values (the arrays compared element by element), like a dataclass's ``==``."""
+        if not isinstance(other, PlanResult):
+            return NotImplemented
+        return all(np.array_equal(a, np.asarray(b)) if isinstance(a, np.ndarray) else a == b
+                   for a, b in zip(self._values(), other._values(), strict=True))
+
+    __hash__ = None  # type: ignore[assignment]  # mutable-looking arrays: not hashable
+
+    def _values(self) -> list[object]:
+        return [getattr(self, f.name) for f in fields(self)]
+
+    @cached_property
+    def cells(self) -> tuple[Cell, ...]:
+        """The route's cells ``(col, row)`` from start to goal."""
+        return tuple(map(tuple, self.path.tolist()))
+
+    @cached_property
+    def waypoints(self) -> tuple[tuple[float, float, float], ...]:
+        """The world ``(x, y, z)`` centres of :attr:`cells`."""
+        return tuple(map(tuple, self.points.tolist()))
+
+    @property
+    def gap_pct(self) -> float | None:
+        """How much dearer than the optimum this route is, in % (None: optimum unknown).
+
+        Never negative: a route cheaper than the optimum by rounding counts as 0.
+        """
+        if self.optimal_cost is None:
+            return None
+        if self.optimal_cost <= 0.0:
+            return 0.0
+        return max(0.0, (self.cost - self.optimal_cost) / self.optimal_cost * 100.0)
 
     def as_dict(self) -> dict[str, object]:
-        return {"cells": [list(c) for c in self.cells],
-                "waypoints": [list(w) for w in self.waypoints], "length_m": self.length_m,
+        return {"cells": self.path.tolist(), "waypoints": self.points.tolist(),
+                "length_m": self.length_m,
                 "cost": self.cost, "eta_s": self.eta_s, "max_grade_pct": self.max_grade_pct,
                 "nodes_expanded": self.nodes_expanded, "plan_ms": self.plan_ms,
                 "algorithm": self.algorithm, "optimal": self.optimal, "alpha": self.alpha,
                 "heuristic": self.heuristic, "terrain_version": self.terrain_version,
-                "profile": self.profile}
+                "profile": self.profile, "method": self.method,
+                "optimal_cost": self.optimal_cost, "gap_pct": self.gap_pct}
 
 
 def resolve_point(terrain: Terrain, point: Point, *, field: str) -> Cell:
@@ -187,6 +234,18 @@ def resolve_point(terrain: Terrain, point: Point, *, field: str) -> Cell:
     if isinstance(point, str):
         return terrain.cell_of_location(point, field=field)
     return terrain.check_cell(point, field=field)
+
+
+def route_arrays(terrain: Terrain, graph: MoveGraph,
+                 path: NDArray[np.int64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """The read-only ``(col, row)`` cells and world ``(x, y, z)`` points of padded indices."""
+    cells = graph.cells(path)
+    world = np.column_stack([terrain.origin[0] + cells[:, 0] * terrain.cell_x,
+                             terrain.origin[1] + cells[:, 1] * terrain.cell_y,
+                             terrain.z[cells[:, 1], cells[:, 0]]])
+    cells.setflags(write=False)
+    world.setflags(write=False)
+    return cells, world
 
 
 def path_metrics(terrain: Terrain, cells: NDArray[np.int64],
@@ -274,14 +333,10 @@ def plan(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile | 
                              nodes_expanded=int(expanded))
     if status != kernels.FOUND:  # pragma: no cover - components make this unreachable
         raise Unreachable(f"no route from {s_cell} to {g_cell}", field="goal")
-    cells = graph.cells(path)
+    cells, world = route_arrays(terrain, graph, path)
     length, _, eta, max_grade = path_metrics(terrain, cells, profile)
-    world = np.column_stack([terrain.origin[0] + cells[:, 0] * terrain.cell_x,
-                             terrain.origin[1] + cells[:, 1] * terrain.cell_y,
-                             terrain.z[cells[:, 1], cells[:, 0]]])
     return PlanResult(
-        cells=tuple(map(tuple, cells.tolist())), waypoints=tuple(map(tuple, world.tolist())),
-        length_m=length,
+        path=cells, points=world, length_m=length,
         cost=float(cost), eta_s=eta, max_grade_pct=max_grade, nodes_expanded=int(expanded),
         plan_ms=(time.perf_counter() - t0) * 1e3, algorithm=options.algorithm,
         optimal=options.proves_optimum, alpha=options.effective_alpha,

@@ -1,7 +1,7 @@
 """The CLI's edge to the terminal: what it prints, its logging, and its one error map.
 
 The CLI writes to stdout and stderr only through the functions here
-(:func:`out`, :func:`emit_json`, :func:`fail`, and logging through the handler
+(:func:`out`, :func:`emit_json`, :func:`note`, :func:`fail`, and logging through the handler
 of :func:`setup_logging`); argparse's usage and help and the sim's progress
 bar are the only other writers. An error is one stderr line,
 ``pitdispatch: error [<code>]: <message>``, whose code is always a
@@ -36,7 +36,7 @@ from dispatcher.errors import DispatchError, to_error
 from dispatcher.protocol import ErrorCode
 from planner.errors import PlannerError
 
-__all__ = ["PROG", "emit_json", "error_of", "fail", "fmt_eta", "one_line", "out",
+__all__ = ["PROG", "emit_json", "error_of", "fail", "fmt_eta", "note", "one_line", "out",
            "setup_logging"]
 
 PROG = "pitdispatch"
@@ -50,6 +50,11 @@ def out(text: str = "") -> None:
 def emit_json(obj: object) -> None:
     """``obj`` as one line of strict JSON (no NaN or Infinity) on stdout."""
     print(json.dumps(obj, allow_nan=False), flush=True)
+
+
+def note(text: str) -> None:
+    """One line about the run, not its result, on stderr (stdout stays the results)."""
+    print(f"{PROG}: {one_line(text)}", file=sys.stderr, flush=True)
 
 
 def fail(code: ErrorCode, text: str) -> int:

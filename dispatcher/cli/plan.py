@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import csv
 import logging
+import os
 import re
 from collections.abc import Collection, Sequence
 from pathlib import Path
@@ -23,9 +24,11 @@ from dispatcher.cli.args import (
     terrain_source,
     vehicle_profile,
 )
-from dispatcher.cli.output import emit_json, error_of, fmt_eta, out
+from dispatcher.cli.output import emit_json, error_of, fmt_eta, note, out
+from planner.answer import answer
 from planner.errors import InvalidOptions, PlannerError
-from planner.search import PlanOptions, PlanResult, Point, plan
+from planner.fields import FieldSet, build_fields, fields_of
+from planner.search import PlanOptions, PlanResult, Point
 from planner.terrain import Terrain
 from planner.vehicle import VehicleProfile
 
@@ -56,6 +59,11 @@ def add(subparsers: Subparsers) -> None:
                    help="numeric points are cells col,row instead of world metres x,y")
     g.add_argument("--pairs", metavar="FILE.csv",
                    help="plan every from,to row of a CSV file (header 'from,to' required)")
+    g.add_argument("--fields", choices=("auto", "all", "none"), default="auto",
+                   help="distance fields to build before planning: auto (default) the named "
+                        "places a --pairs file uses, none for one route; all: every named "
+                        "place; none. An exact route with a field at an endpoint is read out "
+                        "of it; any other route carries the optimum beside its cost")
     add_search_args(p, None)
     add_profile_args(p)
     o = p.add_argument_group("output")
@@ -80,7 +88,9 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         return _run_pairs(args, terrain, profile, options, plot)
     start = _point(args.start, terrain, cells=args.cells, field="start")
     goal = _point(args.goal, terrain, cells=args.cells, field="goal")
-    result = plan(terrain, start, goal, profile, options)
+    fields = _build_fields(terrain, profile, sorted(terrain.locations)
+                           if args.fields == "all" else [])
+    result = answer(terrain, start, goal, profile, options)
     logger.info("route %s -> %s on terrain %s: %d cells, %.1f s", args.start, args.goal,
                 result.terrain_version, len(result.cells), result.eta_s)
     if plot is not None:
@@ -88,7 +98,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
                     title=f"{args.start} -> {args.goal} on {terrain.name or 'terrain'} "
                           f"({result.algorithm}, {profile.name})")
     if args.json:
-        emit_json(_plan_json(result, profile))
+        emit_json({**_plan_json(result, profile), "fields": [f.describe() for f in fields]})
     else:
         for line in _summary(result, profile, terrain, args.start, args.goal, plot):
             out(line)
@@ -154,13 +164,29 @@ def _summary(result: PlanResult, profile: VehicleProfile, terrain: Terrain, star
         ("max grade", f"{result.max_grade_pct:.1f} %"),
         ("expanded", f"{result.nodes_expanded} nodes"),
         ("plan time", f"{result.plan_ms:.1f} ms"),
+        ("answered by", result.method),
         ("optimal", "yes" if result.optimal else "no"),
     ]
+    if result.optimal_cost is not None:
+        rows.append(("optimum", f"{result.optimal_cost:.1f} (this route "
+                                f"{result.gap_pct or 0.0:.2f} % over it)"))
     if plot is not None:
         rows.append(("plot", str(plot)))
     heading = (f"{start} -> {goal} on {terrain.name or 'terrain'} (version "
                f"{result.terrain_version}), {profile.name} truck")
     return [heading, *(f"  {key:<10} {value}" for key, value in rows)]
+
+
+def _build_fields(terrain: Terrain, profile: VehicleProfile,
+                  places: Sequence[str]) -> FieldSet:
+    """The fields of ``places`` for ``profile``, built now; their build time on stderr."""
+    fields = fields_of(terrain)
+    if places:
+        report = build_fields(terrain, places, [profile], threads=os.cpu_count() or 1)
+        note(f"fields: {len(report.built)} built in {report.wall_ms / 1e3:.2f} s "
+             f"({report.nbytes / 1e6:.1f} MB, {', '.join(places)})"
+             + "".join(f"; none for {s}: {why}" for s, why in report.skipped))
+    return fields
 
 
 def _plan_json(result: PlanResult, profile: VehicleProfile) -> dict[str, object]:
@@ -269,6 +295,9 @@ def _csv_cell(text: str) -> str:
 def _run_pairs(args: argparse.Namespace, terrain: Terrain, profile: VehicleProfile,
                options: PlanOptions, plot: Path | None) -> int:
     pairs = _read_pairs(args.pairs, terrain.locations)
+    places = sorted({p.strip() for _, a, b in pairs for p in (a, b)} & set(terrain.locations))
+    _build_fields(terrain, profile, {"auto": places, "all": sorted(terrain.locations),
+                                     "none": []}[args.fields])
     routes: list[PlanResult] = []
     labels: list[str] = []
     failed = 0
@@ -276,7 +305,7 @@ def _run_pairs(args: argparse.Namespace, terrain: Terrain, profile: VehicleProfi
         try:
             start = _point(src, terrain, cells=args.cells, field="start")
             goal = _point(dst, terrain, cells=args.cells, field="goal")
-            result = plan(terrain, start, goal, profile, options)
+            result = answer(terrain, start, goal, profile, options)
         except PlannerError as exc:
             failed += 1
             code, message = error_of(exc)

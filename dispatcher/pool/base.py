@@ -30,8 +30,11 @@ from typing import Any
 import numpy as np
 
 from dispatcher.errors import to_error
+from dispatcher.pool.fields import FieldKeeper
 from dispatcher.protocol import Error, ErrorCode
 from dispatcher.protocol.route_body import planned_part
+from planner.answer import answer
+from planner.fields import build_field, route_from_field
 from planner.search import PlanOptions, PlanResult, plan
 from planner.terrain import Cell, Terrain
 from planner.vehicle import VehicleProfile
@@ -92,6 +95,8 @@ class PlannerPool(ABC):
     """Where the service sends planning jobs; see the module docstring for the rules."""
 
     workers: int
+    fields: FieldKeeper | None = None
+    """The keeper of the current terrain's distance fields, if this pool's planners read them."""
 
     @abstractmethod
     def submit(self, job: PlanJob, done: Done) -> None:
@@ -131,6 +136,8 @@ def call_done(done: Done, outcome: PlanOutcome) -> None:
 def plan_job(terrain: Terrain | None, job: PlanJob) -> tuple[PlanResult | None, Error | None]:
     """Plan ``job`` (``terrain`` None: its version is not available); never raises.
 
+    Planned by :func:`planner.answer.answer`: from the terrain's distance fields
+    where they serve (``exact`` with a field at an endpoint), else by search.
     A job whose deadline has passed is not planned (``timeout``); one with a
     deadline sooner than its search's time limit searches until the deadline.
     """
@@ -146,7 +153,7 @@ def plan_job(terrain: Terrain | None, job: PlanJob) -> tuple[PlanResult | None, 
         if options.max_time_s is None or left < options.max_time_s:
             options = replace(options, max_time_s=left)
     try:
-        return plan(terrain, job.start, job.goal, job.profile, options), None
+        return answer(terrain, job.start, job.goal, job.profile, options), None
     except Exception as exc:
         return None, to_error(exc, context=f"job {job.job_id}, terrain {job.terrain_version}")
 
@@ -189,4 +196,5 @@ def warm_kernels() -> None:
         {"algorithm": "bidirectional", "heuristic": "elevation"}]
     for variant in variants:
         plan(t, (0, 0), (4, 4), options=PlanOptions(**variant))
+    route_from_field(build_field(t, (4, 4)), t, (0, 0))
 

@@ -8,6 +8,7 @@ from collections.abc import Iterable
 from concurrent.futures import ThreadPoolExecutor
 
 from dispatcher.pool.base import Done, PlanJob, PlannerPool, call_done, outcome_of, plan_job
+from dispatcher.pool.fields import FieldKeeper, FieldPolicy
 from planner.graph import move_graph
 from planner.terrain import Terrain
 
@@ -20,7 +21,10 @@ class ThreadPool(PlannerPool):
     Same outcome semantics as :class:`~dispatcher.pool.processes.ProcessPool`;
     callbacks run on the worker thread that planned. The move graphs of
     ``grade_limits`` (and ``connectivities``) are built when a terrain is set;
-    others on first use.
+    others on first use. With ``fields``, a :class:`~dispatcher.pool.fields.FieldKeeper`
+    builds each terrain's distance fields in the background, and the planning
+    threads read them (``exact`` routes with a named endpoint, and the optimum
+    beside other routes).
 
     Notes
     -----
@@ -31,7 +35,8 @@ class ThreadPool(PlannerPool):
 
     def __init__(self, terrain: Terrain, workers: int = 2,
                  grade_limits: Iterable[float] = (0.15,), *,
-                 connectivities: Iterable[int] = (8,)) -> None:
+                 connectivities: Iterable[int] = (8,),
+                 fields: FieldPolicy | None = None) -> None:
         if workers < 1:
             raise ValueError(f"a ThreadPool needs at least one worker, got {workers}")
         self.workers = workers
@@ -44,6 +49,9 @@ class ThreadPool(PlannerPool):
         self._local = threading.local()
         self._executor = ThreadPoolExecutor(max_workers=workers,
                                             thread_name_prefix="pitdispatch-plan")
+        self.fields = FieldKeeper(fields) if fields is not None else None
+        if self.fields is not None:
+            self.fields.follow(terrain)
 
     def _prepare(self, terrain: Terrain) -> None:
         for g, c in self._graphs:
@@ -78,6 +86,8 @@ class ThreadPool(PlannerPool):
             if self._closed:
                 raise RuntimeError("the planner pool is closed")
             self._terrain = terrain
+        if self.fields is not None:
+            self.fields.follow(terrain)
 
     def in_flight(self) -> int:
         with self._lock:
@@ -88,4 +98,6 @@ class ThreadPool(PlannerPool):
             raise RuntimeError("close() from a done callback would wait for itself")
         with self._lock:
             self._closed = True
+        if self.fields is not None:
+            self.fields.close()
         self._executor.shutdown(wait=True)

@@ -23,6 +23,8 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated, Literal, TypeVar
 
+import numpy as np
+from numpy.typing import NDArray
 from pydantic import (
     AwareDatetime,
     BaseModel,
@@ -199,7 +201,21 @@ class Route(Message):
     max_grade_pct: NonNegative
     nodes_expanded: int = Field(ge=0)
     plan_ms: NonNegative
+    method: Literal["search", "field", "landmarks"] = "search"
+    """How the route was answered: a search, a read-out of a distance field, or A*
+    with distance fields as landmarks (the last two are exact)."""
+    optimal_cost: NonNegative | None = None
+    """The proven optimal ``cost`` of the same route, where a distance field covers
+    an endpoint (None: not known)."""
+    gap_pct: NonNegative | None = None
+    """``(cost - optimal_cost) / optimal_cost`` in %, where ``optimal_cost`` is known."""
     cache_hit: bool = False
+
+    @property
+    def points(self) -> NDArray[np.float64]:
+        """The waypoints as an ``(n, 3)`` array (what :func:`~dispatcher.protocol.route_body.
+        planned_part` reads, so a decoded route can be encoded again)."""
+        return np.asarray(self.waypoints, dtype=np.float64).reshape(-1, 3)
 
 
 # -- tasks --------------------------------------------------------------------------
@@ -401,6 +417,13 @@ class Metrics(Message):
     routes_published: int = Field(ge=0)
     trucks_alive: int = Field(ge=0)
     tasks_active: int = Field(ge=0)
+    plans: dict[str, int] = {}
+    """Plans by how they were answered (``search``, ``field``, ``landmarks``)."""
+    gap_pct: Percentiles | None = None
+    """Routes' cost over the proven optimum, in % (not ms), where a field knows it."""
+    fields_ready: int = Field(default=0, ge=0)
+    fields_pending: int = Field(default=0, ge=0)
+    field_mb: NonNegative = 0.0
 
 
 M = TypeVar("M", bound=BaseModel)

@@ -1,7 +1,7 @@
 """The one encoder of a :class:`~dispatcher.protocol.Route` (its JSON built from two parts),
 and a decoder that validates each distinct planned part once (:class:`RouteReader`).
 
-A Route is mostly its planned part (``algorithm`` ... ``plan_ms``, the
+A Route is mostly its planned part (``algorithm`` ... ``gap_pct``, the
 waypoints above all), which is the same for every message that one plan
 answers: each reply a cached plan serves, each revision of a task leg that
 did not change. :func:`planned_part` encodes that part once, on the planning
@@ -19,7 +19,9 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Any, Protocol
 
+import numpy as np
 import pydantic_core
+from numpy.typing import NDArray
 from pydantic import ConfigDict, ValidationError, create_model
 
 from dispatcher.protocol.messages import Route, decode
@@ -37,7 +39,7 @@ class PlannedRoute(Protocol):
     @property
     def optimal(self) -> bool: ...
     @property
-    def waypoints(self) -> tuple[tuple[float, float, float], ...]: ...
+    def points(self) -> NDArray[np.float64]: ...
     @property
     def length_m(self) -> float: ...
     @property
@@ -50,26 +52,38 @@ class PlannedRoute(Protocol):
     def nodes_expanded(self) -> int: ...
     @property
     def plan_ms(self) -> float: ...
+    @property
+    def method(self) -> str: ...
+    @property
+    def optimal_cost(self) -> float | None: ...
+    @property
+    def gap_pct(self) -> float | None: ...
 
 
 def planned_part(result: PlannedRoute) -> bytes:
-    """The JSON members ``"algorithm": ... "plan_ms": ...`` of a Route, without braces.
+    """The JSON members ``"algorithm": ... "method": ...`` (and ``optimal_cost``, ``gap_pct``
+    where known) of a Route, without braces.
 
     Raises
     ------
     ValueError
         A value JSON cannot carry (a non-finite float), or no waypoint.
     """
-    if not result.waypoints:
+    if not len(result.points):
         raise ValueError("a route has at least one waypoint")
     values: dict[str, Any] = {
         "algorithm": result.algorithm, "profile": result.profile,
-        "optimal": bool(result.optimal), "waypoints": result.waypoints,
+        "optimal": bool(result.optimal), "waypoints": result.points.tolist(),
         "length_m": float(result.length_m), "cost": float(result.cost),
         "eta_s": float(result.eta_s), "max_grade_pct": float(result.max_grade_pct),
-        "nodes_expanded": int(result.nodes_expanded), "plan_ms": float(result.plan_ms)}
-    for name in ("length_m", "cost", "eta_s", "max_grade_pct", "plan_ms"):
-        v = values[name]
+        "nodes_expanded": int(result.nodes_expanded), "plan_ms": float(result.plan_ms),
+        "method": result.method}
+    if result.optimal_cost is not None:
+        values["optimal_cost"] = float(result.optimal_cost)
+        values["gap_pct"] = float(result.gap_pct or 0.0)
+    for name in ("length_m", "cost", "eta_s", "max_grade_pct", "plan_ms", "optimal_cost",
+                 "gap_pct"):
+        v = values.get(name, 0.0)
         if not (0.0 <= v < float("inf")):
             raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
     body = pydantic_core.to_json(values, inf_nan_mode="null")
@@ -96,9 +110,11 @@ def route_json(*, sender: str, seq: int, stamp: datetime, route_id: str, revisio
     a task leg's names the task, truck and leg, and with a store its fencing epoch.
 
     >>> from types import SimpleNamespace as NS
-    >>> r = NS(algorithm="astar", profile="loaded", optimal=True, waypoints=((0.0, 0.0, 1.0),),
+    >>> import numpy as np
+    >>> r = NS(algorithm="astar", profile="loaded", optimal=True,
+    ...        points=np.array([[0.0, 0.0, 1.0]]),
     ...        length_m=0.0, cost=0.0, eta_s=0.0, max_grade_pct=0.0, nodes_expanded=1,
-    ...        plan_ms=0.1)
+    ...        plan_ms=0.1, method="search", optimal_cost=None, gap_pct=None)
     >>> body = route_json(sender="d1", seq=7, stamp=datetime(2026, 1, 2, tzinfo=UTC),
     ...                   route_id="rq-r1", revision=1, request_id="r1",
     ...                   terrain_version="ab12", planned=planned_part(r), cache_hit=True)

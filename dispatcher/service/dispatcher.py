@@ -306,6 +306,9 @@ class Dispatcher:
         self.metrics.set_queue_depth(self.pool.in_flight())
         self.metrics.set_trucks_alive(self.book.trucks_alive())
         self.metrics.set_tasks_active(self.book.tasks_active())
+        if self.pool.fields is not None:
+            f = self.pool.fields.status()
+            self.metrics.set_fields(f.ready, f.pending, f.skipped, f.nbytes)
         snap = self.metrics.snapshot(self.headers.next(), self.terrains.current.version,
                                      self.pool.workers)
         self.bus.put(self.keys.metrics(self.dispatcher_id), encode(snap))

@@ -95,7 +95,8 @@ class RouteDesk:
                     self._answer(query, req.request_id, outcome.result.terrain_version,
                                  outcome.planned_json, False, t0)
                     self.cache.index(key)
-                    self.metrics.plan_done(outcome.result.plan_ms, outcome.result.nodes_expanded)
+                    r = outcome.result
+                    self.metrics.plan_done(r.plan_ms, r.nodes_expanded, r.method, r.gap_pct)
                 elif outcome.error is not None and outcome.error.code == ErrorCode.CONFLICT \
                         and not retried:
                     # the pool took a new terrain version while this request was resolved

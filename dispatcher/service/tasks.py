@@ -306,7 +306,8 @@ class TaskBook(Handover, TruckReports, Outcomes):
         """A leg's route came from the pool: for every leg that waited for it."""
         legs = self._planning_legs.pop(key, [])
         if outcome.result is not None and outcome.planned_json is not None:
-            self.metrics.plan_done(outcome.result.plan_ms, outcome.result.nodes_expanded)
+            r = outcome.result
+            self.metrics.plan_done(r.plan_ms, r.nodes_expanded, r.method, r.gap_pct)
             self.cache.put(key, outcome.result, outcome.planned_json)
         for i, leg in enumerate(legs):
             self._leg_planned(leg, terrain, outcome, cached=i > 0)

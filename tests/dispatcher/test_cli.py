@@ -115,7 +115,8 @@ def test_plan_json_has_every_result_field_and_the_profile_used(
         capsys: pytest.CaptureFixture[str], demo: Terrain) -> None:
     obj = run_json(capsys, "plan", *ROUTE, "--grade-limit", "12", "--rolling-resistance",
                    "0.04", "--payload-t", "200", "--top-speed-kmh", "54")
-    assert {f.name for f in dataclasses.fields(PlanResult)} <= set(obj)
+    names = {f.name for f in dataclasses.fields(PlanResult)} - {"path", "points"}
+    assert names | {"cells", "waypoints", "gap_pct"} <= set(obj)
     prof = obj["profile"]
     assert prof["grade_limit"] == 0.12
     assert prof["rolling_resistance"] == 0.04
@@ -451,7 +452,7 @@ def test_unknown_exceptions_propagate(monkeypatch: pytest.MonkeyPatch) -> None:
     def broken(*args: object, **kwargs: object) -> PlanResult:
         raise RuntimeError("a bug")
 
-    monkeypatch.setattr(dispatcher.cli.plan, "plan", broken)
+    monkeypatch.setattr(dispatcher.cli.plan, "answer", broken)
     with pytest.raises(RuntimeError, match="a bug"):
         main(["plan", *ROUTE])
 

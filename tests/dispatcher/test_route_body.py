@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import replace
 from datetime import UTC, datetime, timedelta, timezone
 
+import numpy as np
 import pytest
 from pydantic import ValidationError
 
@@ -81,11 +82,11 @@ def test_planned_part_refuses_what_json_cannot_carry() -> None:
     r = plan(t, t.locations["park"], t.locations["crusher"], SITE.profile("loaded"),
              SITE.planner.options())
     with pytest.raises(ValueError, match="waypoint"):
-        planned_part(replace(r, waypoints=((0.0, float("nan"), 1.0),)))
+        planned_part(replace(r, points=np.array([[0.0, float("nan"), 1.0]])))
     with pytest.raises(ValueError, match="eta_s"):
         planned_part(replace(r, eta_s=float("inf")))
     with pytest.raises(ValueError, match="at least one waypoint"):
-        planned_part(replace(r, waypoints=()))
+        planned_part(replace(r, points=np.empty((0, 3))))
 
 
 def test_the_reader_decodes_what_pydantic_decodes() -> None:

@@ -17,8 +17,8 @@ from planner.synthetic import builtin_terrain
 
 def fake_result(cells: list[tuple[int, int]], version: str = "v1") -> PlanResult:
     """A PlanResult with the given cells (the cache reads only the cells)."""
-    return PlanResult(cells=tuple(cells), waypoints=tuple((float(c), float(r), 0.0)
-                                                          for c, r in cells),
+    return PlanResult(path=np.array(cells, dtype=np.int64).reshape(-1, 2),
+                      points=np.array([(float(c), float(r), 0.0) for c, r in cells]).reshape(-1, 3),
                       length_m=float(len(cells)), cost=float(len(cells)), eta_s=1.0,
                       max_grade_pct=0.0, nodes_expanded=len(cells), plan_ms=0.1,
                       algorithm="astar", optimal=True, alpha=0.0, heuristic="eq7",

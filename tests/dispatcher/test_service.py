@@ -58,6 +58,7 @@ from dispatcher.protocol import (
     encode,
 )
 from dispatcher.route_cache import RouteCache
+from dispatcher.server import site_fields
 from dispatcher.service import Dispatcher
 from dispatcher.site import MIN_EXPANSION_BUDGET, PlannerDefaults, Site, builtin_site
 from dispatcher.store import SqliteStore, StoreError, TaskStore, open_store
@@ -1069,6 +1070,79 @@ def test_an_update_far_from_every_route_keeps_the_cache(rig: Rig) -> None:
     assert again.terrain_version == new.version
     m = rig.rec.wait_metrics(lambda m: m.cache_hits == 1, "the hit after the update")
     assert m.cache_misses == 1 and m.requests.get("terrain:applied") == 1
+
+
+# ======================================================================== distance fields
+def fields_pool(terrain: Terrain) -> ThreadPool:
+    return ThreadPool(terrain, workers=2, fields=site_fields(SITE))
+
+
+def wait_fields(rig: Rig) -> None:
+    assert rig.pool.fields is not None and rig.pool.fields.wait(TIMEOUT), "fields not built"
+
+
+def test_exact_routes_to_named_places_come_from_fields_and_others_carry_the_optimum(
+        make_rig: MakeRig) -> None:
+    rig = make_rig(pool=fields_pool)
+    wait_fields(rig)
+    status = rig.pool.fields.status() if rig.pool.fields else None
+    assert status is not None and status.ready == len(LOC) and status.pending == 0  # one kind
+    exact = oracle("park", "crusher", algorithm="exact")
+    got = rig.route(route_request("park", "crusher", "e1", algorithm="exact"))
+    assert got.method == "field" and got.nodes_expanded == 0 and got.optimal
+    assert got.cost == pytest.approx(exact.cost, rel=1e-9)
+    assert got.optimal_cost == pytest.approx(exact.cost, rel=1e-9) and got.gap_pct == 0.0
+    # from a named place to any cell: the same field, read the other way
+    cell = route_cells(got)[len(route_cells(got)) // 2]
+    back = rig.route(route_request("crusher", {"cell": list(cell)}, "e2", algorithm="exact"))
+    assert back.method == "field"
+    assert back.cost == pytest.approx(oracle("crusher", cell, algorithm="exact").cost, rel=1e-9)
+    # the paper's algorithm still searches, and says what it costs against the optimum
+    improved = rig.route(route_request("park", "crusher", "i1"))
+    searched = oracle("park", "crusher")
+    assert improved.method == "search" and improved.algorithm == "improved"
+    assert_matches(improved, searched)
+    assert improved.optimal_cost == pytest.approx(exact.cost, rel=1e-9)
+    assert improved.gap_pct == pytest.approx((searched.cost - exact.cost) / exact.cost * 100,
+                                             rel=1e-6)
+    # neither endpoint named: searched, no optimum known
+    free = rig.route(route_request({"cell": list(cell)}, {"cell": list(route_cells(got)[1])},
+                                   "f1", algorithm="exact"))
+    assert free.method == "search" and free.optimal_cost is None and free.gap_pct is None
+    m = rig.rec.wait_metrics(lambda m: sum(m.plans.values()) == 4, "four plans counted")
+    assert m.plans == {"field": 2, "search": 2}
+    assert m.fields_ready == len(LOC) and m.fields_pending == 0
+    assert m.field_mb == pytest.approx(status.nbytes / 1e6)
+    assert m.gap_pct is not None and m.gap_pct.count == 3
+    text = rig.dispatcher.metrics.text().decode()
+    assert 'pitdispatch_plans_total{dispatcher="d1",method="field"} 2.0' in text
+    assert 'pitdispatch_route_gap_pct_count{dispatcher="d1"} 3.0' in text
+    assert f'pitdispatch_fields{{dispatcher="d1",state="ready"}} {len(LOC)}.0' in text
+
+
+def test_a_road_closed_is_avoided_at_once_and_never_read_from_an_older_field(
+        make_rig: MakeRig) -> None:
+    rig = make_rig(pool=fields_pool)
+    wait_fields(rig)
+    before = rig.route(route_request("park", "crusher", "b1", algorithm="exact"))
+    assert before.method == "field"
+    rect = block_across(route_cells(before))
+    update = block("closed", rect)
+    new = edited(update)
+    rig.update_terrain(update)
+    rig.wait_terrain(new.version)
+    # asked at once: the new version's fields may still be building
+    at_once = rig.route(route_request("park", "crusher", "b2", algorithm="exact"))
+    want = oracle("park", "crusher", terrain=new, algorithm="exact")
+    assert at_once.terrain_version == new.version
+    assert not set(route_cells(at_once)) & rect_cells(rect)
+    assert at_once.cost == pytest.approx(want.cost, rel=1e-9)
+    assert want.cost > before.cost  # the block was on the only optimal route
+    wait_fields(rig)
+    later = rig.route(route_request("park", "crusher", "b3", algorithm="exact"))
+    assert later.method == "field" and later.terrain_version == new.version
+    assert later.cost == pytest.approx(want.cost, rel=1e-9)
+    assert not set(route_cells(later)) & rect_cells(rect)
 
 
 # ================================================================================ metrics

@@ -1,0 +1,148 @@
+"""The distance fields of the current terrain, built in the background for a planner pool.
+
+A :class:`FieldKeeper` follows the pool's terrain: on each new version it
+starts a background thread that builds the field of every named location of
+that terrain for every distinct (grade limit, rolling resistance) of the
+site's profiles (:func:`planner.fields.build_fields`), into the
+:class:`~planner.fields.FieldSet` kept with that terrain object. The pool's
+planning threads read the same set (:func:`planner.answer.answer`): until a
+location's field is built for the current version, a route it would answer
+is planned by search; a field of an older version is never used, since each
+version's terrain object has its own set.
+
+Caveats: a whole field is rebuilt after every terrain update (no repair of
+just what the change can reach); worker processes (``--workers N``) do not
+see the fields (they plan by search).
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from planner.fields import DistanceField, build_fields, field_bytes, fields_of
+from planner.terrain import Terrain
+from planner.vehicle import VehicleProfile
+
+__all__ = ["FieldKeeper", "FieldPolicy", "FieldStatus", "field_policy"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class FieldPolicy:
+    """Which fields to keep: the site's ``profiles``, within ``max_bytes`` (0: none)."""
+
+    profiles: tuple[VehicleProfile, ...]
+    max_bytes: int
+    threads: int = 1
+    connectivity: int = 8
+
+
+@dataclass(frozen=True)
+class FieldStatus:
+    """The fields of the current terrain version: built, still to build, left out."""
+
+    terrain_version: str
+    ready: int
+    pending: int
+    nbytes: int
+    skipped: int
+    fields: tuple[DistanceField, ...] = ()
+
+
+class FieldKeeper:
+    """Builds the current terrain's fields in a background thread; see the module docstring."""
+
+    def __init__(self, policy: FieldPolicy) -> None:
+        self.policy = policy
+        self._lock = threading.Lock()
+        self._terrain: Terrain | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._planned = 0
+        self._skipped = 0
+        self._done = threading.Event()
+        self._closed = False
+
+    def follow(self, terrain: Terrain) -> None:
+        """Make ``terrain`` current: stop building the last one's fields, start on its own."""
+        with self._lock:
+            if self._closed or (self._terrain is not None
+                                and self._terrain.version == terrain.version):
+                return
+            self._stop.set()
+            self._stop = stop = threading.Event()
+            self._done = done = threading.Event()
+            self._terrain = terrain
+            self._planned, self._skipped = self._count(terrain)
+            if self._planned == 0:
+                done.set()
+                return
+            self._thread = threading.Thread(target=self._build, args=(terrain, stop, done),
+                                            name="pitdispatch-fields", daemon=True)
+            self._thread.start()
+
+    def _count(self, terrain: Terrain) -> tuple[int, int]:
+        """``(fields to build, fields the memory cap leaves out)`` for ``terrain``."""
+        kinds = len({(p.grade_limit, p.rolling_resistance) for p in self.policy.profiles})
+        wanted = kinds * len(terrain.locations)
+        fit = self.policy.max_bytes // field_bytes(terrain)
+        return min(wanted, fit), max(0, wanted - fit)
+
+    def _build(self, terrain: Terrain, stop: threading.Event, done: threading.Event) -> None:
+        def progress(n: int, total: int, f: DistanceField) -> None:
+            log.info("field %s of terrain %s built in %.0f ms (%d/%d, %.1f MB)",
+                     f.name or f.source, terrain.version, f.build_ms, n, total, f.nbytes / 1e6)
+
+        try:
+            report = build_fields(terrain, sorted(terrain.locations), self.policy.profiles,
+                                  connectivity=self.policy.connectivity,
+                                  threads=self.policy.threads, max_bytes=self.policy.max_bytes,
+                                  progress=progress, stop=stop)
+            for source, reason in report.skipped:
+                if reason != "stopped":
+                    log.warning("no field for %s on terrain %s: %s", source, terrain.version,
+                                reason)
+            log.info("fields of terrain %s: %d built in %.1f s, %.0f MB", terrain.version,
+                     len(report.built), report.wall_ms / 1e3, report.nbytes / 1e6)
+        except Exception:
+            log.exception("building the fields of terrain %s failed; its routes are searched",
+                          terrain.version)
+        finally:
+            done.set()
+
+    def status(self) -> FieldStatus:
+        """What is built for the current version (all zero before :meth:`follow`)."""
+        with self._lock:
+            terrain, planned, skipped = self._terrain, self._planned, self._skipped
+            ended = self._done.is_set()
+        if terrain is None:
+            return FieldStatus("", 0, 0, 0, 0)
+        built = tuple(fields_of(terrain))
+        pending = 0 if ended else max(0, planned - len(built))
+        return FieldStatus(terrain.version, len(built), pending, sum(f.nbytes for f in built),
+                           skipped, built)
+
+    def wait(self, timeout: float) -> bool:
+        """Wait until the current version's build has ended; False on timeout."""
+        with self._lock:
+            done = self._done
+        return done.wait(timeout)
+
+    def close(self, timeout: float = 30.0) -> None:
+        """Stop building (the field being built finishes) and wait for the thread."""
+        with self._lock:
+            self._closed = True
+            self._stop.set()
+            thread = self._thread
+        if thread is not None:
+            thread.join(timeout)
+
+
+def field_policy(profiles: Sequence[VehicleProfile], memory_mb: float, *,
+                 threads: int = 1) -> FieldPolicy:
+    """The policy of a site's profiles and ``[planner] field_memory_mb``."""
+    return FieldPolicy(tuple(profiles), int(memory_mb * 1e6), threads=max(1, threads))

@@ -1,0 +1,77 @@
+"""``answer()``: plan a route with what the terrain's distance fields already know.
+
+One entry in front of :func:`planner.plan` for callers that keep fields
+(:func:`planner.fields.fields_of`), the dispatcher's planner pools above all:
+
+- ``exact`` with a field at either endpoint: the route is read out of the field
+  (``method="field"``), no search;
+- ``exact`` with fields of the profile but none at an endpoint: A* with the
+  fields as landmarks (``method="landmarks"``, :mod:`planner.landmarks`), exact;
+- any other algorithm, or no fields: :func:`planner.plan` (``method="search"``),
+  and where a field covers an endpoint the route carries the proven optimum
+  (``optimal_cost``, so ``gap_pct`` says what the paper's ``improved`` costs
+  against the best).
+
+Fields are looked up in the :class:`~planner.fields.FieldSet` of the terrain
+object planned on, so a route is never read from a field of another terrain
+version. The same errors as :func:`planner.plan`, in the same order.
+
+>>> import numpy as np
+>>> from planner.fields import build_fields
+>>> t = Terrain(np.array([[0.0, 0.1, 0.2, 0.3]]), locations={"a": (0, 0), "b": (3, 0)})
+>>> _ = build_fields(t, ["b"], [VehicleProfile()])
+>>> answer(t, "a", "b", options=PlanOptions(algorithm="exact")).method
+'field'
+>>> r = answer(t, "a", "b", options=PlanOptions(algorithm="improved"))
+>>> r.method, r.gap_pct
+('search', 0.0)
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from planner.errors import GoalBlocked, StartBlocked
+from planner.fields import FieldSet, fields_of, route_from_field
+from planner.search import PlanOptions, PlanResult, Point, plan, resolve_point
+from planner.terrain import Terrain
+from planner.vehicle import VehicleProfile
+
+__all__ = ["answer"]
+
+
+def answer(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile | None = None,
+           options: PlanOptions | None = None, *, fields: FieldSet | None = None) -> PlanResult:
+    """Plan ``start`` to ``goal`` using ``fields`` (default: the terrain's own) where they serve.
+
+    Raises what :func:`planner.plan` raises. ``fields`` of another terrain
+    version than ``terrain``'s are refused with ``ValueError``.
+    """
+    profile = profile or VehicleProfile()
+    options = options or PlanOptions()
+    fields = fields_of(terrain) if fields is None else fields
+    if fields.terrain_version != terrain.version:
+        raise ValueError(f"fields of terrain {fields.terrain_version} used on terrain "
+                         f"{terrain.version}")
+    if not len(fields):
+        return plan(terrain, start, goal, profile, options)
+    s = resolve_point(terrain, start, field="start")
+    g = resolve_point(terrain, goal, field="goal")
+    conn = options.connectivity
+    at_goal = fields.get(g, profile, conn)
+    at_start = fields.get(s, profile, conn)
+    if options.algorithm == "exact" and (at_goal is not None or at_start is not None):
+        if terrain.blocked[s[1], s[0]]:
+            raise StartBlocked(f"start cell {s} is blocked", field="start")
+        if terrain.blocked[g[1], g[0]]:
+            raise GoalBlocked(f"goal cell {g} is blocked", field="goal")
+        if at_goal is not None:
+            return route_from_field(at_goal, terrain, s, profile)
+        assert at_start is not None
+        return route_from_field(at_start, terrain, g, profile, reverse=True)
+    result = plan(terrain, s, g, profile, options)
+    if at_goal is not None:
+        return replace(result, optimal_cost=at_goal.cost_from(terrain, s))
+    if at_start is not None:
+        return replace(result, optimal_cost=at_start.cost_from(terrain, g))
+    return result

@@ -1,0 +1,123 @@
+"""The planner pool's distance fields: built in the background per terrain version, read by
+the planning threads, and never a field of another version (a gate holds the build, so the
+time before the fields are ready is tested, not raced)."""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+
+from dispatcher.pool import PlanJob, PlanOutcome, ThreadPool
+from dispatcher.pool import fields as pool_fields
+from dispatcher.protocol import ErrorCode, TerrainUpdate
+from dispatcher.server import site_fields
+from dispatcher.site import builtin_site
+from dispatcher.terrain_edit import apply_update
+from planner import PlanOptions, Terrain, plan
+from planner.fields import field_bytes
+
+SITE = builtin_site("demo")
+LOADED = SITE.profile("loaded")
+EXACT = PlanOptions(algorithm="exact")
+TIMEOUT = 60.0  # generous: a busy machine
+
+
+class Gate:
+    """Holds every field build until opened (wraps the real ``build_fields``)."""
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        self.open = threading.Event()
+        self.waiting = threading.Event()
+        real = pool_fields.build_fields
+
+        def held(*args: Any, **kwargs: Any) -> Any:
+            self.waiting.set()
+            assert self.open.wait(TIMEOUT), "the gate was never opened"
+            return real(*args, **kwargs)
+
+        monkeypatch.setattr(pool_fields, "build_fields", held)
+
+
+@pytest.fixture
+def pool() -> Iterator[ThreadPool]:
+    p = ThreadPool(SITE.terrain, workers=2, fields=site_fields(SITE))
+    yield p
+    p.close()
+
+
+def ask(pool: ThreadPool, terrain: Terrain, start: str, goal: str,
+        options: PlanOptions = EXACT) -> PlanOutcome:
+    got: list[PlanOutcome] = []
+    done = threading.Event()
+
+    def callback(outcome: PlanOutcome) -> None:
+        got.append(outcome)
+        done.set()
+
+    pool.submit(PlanJob(1, terrain.version, terrain.locations[start], terrain.locations[goal],
+                        LOADED, options), callback)
+    assert done.wait(TIMEOUT), "no outcome"
+    return got[0]
+
+
+def closed_road(terrain: Terrain) -> tuple[Terrain, set[tuple[int, int]]]:
+    """The terrain with a 3 x 3 block on the middle of the exact park -> crusher route."""
+    route = plan(terrain, "park", "crusher", LOADED, EXACT).cells
+    c, r = route[len(route) // 2]
+    update = TerrainUpdate.model_validate({"update_id": "closed", "ops": [
+        {"op": "block", "region": {"rect": [c - 1, r - 1, c + 1, r + 1]}}]})
+    return apply_update(terrain, update).terrain, {(c + i, r + j) for i in (-1, 0, 1)
+                                                   for j in (-1, 0, 1)}
+
+
+def test_fields_are_built_in_the_background_and_routes_read_from_them(pool: ThreadPool) -> None:
+    assert pool.fields is not None and pool.fields.wait(TIMEOUT)
+    status = pool.fields.status()
+    assert status.terrain_version == SITE.terrain.version
+    assert (status.ready, status.pending, status.skipped) == (len(SITE.terrain.locations), 0, 0)
+    assert status.nbytes == status.ready * field_bytes(SITE.terrain)
+    got = ask(pool, SITE.terrain, "park", "crusher")
+    assert got.result is not None and got.result.method == "field"
+    assert got.result.cost == pytest.approx(plan(SITE.terrain, "park", "crusher", LOADED,
+                                                 EXACT).cost, rel=1e-9)
+    assert b'"method":"field"' in (got.planned_json or b"")
+
+
+def test_until_the_new_versions_fields_are_built_its_routes_are_searched(
+        pool: ThreadPool, monkeypatch: pytest.MonkeyPatch) -> None:
+    assert pool.fields is not None and pool.fields.wait(TIMEOUT)
+    gate = Gate(monkeypatch)
+    new, block = closed_road(SITE.terrain)
+    pool.set_terrain(new)
+    assert gate.waiting.wait(TIMEOUT)
+    status = pool.fields.status()
+    assert (status.terrain_version, status.ready, status.pending) == (
+        new.version, 0, len(new.locations))
+    want = plan(new, "park", "crusher", LOADED, EXACT)
+    searched = ask(pool, new, "park", "crusher")
+    assert searched.result is not None and searched.result.method == "search"
+    assert not set(searched.result.cells) & block
+    assert searched.result.cost == pytest.approx(want.cost, rel=1e-9)
+    assert searched.result.terrain_version == new.version
+    old = ask(pool, SITE.terrain, "park", "crusher")  # the old version is no longer served
+    assert old.error is not None and old.error.code == ErrorCode.CONFLICT
+    gate.open.set()
+    assert pool.fields.wait(TIMEOUT)
+    read = ask(pool, new, "park", "crusher")
+    assert read.result is not None and read.result.method == "field"
+    assert not set(read.result.cells) & block
+    assert read.result.cost == pytest.approx(want.cost, rel=1e-9)
+
+
+def test_a_cap_below_one_field_keeps_none_and_says_so() -> None:
+    policy = pool_fields.field_policy(list(SITE.profiles.values()), 0.1)  # 0.1 MB
+    terrain = SITE.terrain.replace()  # its own object: no field any other test built
+    with ThreadPool(terrain, workers=1, fields=policy) as p:
+        assert p.fields is not None and p.fields.wait(TIMEOUT)
+        status = p.fields.status()
+        assert (status.ready, status.pending, status.skipped) == (0, 0, len(terrain.locations))
+        got = ask(p, terrain, "park", "crusher")
+        assert got.result is not None and got.result.method == "search"
