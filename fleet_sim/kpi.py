@@ -26,6 +26,10 @@ utilisation
     fleet value is the mean over the trucks.
 eta error
     Mean over the legs of ``|travel_time_s - planned_eta_s| / planned_eta_s``, in %.
+route quality
+    What the routes driven say of themselves (:func:`route_stats`): legs per
+    ``algorithm`` and ``method``, how many knew their optimal cost, the mean
+    and max ``gap_pct`` over those that did, the mean and max ``plan_ms``.
 
 Caveats: only cycles completed within the shift count towards cycle times,
 tonnes and the match factor, so a short shift under-counts long cycles; a
@@ -44,7 +48,7 @@ import numpy as np
 
 from fleet_sim.records import DumpRecord, ServiceRecord, SimResult, TripRecord
 
-__all__ = ["BREAKDOWN", "PRODUCTIVE", "match_factor", "report"]
+__all__ = ["BREAKDOWN", "PRODUCTIVE", "match_factor", "report", "route_stats"]
 
 BREAKDOWN: tuple[str, ...] = ("queue_shovel_s", "load_s", "loaded_haul_s", "queue_dump_s",
                               "dump_s", "empty_return_s")
@@ -100,6 +104,48 @@ def _travel(trips: Sequence[TripRecord]) -> dict[str, Any]:
             "loaded_travel_s": float(sum(t.travel_time_s for t in trips if t.loaded)),
             "empty_travel_s": float(sum(t.travel_time_s for t in trips if not t.loaded)),
             "eta_error_pct": err}
+
+
+def _counts(values: Iterable[str]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for v in values:
+        out[v] = out.get(v, 0) + 1
+    return dict(sorted(out.items()))
+
+
+def route_stats(trips: Sequence[TripRecord]) -> dict[str, Any]:
+    """The quality of the routes driven, one per leg (its final revision); plain JSON types.
+
+    Returns
+    -------
+    dict
+        ``legs``; ``algorithms`` and ``methods``: ``{name: legs}``;
+        ``optimal_cost_known``: legs whose route gave ``optimal_cost``;
+        ``gap_pct_mean``, ``gap_pct_max``: over those legs (None if there are
+        none); ``plan_ms_mean``, ``plan_ms_max`` (None without legs).
+
+    Notes
+    -----
+    A leg answered from the dispatcher's route cache carries the plan's own
+    ``plan_ms``, so a plan counts once per leg it answered, not once. Legs
+    whose optimum is unknown are left out of the gap, not counted as 0 %.
+
+    >>> leg = ("t1", "k", "k.haul", 1, "haul", True, 0.0, 9.0, 9.0, 9.0, 40.0, 0)
+    >>> s = route_stats([TripRecord(*leg, algorithm="exact", plan_ms=2.0, cost=11.0,
+    ...                             optimal_cost=10.0, gap_pct=10.0),
+    ...                  TripRecord(*leg, algorithm="exact", plan_ms=4.0)])
+    >>> s["legs"], s["methods"], s["optimal_cost_known"], s["gap_pct_max"], s["plan_ms_mean"]
+    (2, {'search': 2}, 1, 10.0, 3.0)
+    """
+    gaps = [t.gap_pct for t in trips if t.optimal_cost is not None and t.gap_pct is not None]
+    plan_ms = [t.plan_ms for t in trips]
+    return {"legs": len(trips), "algorithms": _counts(t.algorithm for t in trips),
+            "methods": _counts(t.method for t in trips),
+            "optimal_cost_known": sum(1 for t in trips if t.optimal_cost is not None),
+            "gap_pct_mean": float(np.mean(gaps)) if gaps else None,
+            "gap_pct_max": float(max(gaps)) if gaps else None,
+            "plan_ms_mean": float(np.mean(plan_ms)) if plan_ms else None,
+            "plan_ms_max": float(max(plan_ms)) if plan_ms else None}
 
 
 def report(result: SimResult) -> dict[str, Any]:

@@ -19,7 +19,14 @@ __all__ = ["DumpRecord", "PathUse", "ServiceRecord", "SimResult", "TripRecord"]
 @dataclass(frozen=True)
 class TripRecord:
     """One driven leg. ``planned_eta_s`` is the ``eta_s`` of the revision the truck set
-    off on; ``travel_time_s`` includes every re-route (``replans`` of them)."""
+    off on; ``travel_time_s`` includes every re-route (``replans`` of them).
+
+    The route's own account of itself, from the final revision driven (the
+    one ``revision`` names): ``algorithm``, ``method`` (``search``, ``field``,
+    ``landmarks``), ``plan_ms`` (the plan's time, the same for every leg a
+    cached plan answers), ``cost``, and ``optimal_cost`` and ``gap_pct`` where
+    the dispatcher knows the optimum (else None).
+    """
 
     truck_id: str
     task_id: str
@@ -33,6 +40,12 @@ class TripRecord:
     travel_time_s: float
     length_m: float
     replans: int
+    algorithm: str = ""
+    method: str = "search"
+    plan_ms: float = 0.0
+    cost: float = 0.0
+    optimal_cost: float | None = None
+    gap_pct: float | None = None
 
 
 @dataclass(frozen=True)
@@ -125,6 +138,17 @@ class SimResult:
         from fleet_sim.kpi import report
 
         return {**report(self), "foreign": self.foreign_report()}
+
+    def route_report(self) -> dict[str, Any]:
+        """What the routes driven said of themselves: :func:`fleet_sim.kpi.route_stats`.
+
+        Not part of :meth:`report`: ``plan_ms`` is wall time, and whether the
+        optimum of a route is known can depend on what the dispatcher had
+        computed by then, so it need not repeat with the seed.
+        """
+        from fleet_sim.kpi import route_stats
+
+        return route_stats(self.trips)
 
     def foreign_report(self) -> dict[str, Any]:
         """``{"tasks", "tonnes", "trucks": {truck_id: {"tasks", "tonnes"}}}`` of the foreign

@@ -9,6 +9,8 @@ backend state, safe in any thread):
 - ``eta.png``: planned eta against simulated travel time per leg.
 
 :func:`summary_table` formats a report as the plain-text table a CLI prints.
+:func:`compare_reports` sets the reports of the same shift under several
+planner algorithms side by side (``compare.json``, :func:`comparison_table`).
 """
 
 from __future__ import annotations
@@ -29,7 +31,8 @@ if TYPE_CHECKING:
 
     from planner.terrain import Terrain
 
-__all__ = ["PLOTS", "summary_table", "write_outputs"]
+__all__ = ["PLOTS", "compare_reports", "comparison_table", "summary_table", "write_comparison",
+           "write_outputs"]
 
 PLOTS = ("routes.png", "cycle.png", "tonnes.png", "eta.png")
 """The PNG files :func:`write_outputs` draws (``routes.png`` only with a terrain)."""
@@ -46,7 +49,8 @@ def write_outputs(result: SimResult, out_dir: str | Path, *,
                   terrain: Terrain | None = None) -> dict[str, Any]:
     """Write ``report.json``, ``trips.csv`` and (``plots``) the PNGs of :data:`PLOTS`.
 
-    ``meta`` (site, trucks asked for, dispatcher, ...) is stored under ``"run"``.
+    ``meta`` (site, trucks asked for, dispatcher, ...) is stored under ``"run"``,
+    :meth:`~fleet_sim.records.SimResult.route_report` under ``"routes"``.
     ``routes.png`` is drawn only when ``terrain`` is given (the one the
     routes were planned on). Returns the report written.
 
@@ -57,7 +61,7 @@ def write_outputs(result: SimResult, out_dir: str | Path, *,
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    report = {"run": dict(meta or {}), **result.report()}
+    report = {"run": dict(meta or {}), "routes": result.route_report(), **result.report()}
     (out / "report.json").write_text(json.dumps(report, indent=2, sort_keys=True) + "\n")
     names = [f.name for f in fields(TripRecord)]
     with (out / "trips.csv").open("w", newline="") as fh:
@@ -248,8 +252,11 @@ def summary_table(report: Mapping[str, Any], *, trucks: bool | None = None) -> s
     f = report["fleet"]
     run = report.get("run", {})
     hours = report.get("duration_s", 0.0) / 3600
+    routes = report.get("routes")
+    algorithm = run.get("algorithm") or ", ".join((routes or {}).get("algorithms", {})) or "?"
     lines = [f"shift: {run.get('site', '?')}, {_num(hours, '.3g')} h, {f['trucks']} trucks, "
-             f"{f.get('loaders', '?')} shovels, seed {report.get('seed')}", ""]
+             f"{f.get('loaders', '?')} shovels, seed {report.get('seed')}, "
+             f"algorithm {algorithm}", ""]
     cyc = f["cycle"]
     kv = [["tonnes", _num(f["tonnes"], ",.0f")],
           ["tonnes per hour", _num(f["tonnes_per_hour"], ",.0f")],
@@ -268,6 +275,9 @@ def summary_table(report: Mapping[str, Any], *, trucks: bool | None = None) -> s
                ["foreign tonnes (not in tonnes)", _num(foreign["tonnes"], ",.0f")]]
     lines += _table(["fleet", "value"], kv)
     lines.append("")
+    if routes is not None:  # absent from a report.json written before it was recorded
+        lines += _table(["routes driven", "value"], _route_rows(routes))
+        lines.append("")
     cycles = [*((n, c["cycle"]) for n, c in report.get("feeds", {}).items()), ("fleet", cyc)]
     rows = [[name, str(c["count"]), *(_min(c["breakdown_mean_s"][k]) for k in BREAKDOWN),
              _min(c["mean_s"]), _min(c["p95_s"])] for name, c in cycles if c["count"]]
@@ -290,3 +300,111 @@ def summary_table(report: Mapping[str, Any], *, trucks: bool | None = None) -> s
                           _min(k["cycle_mean_s"])]
                          for t, k in per_truck.items()])
     return "\n".join(lines)
+
+
+def _counts_text(counts: Mapping[str, int]) -> str:
+    return ", ".join(f"{k} {v}" for k, v in counts.items()) or "-"
+
+
+def _route_rows(routes: Mapping[str, Any]) -> list[list[str]]:
+    return [["legs", str(routes["legs"])],
+            ["algorithm (legs)", _counts_text(routes["algorithms"])],
+            ["method (legs)", _counts_text(routes["methods"])],
+            ["optimal cost known (legs)", str(routes["optimal_cost_known"])],
+            ["gap to optimum mean / max (%)",
+             f"{_num(routes['gap_pct_mean'], '.2f')} / {_num(routes['gap_pct_max'], '.2f')}"],
+            ["plan time mean / max (ms)",
+             f"{_num(routes['plan_ms_mean'], '.1f')} / {_num(routes['plan_ms_max'], '.1f')}"]]
+
+
+# -- several algorithms, the same shift ---------------------------------------------------
+def compare_reports(reports: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """The reports of one shift run under several planner algorithms, side by side.
+
+    Parameters
+    ----------
+    reports
+        ``algorithm -> report`` (as :func:`write_outputs` returns it), in the
+        order run; the first is the baseline.
+
+    Returns
+    -------
+    dict
+        ``{"baseline", "site", "seed", "trucks", "hours", "runs": [...]}``, one
+        run per algorithm in order: ``algorithm``, ``tonnes``,
+        ``tonnes_per_hour``, ``tonnes_per_hour_vs_baseline_pct`` (0 for the
+        baseline; None if the baseline delivered nothing), ``trips``,
+        ``cycle_mean_s``, ``duration_s``, ``stopped`` and the report's
+        ``routes`` section (None for a report without one).
+
+    Raises
+    ------
+    ValueError
+        For no reports.
+
+    Notes
+    -----
+    The runs are the same shift (site, trucks, seed, hours) only if the
+    caller ran them so; this sets side by side what it is given.
+    """
+    if not reports:
+        raise ValueError("no reports to compare")
+    baseline, first = next(iter(reports.items()))
+    base_tph = first["fleet"]["tonnes_per_hour"]
+    runs = []
+    for algorithm, rep in reports.items():
+        fleet, run = rep["fleet"], rep.get("run", {})
+        tph = fleet["tonnes_per_hour"]
+        runs.append({
+            "algorithm": algorithm, "tonnes": fleet["tonnes"], "tonnes_per_hour": tph,
+            "tonnes_per_hour_vs_baseline_pct": ((tph - base_tph) / base_tph * 100
+                                                if base_tph > 0 else None),
+            "trips": fleet["trips"], "cycle_mean_s": fleet["cycle"]["mean_s"],
+            "duration_s": rep.get("duration_s"), "stopped": bool(run.get("stopped")),
+            "routes": rep.get("routes")})
+    run0 = first.get("run", {})
+    return {"baseline": baseline, "site": run0.get("site"), "seed": first.get("seed"),
+            "trucks": first["fleet"]["trucks"], "hours": run0.get("hours"), "runs": runs}
+
+
+def write_comparison(comparison: Mapping[str, Any], out_dir: str | Path) -> Path:
+    """Write :func:`compare_reports`' result to ``out_dir/compare.json``; return its path.
+
+    Raises
+    ------
+    OSError
+        If it cannot be written.
+    """
+    path = Path(out_dir) / "compare.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(comparison, indent=2) + "\n")  # in run order: not sorted
+    return path
+
+
+def comparison_table(comparison: Mapping[str, Any]) -> str:
+    """:func:`compare_reports`' result as a plain-text table, one row per algorithm.
+
+    Columns: tonnes, tonnes per hour and its difference in % against the
+    baseline, trips, mean cycle time, and the routes driven: legs, legs whose
+    optimal cost was known, mean and max gap to it, mean plan time, legs by method.
+    """
+    base = comparison["baseline"]
+    rows = []
+    for r in comparison["runs"]:
+        routes = r["routes"] or {}
+        rows.append([r["algorithm"] + (" (stopped)" if r["stopped"] else ""),
+                     _num(r["tonnes"], ",.0f"), _num(r["tonnes_per_hour"], ",.0f"),
+                     _num(r["tonnes_per_hour_vs_baseline_pct"], "+.2f"), str(r["trips"]),
+                     _min(r["cycle_mean_s"]), str(routes.get("legs", "-")),
+                     str(routes.get("optimal_cost_known", "-")),
+                     _num(routes.get("gap_pct_mean"), ".2f"),
+                     _num(routes.get("gap_pct_max"), ".2f"),
+                     _num(routes.get("plan_ms_mean"), ".1f"),
+                     _counts_text(routes.get("methods", {}))])
+    head = ["algorithm", "tonnes", "t/h", f"t/h vs {base} %", "trips", "cycle (min)", "legs",
+            "optimum known", "gap mean %", "gap max %", "plan ms mean", "legs by method"]
+    hours = comparison.get("hours")
+    title = (f"the same shift per algorithm: {comparison.get('site', '?')}, "
+             f"{_num(hours, '.3g')} h, {comparison['trucks']} trucks, "
+             f"seed {comparison.get('seed')}")
+    return "\n".join([title, "", *_table(head, rows)])

@@ -34,7 +34,8 @@ def run_shift(site: Any, bus: Bus, keys: Keys, *, trucks: int | None, hours: flo
               seed: int | None, out_dir: str | Path | None, speedup: float | None = None,
               run_id: str | None = None, progress: bool = True, plots: bool = True,
               dispatcher_timeout_s: float = 10.0, periodic_states: bool = True,
-              stop: threading.Event | None = None) -> dict[str, Any]:
+              stop: threading.Event | None = None,
+              algorithm: str | None = None) -> dict[str, Any]:
     """Run a shift of ``site`` (a ``dispatcher.site.Site``) against the dispatcher on ``bus``.
 
     Waits for a dispatcher's liveliness token, runs ``hours`` of sim time with
@@ -48,6 +49,9 @@ def run_shift(site: Any, bus: Bus, keys: Keys, *, trucks: int | None, hours: flo
     run, the shift ends at the sim time reached; the report (and its
     ``duration_s``) covers that much, and ``run.stopped`` is true. Set while
     no dispatcher is alive yet, the shift is 0 s long (``run.dispatcher`` None).
+    ``algorithm``: the planner algorithm the dispatcher was set to, where the
+    caller knows it (``pitdispatch sim --embedded``), stored as ``run.algorithm``;
+    what the routes said is under ``routes`` (``algorithms``, ``methods``, gaps).
     Print the report with :func:`fleet_sim.report.summary_table`.
 
     Raises
@@ -79,9 +83,9 @@ def run_shift(site: Any, bus: Bus, keys: Keys, *, trucks: int | None, hours: flo
             bar.update(bar.total - bar.n)
     meta = {"site": site.name, "trucks": len(specs), "hours": hours, "seed": seed,
             "run_id": rid, "dispatcher": dispatcher_id, "mode": plan.mode,
-            "speedup": speedup, "stopped": stopped}
+            "speedup": speedup, "stopped": stopped, "algorithm": algorithm}
     log.info("shift of %g h with %d trucks simulated in %.1f s wall (run %s)", hours,
              len(specs), time.monotonic() - t0, rid)
     if out_dir is not None:
         return write_outputs(result, out_dir, meta=meta, plots=plots, terrain=site.terrain)
-    return {"run": meta, **result.report()}
+    return {"run": meta, "routes": result.route_report(), **result.report()}

@@ -397,7 +397,9 @@ class Truck:
         fleet.path_used(route.waypoints, loaded)
         trip = TripRecord(self.id, route.task_id or "", route.route_id, route.revision,
                           route.leg or "", loaded, depart, env.now, first_eta, env.now - depart,
-                          length, replans)
+                          length, replans, algorithm=route.algorithm, method=route.method,
+                          plan_ms=route.plan_ms, cost=route.cost,
+                          optimal_cost=route.optimal_cost, gap_pct=route.gap_pct)
         fleet.trips.append(trip)
         self.seq += 1
         fleet.link.publish_trip(TripReport(
