@@ -96,7 +96,8 @@ class Server:
                                     fields=site_fields(site))
                          if s.workers == 0 else
                          ProcessPool(site.terrain, workers=s.workers,
-                                     grade_limits=_grade_limits(site)))
+                                     grade_limits=_grade_limits(site),
+                                     fields=site_fields(site)))
             metrics.set_workers(self.pool.workers)
             self.dispatcher = Dispatcher(
                 site, self.bus, self.pool, keys=self.keys, dispatcher_id=s.dispatcher_id,

@@ -284,7 +284,8 @@ Progress = Callable[[int, int, DistanceField], None]
 def build_fields(terrain: Terrain, sources: Sequence[Point], profiles: Sequence[VehicleProfile],
                  *, connectivity: int = 8, threads: int = 2, max_bytes: int | None = None,
                  into: FieldSet | None = None, progress: Progress | None = None,
-                 stop: threading.Event | None = None) -> BuildReport:
+                 stop: threading.Event | None = None,
+                 keep: Callable[[DistanceField], DistanceField] | None = None) -> BuildReport:
     """Build the field of every source for every distinct :func:`field_key` of ``profiles``.
 
     Fields go into ``into`` (default :func:`fields_of` the terrain) as each is
@@ -292,7 +293,8 @@ def build_fields(terrain: Terrain, sources: Sequence[Point], profiles: Sequence[
     taken in order; a field that would take the set's memory past ``max_bytes``
     is skipped, as is one whose source cell is blocked (listed in the report,
     never raised). ``threads`` fields are built at once. ``stop`` set: no
-    further field is started.
+    further field is started. ``keep(field)``, if given, returns the field to
+    add in its place (e.g. the same costs moved to shared memory).
 
     Raises
     ------
@@ -333,6 +335,8 @@ def build_fields(terrain: Terrain, sources: Sequence[Point], profiles: Sequence[
                 report.skipped.append((source, "stopped"))
             return
         f = build_field(terrain, source, p, connectivity=connectivity)
+        if keep is not None:
+            f = keep(f)
         into.add(f)
         with lock:
             report.built.append(f)

@@ -10,16 +10,20 @@ location's field is built for the current version, a route it would answer
 is planned by search; a field of an older version is never used, since each
 version's terrain object has its own set.
 
-Caveats: a whole field is rebuilt after every terrain update (no repair of
-just what the change can reach); worker processes (``--workers N``) do not
-see the fields (they plan by search).
+With worker processes (``--workers N``) the parent builds each field on its
+own read-only mapping of the version's shared block and moves it into a
+shared block of its own, which every worker maps
+(:class:`~dispatcher.pool.shared_terrain.SharedField`): one copy a host.
+
+Caveat: a whole field is rebuilt after every terrain update (no repair of
+just what the change can reach).
 """
 
 from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from planner.fields import DistanceField, build_fields, field_bytes, fields_of
@@ -56,8 +60,11 @@ class FieldStatus:
 class FieldKeeper:
     """Builds the current terrain's fields in a background thread; see the module docstring."""
 
-    def __init__(self, policy: FieldPolicy) -> None:
+    def __init__(self, policy: FieldPolicy,
+                 keep: Callable[[DistanceField], DistanceField] | None = None) -> None:
+        """``keep``: see :func:`planner.fields.build_fields` (a process pool shares each field)."""
         self.policy = policy
+        self._keep = keep
         self._lock = threading.Lock()
         self._terrain: Terrain | None = None
         self._stop = threading.Event()
@@ -101,7 +108,7 @@ class FieldKeeper:
             report = build_fields(terrain, sorted(terrain.locations), self.policy.profiles,
                                   connectivity=self.policy.connectivity,
                                   threads=self.policy.threads, max_bytes=self.policy.max_bytes,
-                                  progress=progress, stop=stop)
+                                  progress=progress, stop=stop, keep=self._keep)
             for source, reason in report.skipped:
                 if reason != "stopped":
                     log.warning("no field for %s on terrain %s: %s", source, terrain.version,

@@ -14,12 +14,20 @@ to the front of the queue. The job it was running (the oldest one sent to it)
 is charged with the crash; a job charged twice gets ``internal`` "planning
 worker crashed". A slot whose worker dies three times in a row before it is
 ready is given up; with no worker left, jobs get ``internal``.
+
+Distance fields (``fields``): the parent maps each version's block
+read-only itself, a :class:`~dispatcher.pool.fields.FieldKeeper` builds the
+named places' fields on that mapping in a parent thread, and each field
+goes into a shared block of its own that the parent sends to every worker
+(and to a respawned one with its versions); the field blocks go with their
+version's. Field building is the only planning the parent does.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import mmap
 import multiprocessing as mp
 import os
 import pickle
@@ -44,14 +52,19 @@ from dispatcher.pool.base import (
     plan_job,
     warm_kernels,
 )
+from dispatcher.pool.fields import FieldKeeper, FieldPolicy
 from dispatcher.pool.shared_terrain import (
     AttachedTerrain,
+    FieldSpec,
+    SharedField,
     SharedTerrain,
     TerrainSpec,
     attach,
+    attach_field,
     sweep_stale,
 )
 from dispatcher.protocol import Error, ErrorCode
+from planner.fields import DistanceField, fields_of
 from planner.search import PlanResult
 from planner.terrain import Terrain
 
@@ -94,6 +107,15 @@ class _Answer:
 class _Version:
     shared: SharedTerrain
     pending: int = 0  # accepted jobs naming this version, not yet answered
+    fields: list[SharedField] = field(default_factory=list)
+    mapped: AttachedTerrain | None = None
+    """The parent's own mapping, that fields are built on (never closed here: dropped,
+    it unmaps when the field builder lets go of its last array)."""
+
+    def release(self) -> None:
+        for f in self.fields:
+            f.release()
+        self.shared.release()
 
 
 @dataclass(eq=False)
@@ -131,6 +153,9 @@ class ProcessPool(PlannerPool):
         Jobs sent ahead to each worker (:data:`WINDOW`).
     start_timeout_s
         How long to wait for every worker to be ready.
+    fields
+        Distance fields to build for each version and share with the workers
+        (see the module docstring); None: none.
 
     Notes
     -----
@@ -144,7 +169,7 @@ class ProcessPool(PlannerPool):
     def __init__(self, terrain: Terrain, workers: int = 2,
                  grade_limits: Iterable[float] = (0.15,), start_method: str = "forkserver", *,
                  connectivities: Iterable[int] = (8,), window: int = WINDOW,
-                 start_timeout_s: float = 120.0) -> None:
+                 start_timeout_s: float = 120.0, fields: FieldPolicy | None = None) -> None:
         if workers < 1:
             raise ValueError(f"a ProcessPool needs at least one worker, got {workers}")
         if window < 1:
@@ -175,8 +200,9 @@ class ProcessPool(PlannerPool):
         os.set_blocking(self._wake_w, False)
         self._slots = [_Slot(i) for i in range(workers)]
         self._thread: threading.Thread | None = None
+        self.fields = FieldKeeper(fields, keep=self._share_field) if fields else None
         try:
-            self._versions[self._current] = _Version(SharedTerrain.create(terrain, self._graphs))
+            self._versions[self._current] = self._new_version(terrain)
             with self._lock:
                 for slot in self._slots:
                     self._spawn(slot)
@@ -189,13 +215,15 @@ class ProcessPool(PlannerPool):
         self._thread.start()
         log.info("planner pool: %d worker processes (%s), terrain %s, %.1f MB shared",
                  workers, start_method, self._current, self.shm_bytes / 1e6)
+        self._follow_fields(self._versions[self._current])
 
     # -- public -----------------------------------------------------------
     @property
     def shm_bytes(self) -> int:
-        """Bytes of shared memory held now (every live terrain version)."""
+        """Bytes of shared memory held now (every live terrain version and its fields)."""
         with self._lock:
-            return sum(v.shared.spec.size for v in self._versions.values())
+            return sum(v.shared.spec.size + sum(f.spec.size for f in v.fields)
+                       for v in self._versions.values())
 
     @property
     def terrain_version(self) -> str:
@@ -227,20 +255,22 @@ class ProcessPool(PlannerPool):
             if self._closing:
                 raise RuntimeError("the planner pool is closed")
             known = terrain.version in self._versions
-        shared = None if known else SharedTerrain.create(terrain, self._graphs)
+        new = None if known else self._new_version(terrain)
         with self._lock:
             if self._closing or terrain.version in self._versions:
-                if shared is not None:
-                    shared.release()
+                if new is not None:
+                    new.release()
                 if self._closing:
                     raise RuntimeError("the planner pool is closed")
             else:
-                assert shared is not None
-                self._versions[terrain.version] = _Version(shared)
+                assert new is not None
+                self._versions[terrain.version] = new
                 for slot in self._live():
-                    self._tell(slot, ("terrain", shared.spec))
+                    self._tell(slot, ("terrain", new.shared.spec))
             old, self._current = self._current, terrain.version
+            current = self._versions[self._current]
             self._retire(old)
+        self._follow_fields(current)
         log.info("planner pool: terrain %s is current (was %s)", terrain.version, old)
 
     def in_flight(self) -> int:
@@ -284,9 +314,40 @@ class ProcessPool(PlannerPool):
                     proc.kill()
             if self._thread is not None:
                 self._thread.join()
+            if self.fields is not None:
+                self.fields.close()
             self._teardown()
             self._closed = True
             log.info("planner pool closed (%d worker restarts)", self.restarts)
+
+    # -- distance fields ------------------------------------------------------
+    def _new_version(self, terrain: Terrain) -> _Version:
+        v = _Version(SharedTerrain.create(terrain, self._graphs))
+        if self.fields is not None:
+            try:
+                v.mapped = attach(v.shared.spec)
+            except BaseException:
+                v.release()
+                raise
+        return v
+
+    def _follow_fields(self, v: _Version) -> None:
+        if self.fields is not None and v.mapped is not None:
+            self.fields.follow(v.mapped.terrain)
+
+    def _share_field(self, f: DistanceField) -> DistanceField:
+        """The field builder's ``keep``: move ``f`` to shared memory, tell the workers."""
+        shared = SharedField.create(f)
+        with self._lock:
+            v = self._versions.get(f.terrain_version)
+            if v is None or self._closing:  # retired meanwhile: no job will name it
+                shared.release()
+                return f
+            v.fields.append(shared)
+            for slot in self._live():
+                self._tell(slot, ("field", shared.spec))
+        _, mapped = attach_field(shared.spec)  # the parent's copy is the shared one too
+        return mapped
 
     # -- parent bookkeeping (callers hold self._lock) ------------------------
     def _live(self) -> list[_Slot]:
@@ -295,8 +356,9 @@ class ProcessPool(PlannerPool):
     def _spawn(self, slot: _Slot) -> None:
         parent_conn, child_conn = self._ctx.Pipe(duplex=True)
         specs = [v.shared.spec for v in self._versions.values()]
+        fields = [f.spec for v in self._versions.values() for f in v.fields]
         proc = self._ctx.Process(  # type: ignore[attr-defined]
-            target=_worker_main, args=(child_conn, specs), daemon=True,
+            target=_worker_main, args=(child_conn, specs, fields), daemon=True,
             name=f"pitdispatch-planner-{slot.index}")
         proc.start()
         child_conn.close()
@@ -364,7 +426,7 @@ class ProcessPool(PlannerPool):
         del self._versions[version]
         for slot in self._live():
             self._tell(slot, ("release", version))
-        v.shared.release()
+        v.release()
 
     def _abandon(self, message: str, code: ErrorCode = ErrorCode.INTERNAL) -> None:
         entries = list(self._backlog)
@@ -492,7 +554,7 @@ class ProcessPool(PlannerPool):
                 slot.conn.close()
             slot.proc = slot.conn = None
         for v in self._versions.values():
-            v.shared.release()
+            v.release()
         self._versions.clear()
         for fd in (self._wake_r, self._wake_w):
             with contextlib.suppress(OSError):
@@ -528,6 +590,33 @@ def _attach(maps: dict[str, AttachedTerrain], spec: TerrainSpec) -> None:
         log.debug("terrain %s already unlinked", spec.version)
 
 
+def _attach_field(maps: dict[str, AttachedTerrain], fmaps: dict[str, list[mmap.mmap]],
+                  spec: FieldSpec) -> None:
+    """Keep a shared field with this worker's mapping of its version (if still mapped)."""
+    at = maps.get(spec.version)
+    if at is None:
+        return
+    try:
+        mm, f = attach_field(spec)
+    except FileNotFoundError:  # its version was retired meanwhile
+        return
+    fields_of(at.terrain).add(f)
+    fmaps.setdefault(spec.version, []).append(mm)
+
+
+def _detach(maps: dict[str, AttachedTerrain], fmaps: dict[str, list[mmap.mmap]],
+            version: str) -> None:
+    """Drop a version's fields, then unmap them and the version."""
+    at = maps.pop(version, None)
+    if at is not None and not at.closed:
+        at.terrain._derived.pop("fields", None)
+    for mm in fmaps.pop(version, []):
+        with contextlib.suppress(BufferError):  # else unmapped with the last view
+            mm.close()
+    if at is not None:
+        at.close()
+
+
 def _run_job(conn: Connection, maps: dict[str, AttachedTerrain], job: PlanJob) -> None:
     """Plan ``job`` and send the result (the parent encodes the route: waypoints cross once)."""
     started = time.monotonic()
@@ -543,16 +632,20 @@ def _run_job(conn: Connection, maps: dict[str, AttachedTerrain], job: PlanJob) -
     conn.send_bytes(data)
 
 
-def _worker_main(conn: Connection, specs: list[TerrainSpec]) -> None:
-    """A worker process: map the terrain versions, then plan jobs until told to stop."""
+def _worker_main(conn: Connection, specs: list[TerrainSpec], fields: list[FieldSpec]) -> None:
+    """A worker process: map the terrain versions and their fields, then plan jobs until
+    told to stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     threading.Thread(target=_watchdog, args=(os.getppid(),), daemon=True,
                      name="pitdispatch-watchdog").start()
     warm_kernels()
     maps: dict[str, AttachedTerrain] = {}
+    fmaps: dict[str, list[mmap.mmap]] = {}
     try:
         for spec in specs:
             _attach(maps, spec)
+        for fspec in fields:
+            _attach_field(maps, fmaps, fspec)
         _send(conn, ("ready", os.getpid()))
         while True:
             try:
@@ -564,13 +657,13 @@ def _worker_main(conn: Connection, specs: list[TerrainSpec]) -> None:
                 _run_job(conn, maps, message[1])
             elif kind == "terrain":
                 _attach(maps, message[1])
+            elif kind == "field":
+                _attach_field(maps, fmaps, message[1])
             elif kind == "release":
-                at = maps.pop(message[1], None)
-                if at is not None:
-                    at.close()
+                _detach(maps, fmaps, message[1])
             elif kind == "stop":
                 break
     finally:
-        for at in maps.values():
-            at.close()
+        for version in list(maps):
+            _detach(maps, fmaps, version)
         conn.close()

@@ -21,6 +21,13 @@ Lifetime::
                                           attached.close()   (views, then munmap)
     .release()   (unlink; pages are freed at the last munmap)
 
+Distance fields (:mod:`planner.fields`) are built later than their version's
+block, each into a block of its own (:class:`SharedField`,
+``/dev/shm/pitdispatch_<pid>_<version>_f<n>``): the parent sends its small
+:class:`FieldSpec` to the workers, which :func:`attach_field` it and keep the
+field with their mapping of that version; the parent releases the field
+blocks with the version's.
+
 Notes
 -----
 Linux only (``/dev/shm``). Views are built with ``np.frombuffer``, which holds
@@ -44,22 +51,27 @@ import re
 from dataclasses import dataclass
 from multiprocessing import resource_tracker, shared_memory
 from types import TracebackType
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 from numpy.typing import NDArray
 
+from planner.fields import DistanceField
 from planner.graph import MoveGraph, adopt_move_graph
 from planner.terrain import Cell, Terrain
+from planner.vehicle import VehicleProfile
 
 __all__ = [
     "PREFIX",
     "ArraySpec",
     "AttachedTerrain",
+    "FieldSpec",
     "GraphSpec",
+    "SharedField",
     "SharedTerrain",
     "TerrainSpec",
     "attach",
+    "attach_field",
     "sweep_stale",
 ]
 
@@ -141,7 +153,44 @@ def _fill(buf: memoryview | None, specs: list[ArraySpec], arrays: list[NDArray[A
         _view(buf, s)[...] = a  # the temporary view (and its export) ends here
 
 
-class SharedTerrain:
+class _Block:
+    """The parent's handle on one block it created: :meth:`release` unlinks it."""
+
+    def __init__(self, shm: shared_memory.SharedMemory, shm_name: str, what: str) -> None:
+        self._shm = shm
+        self._name = shm_name
+        self._what = what
+        self._released = False
+
+    @property
+    def released(self) -> bool:
+        return self._released
+
+    def release(self) -> None:
+        """Unlink the block (idempotent). Workers' mappings stay valid until they close."""
+        if self._released:
+            return
+        self._released = True
+        try:
+            self._shm.unlink()
+        except FileNotFoundError:  # swept by someone else: keep the tracker from retrying
+            resource_tracker.unregister("/" + self._name, "shared_memory")
+        log.info("%s: shared memory %s unlinked", self._what, self._name)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.release()
+
+
+def _new_block(version: str, tag: str, size: int) -> shared_memory.SharedMemory:
+    name = f"{PREFIX}_{os.getpid()}_{version}_{tag}{next(_serial)}"
+    return shared_memory.SharedMemory(name=name, create=True, size=max(size, 1))
+
+
+class SharedTerrain(_Block):
     """The parent's handle on one terrain version in shared memory.
 
     Build it with :meth:`create`; give :attr:`spec` to workers; call
@@ -150,9 +199,8 @@ class SharedTerrain:
     """
 
     def __init__(self, shm: shared_memory.SharedMemory, spec: TerrainSpec) -> None:
-        self._shm = shm
+        super().__init__(shm, spec.shm_name, f"terrain {spec.version}")
         self._spec = spec
-        self._released = False
 
     @classmethod
     def create(cls, terrain: Terrain, graphs: list[tuple[float, int]]) -> SharedTerrain:
@@ -179,8 +227,8 @@ class SharedTerrain:
                       grade_limit=g.grade_limit, connectivity=g.connectivity,
                       arrays=tuple(by_key[f"graph{i}.{k}"] for k in GRAPH_ARRAYS))
             for i, g in enumerate(built))
-        name = f"{PREFIX}_{os.getpid()}_{terrain.version}_{next(_serial)}"
-        shm = shared_memory.SharedMemory(name=name, create=True, size=max(size, 1))
+        shm = _new_block(terrain.version, "", size)
+        name = shm.name
         try:
             _fill(shm.buf, specs, [a for _, a in arrays])
         except BaseException:
@@ -201,32 +249,75 @@ class SharedTerrain:
     def spec(self) -> TerrainSpec:
         return self._spec
 
-    @property
-    def released(self) -> bool:
-        return self._released
-
-    def release(self) -> None:
-        """Unlink the block (idempotent). Workers' mappings stay valid until they close."""
-        if self._released:
-            return
-        self._released = True
-        try:
-            self._shm.unlink()
-        except FileNotFoundError:  # swept by someone else: keep the tracker from retrying
-            resource_tracker.unregister("/" + self._spec.shm_name, "shared_memory")
-        log.info("terrain %s: shared memory %s unlinked", self._spec.version,
-                 self._spec.shm_name)
-
-    def __enter__(self) -> SharedTerrain:
-        return self
-
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.release()
-
     def __repr__(self) -> str:
         state = "released" if self._released else "live"
         return f"SharedTerrain({self._spec.shm_name!r}, {self._spec.size} B, {state})"
+
+
+@dataclass(frozen=True)
+class FieldSpec:
+    """One distance field in a block of its own (small, picklable): where its costs are and
+    what :class:`~planner.fields.DistanceField` they make."""
+
+    shm_name: str
+    version: str
+    size: int
+    cost: ArraySpec
+    source: Cell
+    name: str | None
+    profile: VehicleProfile
+    connectivity: int
+    build_ms: float
+    expanded: int
+
+    @property
+    def path(self) -> str:
+        return os.path.join(SHM_DIR, self.shm_name)
+
+
+class SharedField(_Block):
+    """The parent's handle on one distance field in shared memory (:meth:`create`)."""
+
+    def __init__(self, shm: shared_memory.SharedMemory, spec: FieldSpec) -> None:
+        super().__init__(shm, spec.shm_name, f"field {spec.name or spec.source} of terrain "
+                                             f"{spec.version}")
+        self.spec = spec
+
+    @classmethod
+    def create(cls, f: DistanceField) -> SharedField:
+        """Copy ``f``'s costs into a new block."""
+        a = f.cost
+        shm = _new_block(f.terrain_version, "f", a.nbytes)
+        cost = ArraySpec("cost", a.dtype.str, tuple(int(n) for n in a.shape), 0)
+        try:
+            _fill(shm.buf, [cost], [a])
+        except BaseException:
+            shm.close()
+            shm.unlink()
+            raise
+        shm.close()
+        return cls(shm, FieldSpec(shm.name, f.terrain_version, max(a.nbytes, 1), cost,
+                                  f.source, f.name, f.profile, f.connectivity, f.build_ms,
+                                  f.expanded))
+
+
+def attach_field(spec: FieldSpec) -> tuple[mmap.mmap, DistanceField]:
+    """Map a field read-only: the mapping (close it once the field is dropped) and the
+    field over it (no copy).
+
+    Raises
+    ------
+    FileNotFoundError
+        The block was already unlinked.
+    """
+    fd = os.open(spec.path, os.O_RDONLY)
+    try:
+        mm = mmap.mmap(fd, spec.size, prot=mmap.PROT_READ)
+    finally:
+        os.close(fd)
+    f = DistanceField(spec.source, spec.profile, spec.connectivity, spec.version,
+                      _view(mm, spec.cost), spec.build_ms, spec.expanded, spec.name)
+    return mm, f
 
 
 class AttachedTerrain:

@@ -1,6 +1,7 @@
-"""The planner pool's distance fields: built in the background per terrain version, read by
-the planning threads, and never a field of another version (a gate holds the build, so the
-time before the fields are ready is tested, not raced)."""
+"""The planner pools' distance fields: built in the background per terrain version, read by
+the planning threads or worker processes (fields in shared memory), and never a field of
+another version (a gate holds the build, so the time before the fields are ready is tested,
+not raced)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from typing import Any
 
 import pytest
 
-from dispatcher.pool import PlanJob, PlanOutcome, ThreadPool
+from dispatcher.pool import PlanJob, PlannerPool, PlanOutcome, ProcessPool, ThreadPool
 from dispatcher.pool import fields as pool_fields
 from dispatcher.protocol import ErrorCode, TerrainUpdate
 from dispatcher.server import site_fields
@@ -41,14 +42,15 @@ class Gate:
         monkeypatch.setattr(pool_fields, "build_fields", held)
 
 
-@pytest.fixture
-def pool() -> Iterator[ThreadPool]:
-    p = ThreadPool(SITE.terrain, workers=2, fields=site_fields(SITE))
+@pytest.fixture(params=["thread", "process"])
+def pool(request: pytest.FixtureRequest) -> Iterator[PlannerPool]:
+    cls = ThreadPool if request.param == "thread" else ProcessPool
+    p = cls(SITE.terrain.replace(), workers=2, fields=site_fields(SITE))
     yield p
     p.close()
 
 
-def ask(pool: ThreadPool, terrain: Terrain, start: str, goal: str,
+def ask(pool: PlannerPool, terrain: Terrain, start: str, goal: str,
         options: PlanOptions = EXACT) -> PlanOutcome:
     got: list[PlanOutcome] = []
     done = threading.Event()
@@ -73,7 +75,7 @@ def closed_road(terrain: Terrain) -> tuple[Terrain, set[tuple[int, int]]]:
                                                    for j in (-1, 0, 1)}
 
 
-def test_fields_are_built_in_the_background_and_routes_read_from_them(pool: ThreadPool) -> None:
+def test_fields_are_built_in_the_background_and_routes_read_from_them(pool: PlannerPool) -> None:
     assert pool.fields is not None and pool.fields.wait(TIMEOUT)
     status = pool.fields.status()
     assert status.terrain_version == SITE.terrain.version
@@ -84,10 +86,12 @@ def test_fields_are_built_in_the_background_and_routes_read_from_them(pool: Thre
     assert got.result.cost == pytest.approx(plan(SITE.terrain, "park", "crusher", LOADED,
                                                  EXACT).cost, rel=1e-9)
     assert b'"method":"field"' in (got.planned_json or b"")
+    if isinstance(pool, ProcessPool):  # a worker read the field out of shared memory
+        assert got.worker.startswith("pid ") and pool.shm_bytes > status.nbytes
 
 
 def test_until_the_new_versions_fields_are_built_its_routes_are_searched(
-        pool: ThreadPool, monkeypatch: pytest.MonkeyPatch) -> None:
+        pool: PlannerPool, monkeypatch: pytest.MonkeyPatch) -> None:
     assert pool.fields is not None and pool.fields.wait(TIMEOUT)
     gate = Gate(monkeypatch)
     new, block = closed_road(SITE.terrain)
