@@ -127,6 +127,38 @@ def _finite(v: float | None) -> float | None:
     return v if v is None or math.isfinite(v) else None
 
 
+def _route_quality(ms: list[Metrics]) -> JSON:
+    """Route quality and distance fields of some dispatchers' latest metrics, as JSON.
+
+    ``gap_pct`` (route cost over the proven optimum, %: ``count`` summed, p50/p95/p99
+    the largest of the dispatchers that had such routes, None when none had),
+    ``plans`` (by method, summed), ``plans_total`` and ``fields`` (``ready``,
+    ``pending``, ``mb``, summed). A dispatcher that does not send a figure (one
+    older than these fields) is left out of it; a figure no dispatcher sends is None.
+    """
+    gaps = [m.gap_pct for m in ms if m.gap_pct is not None]
+    gap: JSON | None = None
+    if gaps:
+        known = [g for g in gaps if g.count > 0]
+        gap = {"count": sum(g.count for g in gaps)}
+        for q in ("p50", "p95", "p99"):
+            gap[q] = max(getattr(g, q) for g in known) if known else None
+    planned = [m for m in ms if "plans" in m.model_fields_set]
+    plans: dict[str, int] | None = None
+    if planned:
+        plans = {}
+        for m in planned:
+            for method, n in m.plans.items():
+                plans[method] = plans.get(method, 0) + n
+    fielded = [m for m in ms if "fields_ready" in m.model_fields_set]
+    fields = None if not fielded else {
+        "ready": sum(m.fields_ready for m in fielded),
+        "pending": sum(m.fields_pending for m in fielded),
+        "mb": sum(m.field_mb for m in fielded)}
+    return {"gap_pct": gap, "plans": None if plans is None else dict(sorted(plans.items())),
+            "plans_total": None if plans is None else sum(plans.values()), "fields": fields}
+
+
 class DashboardState:
     """The latest of everything a site's bus carries, for one dashboard.
 
@@ -154,10 +186,14 @@ class DashboardState:
 
     Notes
     -----
-    - Several dispatchers: rates, queue depth, errors and task counts are summed;
-      latency percentiles are the *largest* of the dispatchers' (each already a
-      60 s window in the dispatcher), which is an upper bound, not a fleet
-      percentile. Use Prometheus' histograms for exact fleet-wide quantiles.
+    - Several dispatchers: rates, queue depth, errors, task counts, plans by method
+      and distance fields are summed; latency and route-gap percentiles are the
+      *largest* of the dispatchers' (each already a 60 s window in the
+      dispatcher), which is an upper bound, not a fleet percentile. Use
+      Prometheus' histograms for exact fleet-wide quantiles.
+    - A dispatcher older than route quality (``plans``, ``gap_pct``, the fields)
+      does not send it: those figures are None (``method`` and ``gap_pct`` of its
+      routes too), and with several dispatchers it is left out of their sums.
     - A dispatcher restart is seen as its ``uptime_s`` going down: its rate
       window starts again (no negative rates), and ``restarts`` counts it.
       A dispatcher's first message within ``rate_window_s`` of its start is
@@ -280,6 +316,9 @@ class DashboardState:
                 "task_id": route.task_id, "leg": route.leg, "length_m": route.length_m,
                 "eta_s": route.eta_s, "max_grade_pct": route.max_grade_pct,
                 "algorithm": route.algorithm, "cache_hit": route.cache_hit,
+                "method": route.method if "method" in route.model_fields_set else None,
+                "cost": route.cost, "optimal_cost": route.optimal_cost,
+                "gap_pct": route.gap_pct,
                 "points": [[round(p[0], 1), round(p[1], 1)] for p in kept]}
 
     def _on_task_status(self, key: str, payload: bytes) -> None:
@@ -405,6 +444,7 @@ class DashboardState:
             "workers": sum(m.workers for m in ms),
             "uptime_s": min(m.uptime_s for m in ms),
             "terrain_version": ms[0].terrain_version,
+            **_route_quality(ms),
         }
 
     def _trucks_alive(self) -> int:
@@ -424,7 +464,9 @@ class DashboardState:
             x=st.x, y=st.y, z=st.z, speed_mps=st.speed_mps, loaded=st.loaded,
             payload_t=st.payload_t, task_id=st.task_id, route_id=st.route_id,
             revision=st.revision, progress=st.progress, eta_s=eta,
-            leg=route["leg"] if route is not None else None)
+            leg=route["leg"] if route is not None else None,
+            method=route["method"] if route is not None else None,
+            gap_pct=route["gap_pct"] if route is not None else None)
         return out
 
     def _task_json(self, rec: _Task) -> JSON:
@@ -441,8 +483,10 @@ class DashboardState:
         Keys: ``now``, ``version``, ``site``, ``terrain``, ``online`` (some
         dispatcher alive), ``stale`` (alive but silent for ``stale_s``),
         ``ever_online``, ``offline_since``, ``gaps`` (recent ``[from, to]``
-        outages), ``dispatchers``, ``metrics`` (fleet-wide figures, None when
-        no dispatcher is alive and fresh), ``trucks_alive`` (from liveliness),
+        outages), ``dispatchers`` (each with its own route ``quality``, as in
+        ``metrics``, None before its first metrics), ``metrics`` (fleet-wide
+        figures, None when no dispatcher is alive and fresh), ``trucks_alive``
+        (from liveliness),
         ``trucks``, ``tasks`` (active first, then the most recently finished,
         at most ``max_tasks``), ``task_counts``, ``route_ids`` (per truck),
         ``routes_rev``, ``bad_messages``.
@@ -467,7 +511,8 @@ class DashboardState:
                     {"dispatcher_id": d.dispatcher_id, "alive": d.alive, "since": d.since,
                      "last_metrics_at": d.last_at, "restarts": d.restarts,
                      "uptime_s": d.last.uptime_s if d.last else None,
-                     "terrain_version": d.last.terrain_version if d.last else None}
+                     "terrain_version": d.last.terrain_version if d.last else None,
+                     "quality": _route_quality([d.last]) if d.last else None}
                     for d in sorted(self._dispatchers.values(), key=lambda d: d.dispatcher_id)],
                 "metrics": metrics,
                 "trucks_alive": self._trucks_alive(),

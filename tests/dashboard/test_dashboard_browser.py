@@ -7,18 +7,29 @@ shows (its DOM and the ``window.__dash`` object the page script keeps).
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
-from dash_helpers import TRUCKS, wait_until
+from dash_helpers import TRUCKS, header, wait_until
 from PIL import Image
 
 from dispatcher.dashboard import Dashboard
 from dispatcher.metrics import DispatcherMetrics
 from dispatcher.pool import ThreadPool
-from dispatcher.protocol import Keys, Region, TerrainOp, TerrainUpdate, encode
+from dispatcher.protocol import (
+    Keys,
+    Metrics,
+    Percentiles,
+    Region,
+    Route,
+    TerrainOp,
+    TerrainUpdate,
+    TruckState,
+    encode,
+)
 from dispatcher.route_cache import RouteCache
 from dispatcher.service import Dispatcher
 from dispatcher.site import Site
@@ -64,16 +75,22 @@ def test_live_fleet_moves_and_tiles_fill(page: Any, live_fleet: Any, artifact_di
     moved = [t for t in last if t in first and last[t] != first[t]]
     assert moved, f"no truck moved between two reads: {first} -> {last}"
 
-    for name in ("routes", "plan", "e2e"):  # the client's route requests feed e2e
+    for name in ("routes", "plan", "e2e", "plans"):  # the client's route requests feed e2e
         wait_tile_positive(page, name)
+    assert page.locator("#tile-fields").get_attribute("data-value") != ""  # reported
     page.wait_for_function(f"() => Number(document.getElementById('tile-trucks')"
                            f".dataset.value) === {TRUCKS}", timeout=WAIT_MS)
     assert (tile(page, "queue") or 0) >= 0
     assert page.locator("#disp").inner_text().startswith("1 dispatcher online")
     assert page.locator("#banner").is_hidden()
     assert page.locator("#trucks tbody tr").count() == TRUCKS
+    page.wait_for_function("() => [...document.querySelectorAll('#trucks td.gap')]"
+                           ".some(td => td.dataset.method !== '')", timeout=WAIT_MS)
     page.wait_for_function("() => document.querySelectorAll('#tasks tbody tr').length > 0",
                            timeout=WAIT_MS)
+    for table in ("trucks", "tasks"):  # at 1600 x 900 every column shows (no sideways scroll)
+        assert page.evaluate("id => { const s = document.getElementById(id).parentElement;"
+                             " return s.scrollWidth <= s.clientWidth; }", table), table
     # the charts have points, and routes are drawn for at least one truck
     page.wait_for_function("() => window.__dash.hist.filter(p => p.online).length >= 2",
                            timeout=WAIT_MS)
@@ -162,4 +179,133 @@ def test_dispatcher_restart_shows_offline_banner_and_a_gap(
         return gap > 0 && h.slice(gap).some(p => p.online); }""", timeout=WAIT_MS)
     assert "last outage" in page.locator("#lastgap").inner_text()
     wait_until(lambda: dash.open_streams == 1, 10, "one open stream")
+    assert page.page_errors == []
+
+
+def quality_metrics(did: str, uptime_s: float, *, quality: bool) -> bytes:
+    """A Metrics message with known route-quality figures, or (``quality=False``) as a
+    dispatcher older than them sends it: without those fields at all."""
+    m = Metrics(header=header(did), dispatcher_id=did, uptime_s=uptime_s,
+                terrain_version="v1", workers=2, plan_ms=Percentiles(count=3, p50=1.0,
+                                                                    p95=2.0, p99=3.0),
+                e2e_ms=Percentiles(count=0), cache_hits=0, cache_misses=3, queue_depth=0,
+                nodes_expanded=10, routes_published=3, trucks_alive=0, tasks_active=0,
+                plans={"search": 5, "field": 30, "landmarks": 3},
+                gap_pct=Percentiles(count=12, p50=0.4, p95=2.5, p99=4.0), fields_ready=8,
+                fields_pending=2, field_mb=12.5)
+    body = json.loads(encode(m))
+    if not quality:
+        for name in ("plans", "gap_pct", "fields_ready", "fields_pending", "field_mb"):
+            del body[name]
+    return json.dumps(body).encode()
+
+
+@pytest.fixture
+def fed(dash_site: Site) -> Iterator[tuple[Dashboard, InMemoryBus, Callable[..., None]]]:
+    """A dashboard, a publisher's session and ``feed(did, quality=...)``: from then on a
+    dispatcher ``did`` is alive and sends its metrics every 0.2 s, as a dispatcher does."""
+    net = InMemoryBus()
+    pub = net.connect()
+    keys = Keys("mine", dash_site.name)
+    stop = threading.Event()
+    threads: list[threading.Thread] = []
+    tokens: list[Any] = []
+
+    def feed(did: str, *, quality: bool) -> None:
+        tokens.append(pub.token(keys.alive_dispatcher(did)))
+
+        def publish() -> None:
+            up = 1.0
+            while True:
+                pub.put(keys.metrics(did), quality_metrics(did, up, quality=quality))
+                if stop.wait(0.2):
+                    return
+                up += 0.2
+
+        t = threading.Thread(target=publish, name=f"test-metrics-{did}", daemon=True)
+        t.start()
+        threads.append(t)
+
+    dash = Dashboard(net, keys, dash_site, port=0, push_s=0.1, sample_s=0.2)
+    try:
+        yield dash, pub, feed
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=10)
+        dash.close()
+        for token in tokens:
+            token.close()
+        pub.close()
+        net.close()
+
+
+def tile_text(page: Any, name: str) -> str:
+    return str(page.locator(f"#tile-{name}").inner_text())
+
+
+def test_route_quality_tiles_show_the_fed_numbers_and_a_dash_when_absent(
+        page: Any, fed: tuple[Dashboard, InMemoryBus, Callable[..., None]],
+        artifact_dir: Path) -> None:
+    dash, pub, feed = fed
+    keys = dash.state.keys
+    feed("d-old", quality=False)  # a dispatcher older than the route-quality figures
+    page.goto(dash.url)
+    page.wait_for_function("() => document.getElementById('tile-plan').dataset.value === '2'",
+                           timeout=WAIT_MS)  # its metrics are shown...
+    for name in ("gap", "plans", "fields"):  # ...but none of the figures it does not send
+        assert tile_text(page, name) == "–"
+        assert page.locator(f"#tile-{name}").get_attribute("data-value") == ""
+        assert page.locator(f"#tile-{name}-sub").inner_text() == "not reported by the dispatcher"
+
+    feed("d-new", quality=True)
+    page.wait_for_function("() => document.getElementById('tile-plans').dataset.value === '38'",
+                           timeout=WAIT_MS)
+    page.wait_for_function("() => window.__dash.snap.metrics.dispatchers.length === 2",
+                           timeout=WAIT_MS)
+    assert tile_text(page, "gap") == "0.40 / 2.50 %"
+    assert page.locator("#tile-gap").get_attribute("data-value") == "2.5"
+    assert page.locator("#tile-gap-sub").inner_text() == "over 12 routes in 60 s"
+    assert tile_text(page, "plans") == "search 5 · field 30 · landmarks 3"
+    assert page.locator("#tile-plans-sub").inner_text() == (
+        "38 since start · 87 % from distance fields (exact)")  # (30 + 3) / 38
+    assert tile_text(page, "fields") == "8 / 2"
+    assert page.locator("#tile-fields-sub").inner_text() == "ready / pending · 12.5 MB"
+    # per dispatcher: the old one says it does not report
+    assert page.locator("#tile-gap").get_attribute("title") == (
+        "d-new: 0.40 / 2.50 % (12 routes)\nd-old: not reported")
+
+    # a truck on a route with a known optimum, and one on an older dispatcher's route
+    for truck, extra in (("truck-1", {"method": "field", "optimal_cost": 96.0,
+                                      "gap_pct": 4.1666}), ("truck-2", {})):
+        rid = f"r-{truck}"
+        r = Route(header=header("d-new"), route_id=rid, revision=1, task_id=f"t-{truck}",
+                  truck_id=truck, leg="haul", terrain_version="v1", algorithm="improved",
+                  profile="loaded", optimal=False, waypoints=((100.0, 100.0, 0.0),
+                                                              (300.0, 200.0, 0.0)),
+                  length_m=224.0, cost=100.0, eta_s=60.0, max_grade_pct=3.0,
+                  nodes_expanded=10, plan_ms=1.0, **extra)
+        body = json.loads(encode(r))
+        if not extra:
+            del body["method"]
+        pub.put(keys.truck_route(truck), json.dumps(body).encode())
+        pub.put(keys.truck_state(truck), encode(TruckState(
+            header=header(truck), truck_id=truck, x=150.0, y=120.0, status="hauling",
+            loaded=True, payload_t=200.0, route_id=rid, revision=1, progress=0.3)))
+    page.wait_for_function("() => document.querySelectorAll('#trucks tbody td.gap').length === 2",
+                           timeout=WAIT_MS)
+    page.wait_for_function("() => document.querySelector('#trucks tr[data-truck=\"truck-1\"]"
+                           " td.gap').textContent === '4.17'", timeout=WAIT_MS)
+    cell = page.locator('#trucks tr[data-truck="truck-1"] td.gap')
+    assert (cell.get_attribute("data-method"), cell.get_attribute("title")) == (
+        "field", "planned by field")
+    old = page.locator('#trucks tr[data-truck="truck-2"] td.gap')
+    assert (old.inner_text(), old.get_attribute("data-method")) == ("–", "")
+    text = page.locator("body").inner_text()
+    assert "NaN" not in text and "undefined" not in text and "null" not in text
+
+    shot = artifact_dir / "dashboard_quality.png"
+    page.screenshot(path=str(shot))
+    print(f"quality screenshot={shot}")
+    check_screenshot(shot, (1600, 900))
     assert page.page_errors == []

@@ -73,6 +73,8 @@ def test_every_metric_in_the_grafana_dashboard_is_served() -> None:
     m = DispatcherMetrics("dispatcher-1")  # with the process_* collector, as served
     m.request("route", "ok")
     m.plan_done(4.0, 120)
+    m.plan_done(0.2, 0, "field", 0.0)
+    m.set_fields(3, 1, 0, 2_000_000)
     m.e2e(6.0)
     m.cache(hit=True)
     m.cache(hit=False)
@@ -92,6 +94,29 @@ def test_every_metric_in_the_grafana_dashboard_is_served() -> None:
     # and the dashboard shows every family the dispatcher exports
     for family in METRIC_NAMES:
         assert any(u == family or u.startswith(family + "_") for u in used), family
+
+
+def test_panels_do_not_overlap_and_units_match_the_histograms() -> None:
+    dashboard = json.loads((DEPLOY / "grafana" / "pitdispatch.json").read_text())
+    panels = dashboard["panels"]
+    assert len({p["id"] for p in panels}) == len(panels), "panel ids must be unique"
+    cells: dict[tuple[int, int], str] = {}
+    for p in panels:
+        g = p["gridPos"]
+        assert g["x"] >= 0 and g["w"] > 0 and g["x"] + g["w"] <= 24, p["title"]
+        for x in range(g["x"], g["x"] + g["w"]):
+            for y in range(g["y"], g["y"] + g["h"]):
+                assert (x, y) not in cells, f"{p['title']!r} overlaps {cells[(x, y)]!r}"
+                cells[(x, y)] = p["title"]
+    units = {"pitdispatch_route_gap_pct_bucket": "percent",  # buckets in %, not seconds
+             "pitdispatch_plan_seconds_bucket": "s", "pitdispatch_e2e_seconds_bucket": "s"}
+    checked = set()
+    for p in panels:
+        for t in p.get("targets", []):
+            for name in metric_names(t["expr"]) & set(units):
+                assert p["fieldConfig"]["defaults"]["unit"] == units[name], (p["title"], name)
+                checked.add(name)
+    assert checked == set(units)
 
 
 def test_prometheus_scrapes_the_dispatcher_on_loopback() -> None:

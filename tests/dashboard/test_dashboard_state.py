@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import json
+from collections import Counter
 from collections.abc import Iterator
 from datetime import UTC, datetime
 from typing import Any
 
+import numpy as np
 import pytest
 from dash_helpers import FakeClock, header
 
@@ -47,12 +50,24 @@ def make_state(bus: InMemoryBus, clock: FakeClock, **kw: Any) -> DashboardState:
 
 
 def route(route_id: str, truck: str, task: str, leg: str, *, revision: int = 1,
-          n: int = 3, eta_s: float = 100.0) -> Route:
+          n: int = 3, eta_s: float = 100.0, **kw: Any) -> Route:
     pts = tuple((float(i), float(2 * i), 0.0) for i in range(n))
     return Route(header=header("d1"), route_id=route_id, revision=revision, task_id=task,
                  truck_id=truck, leg=leg, terrain_version="v1", algorithm="improved",  # type: ignore[arg-type]
                  profile="loaded", optimal=False, waypoints=pts, length_m=float(n),
-                 cost=1.0, eta_s=eta_s, max_grade_pct=3.0, nodes_expanded=10, plan_ms=1.0)
+                 cost=kw.pop("cost", 1.0), eta_s=eta_s, max_grade_pct=3.0, nodes_expanded=10,
+                 plan_ms=1.0, **kw)
+
+
+QUALITY_FIELDS = ("plans", "gap_pct", "fields_ready", "fields_pending", "field_mb")
+
+
+def older(payload: bytes, *names: str) -> bytes:
+    """``payload`` as a dispatcher older than route quality sends it: without ``names``."""
+    body = json.loads(payload)
+    for name in names:
+        body.pop(name, None)
+    return json.dumps(body).encode()
 
 
 def until(st: DashboardState, pred: Any, what: str) -> dict[str, Any]:
@@ -276,6 +291,11 @@ def test_with_the_real_dispatcher(dash_site: Site) -> None:
         assert snap["tasks"][0]["status"] in ("assigned", "in_progress")
         legs = {r["leg"] for r in st.routes()[1].values()}
         assert legs == {"to_origin", "haul"}
+        assert {r["method"] for r in st.routes()[1].values()} <= {"search", "field", "landmarks"}
+        quality = snap["metrics"]
+        assert quality["plans_total"] >= 1 and quality["plans_total"] == sum(
+            quality["plans"].values())
+        assert quality["gap_pct"] is not None and quality["fields"] is not None
         assert snap["metrics"]["dispatchers"] == ["embedded"]
         assert snap["metrics"]["plan_ms"]["count"] >= 1
         st.detach()
@@ -299,3 +319,103 @@ def test_a_quick_restart_past_the_old_uptime_is_seen_by_its_message_numbers(
                                                   "v1", workers=2)))
     snap = until(st, lambda s: s["dispatchers"][0]["uptime_s"] == 5.0, "the second message")
     assert snap["dispatchers"][0]["restarts"] == 1
+
+
+def test_route_quality_per_dispatcher_and_summed_like_the_other_tiles(
+        net: tuple[InMemoryBus, InMemoryBus]) -> None:
+    """Two dispatchers with known gaps, plans and fields, and one older than those figures."""
+    dash_bus, pub = net
+    st = make_state(dash_bus, FakeClock())
+    gaps = {"d1": [0.0, 0.0, 0.5, 1.0, 3.0], "d2": [0.0, 8.0, 12.0]}
+    methods = {"d1": ["search", "field", "field", "field", "landmarks", "search"],
+               "d2": ["search", "search", "field"]}
+    fields = {"d1": (6, 2, 1, 3_500_000), "d2": (4, 0, 0, 1_250_000)}
+    tokens, messages = [], {}
+    for did in ("d1", "d2", "d3"):
+        m = DispatcherMetrics(did, clock=lambda: 5.0, process_metrics=False)
+        for i, method in enumerate(methods.get(did, ["search"])):
+            gap = gaps[did][i] if did in gaps and i < len(gaps[did]) else None
+            m.plan_done(2.0, 50, method, gap)
+        if did in fields:
+            m.set_fields(*fields[did])
+        messages[did] = metrics_message(m)
+        tokens.append(pub.token(KEYS.alive_dispatcher(did)))
+    messages["d3"] = older(messages["d3"], *QUALITY_FIELDS)  # and its plans did not count
+    for did, payload in messages.items():
+        pub.put(KEYS.metrics(did), payload)
+    snap = until(st, lambda s: s["metrics"] is not None
+                 and s["metrics"]["dispatchers"] == ["d1", "d2", "d3"], "three dispatchers")
+    agg = snap["metrics"]
+
+    # the same figures recomputed here: counts and sums over the dispatchers that send them,
+    # percentiles the largest of theirs, each numpy's percentile of that dispatcher's gaps
+    assert agg["gap_pct"]["count"] == len(gaps["d1"]) + len(gaps["d2"])
+    for q in (50, 95, 99):
+        want = max(float(np.percentile(g, q)) for g in gaps.values())
+        assert agg["gap_pct"][f"p{q}"] == pytest.approx(want)
+    want_plans = Counter(methods["d1"]) + Counter(methods["d2"])
+    assert agg["plans"] == dict(sorted(want_plans.items()))
+    assert agg["plans_total"] == len(methods["d1"]) + len(methods["d2"])
+    assert agg["fields"] == {"ready": 10, "pending": 2, "mb": pytest.approx(4.75)}
+
+    per = {d["dispatcher_id"]: d["quality"] for d in snap["dispatchers"]}
+    assert per["d1"]["gap_pct"]["p95"] == pytest.approx(float(np.percentile(gaps["d1"], 95)))
+    assert per["d1"]["plans"] == dict(Counter(methods["d1"]))
+    assert per["d2"]["fields"] == {"ready": 4, "pending": 0, "mb": pytest.approx(1.25)}
+    assert per["d3"] == {"gap_pct": None, "plans": None, "plans_total": None, "fields": None}
+    json.dumps(snap, allow_nan=False)  # what the server sends: no NaN, no infinity
+    for token in tokens:
+        token.close()
+
+
+def test_an_older_dispatcher_gives_none_not_zeros(net: tuple[InMemoryBus, InMemoryBus]) -> None:
+    dash_bus, pub = net
+    st = make_state(dash_bus, FakeClock())
+    m = DispatcherMetrics("d1", clock=lambda: 5.0, process_metrics=False)
+    m.plan_done(2.0, 50)
+    token = pub.token(KEYS.alive_dispatcher("d1"))
+    payload = older(metrics_message(m), *QUALITY_FIELDS)
+    assert set(QUALITY_FIELDS).isdisjoint(json.loads(payload))
+    pub.put(KEYS.metrics("d1"), payload)
+    snap = until(st, lambda s: s["metrics"] is not None, "d1's metrics")
+    agg = snap["metrics"]
+    assert (agg["gap_pct"], agg["plans"], agg["plans_total"], agg["fields"]) == (
+        None, None, None, None)
+    assert agg["plan_ms"]["count"] == 1  # the rest as before
+
+    # the same dispatcher upgraded, before its first plan: zeros, and no percentiles
+    fresh = DispatcherMetrics("d1", clock=lambda: 6.0, process_metrics=False)
+    pub.put(KEYS.metrics("d1"), metrics_message(fresh))
+    snap = until(st, lambda s: s["metrics"]["plans"] is not None, "the new figures")
+    agg = snap["metrics"]
+    assert agg["gap_pct"] == {"count": 0, "p50": None, "p95": None, "p99": None}
+    assert (agg["plans"], agg["plans_total"]) == ({}, 0)
+    assert agg["fields"] == {"ready": 0, "pending": 0, "mb": 0.0}
+    token.close()
+
+
+def test_routes_carry_method_and_gap_to_the_truck_table(
+        net: tuple[InMemoryBus, InMemoryBus]) -> None:
+    dash_bus, pub = net
+    st = make_state(dash_bus, FakeClock())
+    pub.put(KEYS.truck_route("truck-1"), encode(route(
+        "r-a", "truck-1", "t1", "to_origin", method="landmarks", cost=105.0,
+        optimal_cost=100.0, gap_pct=5.0)))
+    # an older dispatcher's route: no method, no optimum on the wire
+    old = older(encode(route("r-b", "truck-2", "t2", "haul")), "method")
+    assert b'"method"' not in old and b'"gap_pct"' not in old
+    pub.put(KEYS.truck_route("truck-2"), old)
+    for truck, rid in (("truck-1", "r-a"), ("truck-2", "r-b")):
+        pub.put(KEYS.truck_state(truck), encode(TruckState(
+            header=header(truck), truck_id=truck, x=1.0, y=2.0, status="hauling",
+            route_id=rid, revision=1, progress=0.5)))
+    snap = until(st, lambda s: len(s["trucks"]) == 2 and all(t["leg"] for t in s["trucks"]),
+                 "two trucks on their routes")
+    routes = st.routes()[1]
+    assert {k: routes["r-a"][k] for k in ("method", "cost", "optimal_cost", "gap_pct")} == {
+        "method": "landmarks", "cost": 105.0, "optimal_cost": 100.0, "gap_pct": 5.0}
+    assert (routes["r-b"]["method"], routes["r-b"]["optimal_cost"],
+            routes["r-b"]["gap_pct"]) == (None, None, None)
+    t1, t2 = snap["trucks"]
+    assert (t1["method"], t1["gap_pct"]) == ("landmarks", 5.0)
+    assert (t2["method"], t2["gap_pct"]) == (None, None)

@@ -20,6 +20,12 @@
     const r = Math.round(s), m = Math.floor(r / 60), ss = r % 60;
     return m + ":" + String(ss).padStart(2, "0");
   };
+  // a route's cost over the optimum, %: small numbers matter (0.05 % is a real gap)
+  const fmtGap = (v) => (v === null || v === undefined || !isFinite(v)) ? "–" :
+    v >= 100 ? v.toFixed(0) : v >= 10 ? v.toFixed(1) : v.toFixed(2);
+  const METHODS = ["search", "field", "landmarks"];  // display order; others follow
+  const byMethod = (plans) => METHODS.filter((k) => k in plans).concat(
+    Object.keys(plans).filter((k) => !METHODS.includes(k)).sort());
   const fmtTime = (t) => t ? new Date(t * 1000).toLocaleTimeString([], { hour12: false }) : "–";
   const fmtAge = (now, t) => t ? Math.max(0, Math.round(now - t)) + " s" : "–";
   const esc = (s) => String(s === null || s === undefined ? "" : s).replace(/[&<>"]/g,
@@ -27,9 +33,10 @@
   // a long id keeps its end (where ids differ: "…05-00013"); the whole id is the tooltip
   const shortId = (id) => (id && id.length > 12 ? "…" + id.slice(-9) : id);
 
-  function setTile(id, text, value, sub, cls) {
+  function setTile(id, text, value, sub, cls, title) {
     const el = $(id);
     el.textContent = text;
+    if (title) el.title = title; else el.removeAttribute("title");  // else the tile's own
     el.dataset.value = (value === null || value === undefined) ? "" : String(value);
     el.classList.toggle("small", text.length > 12);
     $(id + "-sub").textContent = sub || "";
@@ -212,8 +219,10 @@
         errs.length ? errs.map(([c, n]) => `${c} ${n}`).join(" · ") : "none since start", m.errors_total > 0 ? "alert" : "");
       setTile("tile-tasks", String(m.tasks_active), m.tasks_active,
         Object.entries(s.task_counts).map(([k, n]) => `${k} ${n}`).join(" · "));
+      renderQuality(m, s.dispatchers.filter((d) => m.dispatchers.includes(d.dispatcher_id)));
     } else {
-      for (const id of ["tile-routes", "tile-plan", "tile-e2e", "tile-cache", "tile-queue", "tile-errors", "tile-tasks"]) {
+      for (const id of ["tile-routes", "tile-plan", "tile-e2e", "tile-cache", "tile-queue", "tile-errors", "tile-tasks",
+        "tile-gap", "tile-plans", "tile-fields"]) {
         setTile(id, "–", null, "no live dispatcher", stale);
       }
     }
@@ -225,6 +234,39 @@
     drawMap();
   }
 
+  // route quality: gap to the optimum, plans by method, distance fields (None: not reported,
+  // e.g. by a dispatcher older than these figures); per dispatcher in the value's tooltip
+  function renderQuality(m, disps) {
+    const per = (f) => disps.length > 1 ? disps.map((d) => d.dispatcher_id + ": " + (d.quality ? f(d.quality) : "–")).join("\n") : "";
+    const gapText = (g) => !g ? "not reported" : g.count ? `${fmtGap(g.p50)} / ${fmtGap(g.p95)} % (${g.count} routes)` : "no known optimum";
+    const plansText = (q) => !q.plans ? "not reported" : byMethod(q.plans).map((k) => `${k} ${q.plans[k]}`).join(" · ") || "none yet";
+    const fmtMb = (mb) => fmtNum(mb, mb < 10 ? 2 : 1) + " MB";
+    const fieldsText = (q) => !q.fields ? "not reported" : `${q.fields.ready} / ${q.fields.pending} · ${fmtMb(q.fields.mb)}`;
+    const g = m.gap_pct;
+    if (!g) {
+      setTile("tile-gap", "–", null, "not reported by the dispatcher", "stale");
+    } else {
+      setTile("tile-gap", g.count ? `${fmtGap(g.p50)} / ${fmtGap(g.p95)} %` : "–", g.count ? g.p95 : null,
+        g.count ? `over ${g.count} routes in 60 s` : "no known optimum in 60 s",
+        "", per((q) => gapText(q.gap_pct)));
+    }
+    if (!m.plans) {
+      setTile("tile-plans", "–", null, "not reported by the dispatcher", "stale");
+    } else {
+      const total = m.plans_total, exact = (m.plans.field || 0) + (m.plans.landmarks || 0);
+      setTile("tile-plans", byMethod(m.plans).map((k) => `${k} ${m.plans[k]}`).join(" · ") || "0", total,
+        total ? `${total} since start · ${(100 * exact / total).toFixed(0)} % from distance fields (exact)` : "no plans yet",
+        "", per(plansText));
+    }
+    const f = m.fields;
+    if (!f) {
+      setTile("tile-fields", "–", null, "not reported by the dispatcher", "stale");
+    } else {
+      setTile("tile-fields", `${f.ready} / ${f.pending}`, f.ready, `ready / pending · ${fmtMb(f.mb)}`,
+        "", per(fieldsText));
+    }
+  }
+
   function renderTrucks(s) {
     $("truckcount").textContent = `(${s.trucks.length})`;
     $("trucks").tBodies[0].innerHTML = s.trucks.map((t) => {
@@ -233,6 +275,9 @@
       return `<tr data-truck="${esc(t.truck_id)}"><td>${esc(t.truck_id)}</td>` +
         `<td><span class="dot" style="background:${colour}"></span>${esc(t.status)}</td>` +
         `<td>${t.status === "unknown" ? "–" : load}</td><td class="id" title="${esc(t.task_id || "")}">${esc(shortId(t.task_id) || "–")}</td><td>${esc(t.leg || "–")}</td>` +
+        // the method goes in the tooltip: as text it would push ETA and km/h off a 1600 px screen
+        `<td class="num gap" data-method="${esc(t.method || "")}" title="${t.method ? "planned by " + esc(t.method) : ""}">` +
+        `${fmtGap(t.gap_pct)}</td>` +
         `<td class="num">${t.progress === undefined || t.progress === null ? "–" : Math.round(100 * t.progress) + " %"}</td>` +
         `<td class="num">${fmtEta(t.eta_s)}</td><td class="num">${t.speed_mps === undefined ? "–" : fmtNum(3.6 * t.speed_mps, 0)}</td></tr>`;
     }).join("");
