@@ -9,8 +9,18 @@ exception.
 
 Cell state per side: ``state[v] == UNSEEN`` (never reached), ``CLOSED``
 (expanded), or ``>= 0`` (its position in the open heap). ``g`` and ``parent``
-are only read where the state says they were written, so only ``state`` is
-initialised per query.
+are only read where the state says they were written, so only ``state`` needs
+initialising.
+
+Search memory (``state``, ``g``, ``parent`` and the heap, 28 bytes a cell and
+side) is not allocated per query: :func:`workspace` keeps one set per thread,
+allocated by numpy (so on Linux in transparent huge pages) and grown when a
+larger grid comes, and each kernel hands it back with ``state`` all ``UNSEEN``
+again. It resets only the span of flat indices it can have touched (from the
+row above its lowest expanded cell to the row below its highest), so a query's
+set-up cost grows with the rows it reaches, not with the grid: allocating and
+filling the arrays of a 4 M-cell grid took 13 ms a query for A*, 26 ms for the
+two-sided search, before the page faults of first touching them.
 
 Edge cost (eq. 6): ``sqrt(L² + dz²) * (1 + |dz| / L / f)`` with ``L`` the
 horizontal step length. The heuristic is chosen by the types of the ``alpha``
@@ -26,17 +36,29 @@ switch cost a third of the speed):
   (8 moves) or Manhattan (4 moves) horizontal distance: admissible and
   consistent, since every move costs at least its horizontal length plus
   ``|dz| / f`` and climbs at most ``i_max`` per metre.
+
+Why the two kernels spell out their heap and relaxation steps instead of
+calling :func:`_pop` and :func:`_relax`: numba inlines such a helper with an
+array argument and a loop inside by binding each array to a new variable, and
+keeps an atomic reference-count increment and decrement for every one of them
+on every call (27 runtime calls per expansion here); that was about a third of
+the time of a search. The helpers stay, with the same behaviour, for
+:mod:`planner.field_kernels` and :mod:`planner.landmark_kernels`; the steps in
+the kernels must stay identical to them (same comparisons, so the same ties),
+which ``tests/planner`` checks through the results.
 """
 
 from __future__ import annotations
 
 import math
+import threading
 import time
 import warnings
 
 import numpy as np
 from numba import njit, objmode
 from numba.core.errors import NumbaWarning
+from numpy.typing import NDArray
 
 __all__ = [
     "EXHAUSTED",
@@ -45,6 +67,7 @@ __all__ = [
     "OUT_OF_TIME",
     "astar_kernel",
     "bidirectional_kernel",
+    "workspace",
 ]
 
 FOUND = 0
@@ -62,6 +85,44 @@ TIME_CHECK_MASK = 4095  # read the clock at the first expansion and every 4096 a
 # holds the GIL, which is the point (it runs once per 4096 expansions).
 warnings.filterwarnings("ignore", message="Code running in object mode won't allow parallel",
                         category=NumbaWarning)
+
+
+Workspace = tuple[NDArray[np.int32], NDArray[np.float64], NDArray[np.int32], NDArray[np.int32],
+                  NDArray[np.float64]]
+"""``(state, g, parent, heap_nodes, heap_keys)``, each ``(sides, cells)``: :func:`workspace`."""
+
+
+class _ThreadWorkspace(threading.local):
+    arrays: Workspace | None = None
+
+
+_LOCAL = _ThreadWorkspace()
+
+
+def workspace(cells: int, sides: int) -> Workspace:
+    """This thread's search arrays for a grid of ``cells`` flat cells searched from ``sides`` ends.
+
+    Row ``i`` of each array serves side ``i`` (the forward search is row 0);
+    ``state`` is ``UNSEEN`` everywhere, as every kernel leaves it. The arrays
+    are kept for the thread's next queries and replaced by larger ones when a
+    query needs more rows or cells, so a thread holds 28 bytes per cell and
+    side of the largest grid it searched until it ends (224 MB after a
+    two-sided search on 4 M cells). Never share the arrays between threads:
+    the kernels run without the GIL.
+    """
+    arrays = _LOCAL.arrays
+    if arrays is not None and arrays[0].shape[0] >= sides and arrays[0].shape[1] >= cells:
+        return arrays
+    rows, cap = sides, cells
+    if arrays is not None:
+        rows, cap = max(rows, arrays[0].shape[0]), max(cap, arrays[0].shape[1])
+    _LOCAL.arrays = arrays = None  # free the old set before allocating the new one
+    shape = (rows, cap)
+    arrays = (np.full(shape, UNSEEN, dtype=np.int32), np.empty(shape, dtype=np.float64),
+              np.empty(shape, dtype=np.int32), np.empty(shape, dtype=np.int32),
+              np.empty(shape, dtype=np.float64))
+    _LOCAL.arrays = arrays
+    return arrays
 
 
 @njit(cache=True, nogil=True)
@@ -90,7 +151,10 @@ def _sift_up(hn, hk, state, i):  # pragma: no cover - jit
 
 @njit(cache=True, nogil=True, inline="always")
 def _pop(hn, hk, state, size):  # pragma: no cover - jit
-    """Remove the heap's minimum, mark it CLOSED; return it. ``size`` is before removal."""
+    """Remove the heap's minimum, mark it CLOSED; return it. ``size`` is before removal.
+
+    For the other kernel modules; the kernels here inline the same steps (module docstring).
+    """
     top = hn[0]
     state[top] = CLOSED
     size -= 1
@@ -160,7 +224,7 @@ def _relax(u, reverse, z, moves, offsets, step_xy, inv_step, inv_f, state, g, pa
            conn8):  # pragma: no cover - jit
     """Relax every legal move out of ``u`` (``reverse``: every legal move into ``u``).
 
-    Returns the new heap size.
+    Returns the new heap size. For the other kernel modules, like :func:`_pop`.
     """
     m = moves[u]
     gu = g[u]
@@ -216,10 +280,21 @@ def _trace(parent, start, end):  # pragma: no cover - jit
 
 
 @njit(cache=True, nogil=True)
+def _reset(state, lo, hi, width):  # pragma: no cover - jit
+    """Mark UNSEEN again every cell a search touched, given the least and greatest
+    flat index it expanded: it reached only those cells and their neighbours."""
+    state[max(lo - width - 1, 0):min(hi + width + 2, state.size)] = UNSEEN
+
+
+@njit(cache=True, nogil=True)
 def astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f, inv_imax,
-                 alpha, near, conn8, max_expansions, time_budget):  # pragma: no cover
+                 alpha, near, conn8, max_expansions, time_budget, state, g, parent, hn,
+                 hk):  # pragma: no cover - jit
     """Unidirectional A* from ``start`` to ``goal`` (padded flat indices).
 
+    ``state``, ``g``, ``parent``, ``hn`` (heap nodes) and ``hk`` (heap keys) are
+    1-D search arrays of at least ``z.size`` cells, ``state`` all ``UNSEEN``
+    (a row of :func:`workspace`); the kernel leaves ``state`` so again.
     Returns ``(status, cost, nodes_expanded, path)``; ``path`` is empty unless
     ``status == FOUND``. Closed nodes are never reopened, so with an
     inconsistent heuristic (``alpha > 0``, dynamic alpha) the cost may exceed
@@ -227,14 +302,11 @@ def astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f, 
     first call's compile time does not count), or <= 0 for none.
     """
     deadline = _now() + time_budget if time_budget > 0 else 0.0
-    n = z.size
-    state = np.full(n, UNSEEN, dtype=np.int32)
-    g = np.empty(n, dtype=np.float64)
-    parent = np.empty(n, dtype=np.int32)
-    hn = np.empty(n, dtype=np.int32)
-    hk = np.empty(n, dtype=np.float64)
     diag = math.sqrt(cx * cx + cy * cy)
     inv_step = 1.0 / step_xy
+    rt = goal // width
+    ct = goal - rt * width
+    zt = z[goal]
     g[start] = 0.0
     parent[start] = start
     hn[0] = start
@@ -243,10 +315,35 @@ def astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f, 
     state[start] = 0
     size = 1
     expanded = 0
+    lo = hi = start  # the range of flat indices expanded, for _reset
     status = EXHAUSTED
     while size > 0:
-        u = _pop(hn, hk, state, size)
+        # pop the minimum (as _pop)
+        u = hn[0]
+        state[u] = CLOSED
         size -= 1
+        if size > 0:
+            node = hn[size]
+            key = hk[size]
+            i = 0
+            while True:
+                c = 2 * i + 1
+                if c >= size:
+                    break
+                if c + 1 < size and hk[c + 1] < hk[c]:
+                    c += 1
+                if hk[c] >= key:
+                    break
+                w = hn[c]
+                hn[i] = w
+                hk[i] = hk[c]
+                state[w] = i
+                i = c
+            hn[i] = node
+            hk[i] = key
+            state[node] = i
+        lo = min(lo, u)
+        hi = max(hi, u)
         expanded += 1
         if u == goal:
             status = FOUND
@@ -257,18 +354,55 @@ def astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f, 
         if deadline > 0 and (expanded & TIME_CHECK_MASK) == 1 and _now() > deadline:
             status = OUT_OF_TIME
             break
-        size = _relax(u, False, z, moves, offsets, step_xy, inv_step, inv_f, state, g,
-                      parent, hn, hk, size, goal, width, cx, cy, diag, alpha,
-                      near, inv_imax, conn8)
-    if status != FOUND:
-        return status, math.inf, expanded, np.empty(0, dtype=np.int64)
-    return status, g[goal], expanded, _trace(parent, start, goal)
+        # relax every legal move out of u (as _relax)
+        m = moves[u]
+        gu = g[u]
+        zu = z[u]
+        ru = u // width
+        cu = u - ru * width
+        for k in range(8):
+            if not (m >> k) & 1:
+                continue
+            v = u + offsets[k]
+            s = state[v]
+            if s == CLOSED:
+                continue
+            L = step_xy[k]
+            dz = z[v] - zu
+            ng = gu + math.sqrt(L * L + dz * dz) * (1.0 + abs(dz) * inv_step[k] * inv_f)
+            if s == UNSEEN or ng < g[v]:
+                g[v] = ng
+                parent[v] = u
+                key = ng + _heuristic(abs(cu + _DCOL[k] - ct), abs(ru + _DROW[k] - rt),
+                                      abs(z[v] - zt), v, cx, cy, diag, alpha, near, inv_f,
+                                      inv_imax, conn8)
+                i = s
+                if s == UNSEEN:  # push; else decrease the key in place
+                    i = size
+                    size += 1
+                while i > 0:  # sift up (as _sift_up)
+                    p = (i - 1) >> 1
+                    if hk[p] <= key:
+                        break
+                    w = hn[p]
+                    hn[i] = w
+                    hk[i] = hk[p]
+                    state[w] = i
+                    i = p
+                hn[i] = v
+                hk[i] = key
+                state[v] = i
+    cost = g[goal] if status == FOUND else math.inf
+    path = _trace(parent, start, goal) if status == FOUND else np.empty(0, dtype=np.int64)
+    _reset(state, lo, hi, width)
+    return status, cost, expanded, path
 
 
 @njit(cache=True, nogil=True)
 def bidirectional_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f,
                          inv_imax, alpha, near, conn8, virtual_targets, smaller_open,
-                         max_expansions, time_budget):  # pragma: no cover
+                         max_expansions, time_budget, state, g, parent, hn,
+                         hk):  # pragma: no cover - jit
     """Two A* searches, forward from ``start`` and backward from ``goal``.
 
     The sides take turns, one expansion each (the paper's synchronous
@@ -282,39 +416,42 @@ def bidirectional_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal,
     Not optimal: the first meeting node need not lie on a shortest route, and
     a heuristic key is computed when a node is pushed, against the virtual
     target of that moment (open nodes are not re-keyed when the target moves).
+    The search arrays are 2-D, row 0 the forward side and row 1 the backward
+    side, each as in :func:`astar_kernel` (two rows of :func:`workspace`).
     Returns ``(status, cost, nodes_expanded, path)`` like :func:`astar_kernel`;
     ``nodes_expanded`` counts both sides.
+
+    Why virtual targets cost time per node: keys computed against a target that
+    moves every expansion are not monotone, so the open lists grow to about 20x
+    those of fixed targets on the 2000² pit (54 k against 3 k nodes) and a push
+    sifts up about 5 levels instead of 0.2.
     """
     deadline = _now() + time_budget if time_budget > 0 else 0.0
-    n = z.size
     diag = math.sqrt(cx * cx + cy * cy)
     inv_step = 1.0 / step_xy
-    st_f = np.full(n, UNSEEN, dtype=np.int32)
-    st_b = np.full(n, UNSEEN, dtype=np.int32)
-    g_f = np.empty(n, dtype=np.float64)
-    g_b = np.empty(n, dtype=np.float64)
-    par_f = np.empty(n, dtype=np.int32)
-    par_b = np.empty(n, dtype=np.int32)
-    hn_f = np.empty(n, dtype=np.int32)
-    hn_b = np.empty(n, dtype=np.int32)
-    hk_f = np.empty(n, dtype=np.float64)
-    hk_b = np.empty(n, dtype=np.float64)
-    g_f[start] = 0.0
-    par_f[start] = start
-    hn_f[0] = start
-    hk_f[0] = _node_heuristic(start, goal, width, z, cx, cy, alpha, near, inv_f,
-                              inv_imax, conn8)
-    st_f[start] = 0
-    g_b[goal] = 0.0
-    par_b[goal] = goal
-    hn_b[0] = goal
-    hk_b[0] = _node_heuristic(goal, start, width, z, cx, cy, alpha, near, inv_f,
-                              inv_imax, conn8)
-    st_b[goal] = 0
+    # row, column and elevation of each side's target (the far end, or its last expansion)
+    tr_f = goal // width
+    tc_f = goal - tr_f * width
+    tz_f = z[goal]
+    tr_b = start // width
+    tc_b = start - tr_b * width
+    tz_b = z[start]
+    g[0, start] = 0.0
+    parent[0, start] = start
+    hn[0, 0] = start
+    hk[0, 0] = _node_heuristic(start, goal, width, z, cx, cy, alpha, near, inv_f,
+                               inv_imax, conn8)
+    state[0, start] = 0
+    g[1, goal] = 0.0
+    parent[1, goal] = goal
+    hn[1, 0] = goal
+    hk[1, 0] = _node_heuristic(goal, start, width, z, cx, cy, alpha, near, inv_f,
+                               inv_imax, conn8)
+    state[1, goal] = 0
     size_f = 1
     size_b = 1
-    last_f = start
-    last_b = goal
+    lo = min(start, goal)  # the range of flat indices expanded (or pushed first), for _reset
+    hi = max(start, goal)
     expanded = 0
     meet = -1
     status = EXHAUSTED
@@ -329,36 +466,97 @@ def bidirectional_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal,
         if smaller_open:
             forward = size_f <= size_b
         if forward:
-            u = _pop(hn_f, hk_f, st_f, size_f)
-            size_f -= 1
-            expanded += 1
-            if st_b[u] == CLOSED:
-                meet = u
-                break
-            target = last_b if virtual_targets else goal
-            size_f = _relax(u, False, z, moves, offsets, step_xy, inv_step, inv_f, st_f, g_f,
-                            par_f, hn_f, hk_f, size_f, target, width, cx, cy, diag, alpha,
-                            near, inv_imax, conn8)
-            last_f = u
-        else:  # backward side, over reversed moves
-            w = _pop(hn_b, hk_b, st_b, size_b)
-            size_b -= 1
-            expanded += 1
-            if st_f[w] == CLOSED:
-                meet = w
-                break
-            target = last_f if virtual_targets else start
-            size_b = _relax(w, True, z, moves, offsets, step_xy, inv_step, inv_f, st_b, g_b,
-                            par_b, hn_b, hk_b, size_b, target, width, cx, cy, diag, alpha,
-                            near, inv_imax, conn8)
-            last_b = w
+            side, size, rt, ct, zt = 0, size_f, tr_f, tc_f, tz_f
+        else:
+            side, size, rt, ct, zt = 1, size_b, tr_b, tc_b, tz_b
+        # pop this side's minimum, as in astar_kernel
+        u = hn[side, 0]
+        state[side, u] = CLOSED
+        size -= 1
+        if size > 0:
+            node = hn[side, size]
+            key = hk[side, size]
+            i = 0
+            while True:
+                c = 2 * i + 1
+                if c >= size:
+                    break
+                if c + 1 < size and hk[side, c + 1] < hk[side, c]:
+                    c += 1
+                if hk[side, c] >= key:
+                    break
+                w = hn[side, c]
+                hn[side, i] = w
+                hk[side, i] = hk[side, c]
+                state[side, w] = i
+                i = c
+            hn[side, i] = node
+            hk[side, i] = key
+            state[side, node] = i
+        lo = min(lo, u)
+        hi = max(hi, u)
+        expanded += 1
+        if state[1 - side, u] == CLOSED:
+            meet = u
+            break
+        # relax every legal move out of u (backward: every legal move into u)
+        m = moves[u]
+        gu = g[side, u]
+        zu = z[u]
+        ru = u // width
+        cu = u - ru * width
+        for k in range(8):
+            if not (m >> k) & 1:
+                continue
+            v = u + offsets[k]
+            s = state[side, v]
+            if s == CLOSED:
+                continue
+            if side == 1 and not (moves[v] >> (7 - k)) & 1:
+                continue
+            L = step_xy[k]
+            dz = z[v] - zu
+            ng = gu + math.sqrt(L * L + dz * dz) * (1.0 + abs(dz) * inv_step[k] * inv_f)
+            if s == UNSEEN or ng < g[side, v]:
+                g[side, v] = ng
+                parent[side, v] = u
+                key = ng + _heuristic(abs(cu + _DCOL[k] - ct), abs(ru + _DROW[k] - rt),
+                                      abs(z[v] - zt), v, cx, cy, diag, alpha, near, inv_f,
+                                      inv_imax, conn8)
+                i = s
+                if s == UNSEEN:
+                    i = size
+                    size += 1
+                while i > 0:
+                    p = (i - 1) >> 1
+                    if hk[side, p] <= key:
+                        break
+                    w = hn[side, p]
+                    hn[side, i] = w
+                    hk[side, i] = hk[side, p]
+                    state[side, w] = i
+                    i = p
+                hn[side, i] = v
+                hk[side, i] = key
+                state[side, v] = i
+        if forward:
+            size_f = size
+            if virtual_targets:  # the backward side now aims here
+                tr_b, tc_b, tz_b = ru, cu, zu
+        else:
+            size_b = size
+            if virtual_targets:
+                tr_f, tc_f, tz_f = ru, cu, zu
         forward = not forward
-    if meet < 0:
-        return status, math.inf, expanded, np.empty(0, dtype=np.int64)
-    head = _trace(par_f, start, meet)
-    tail = _trace(par_b, goal, meet)  # goal ... meet
-    path = np.empty(head.size + tail.size - 1, dtype=np.int64)
-    path[:head.size] = head
-    for j in range(tail.size - 1):
-        path[head.size + j] = tail[tail.size - 2 - j]
-    return FOUND, g_f[meet] + g_b[meet], expanded, path
+    cost = g[0, meet] + g[1, meet] if meet >= 0 else math.inf
+    path = np.empty(0, dtype=np.int64)
+    if meet >= 0:
+        head = _trace(parent[0], start, meet)
+        tail = _trace(parent[1], goal, meet)  # goal ... meet
+        path = np.empty(head.size + tail.size - 1, dtype=np.int64)
+        path[:head.size] = head
+        for j in range(tail.size - 1):
+            path[head.size + j] = tail[tail.size - 2 - j]
+    _reset(state[0], lo, hi, width)
+    _reset(state[1], lo, hi, width)
+    return (FOUND if meet >= 0 else status), cost, expanded, path

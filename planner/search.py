@@ -361,10 +361,13 @@ def _run(graph: MoveGraph, s: int, g: int, profile: VehicleProfile,
               weight, near, graph.connectivity == 8)
     budget = options.max_expansions or _NO_LIMIT
     if options.algorithm in ("astar", "exact"):
-        out = kernels.astar_kernel(*common, budget, options.max_time_s or 0.0)
+        ws = kernels.workspace(graph.z.size, 1)
+        out = kernels.astar_kernel(*common, budget, options.max_time_s or 0.0,
+                                   *(a[0] for a in ws))
     else:
         out = kernels.bidirectional_kernel(*common, options.algorithm == "improved",
                                            options.balance == "smaller_open", budget,
-                                           options.max_time_s or 0.0)
+                                           options.max_time_s or 0.0,
+                                           *kernels.workspace(graph.z.size, 2))
     status, cost, expanded, path = out
     return int(status), float(cost), int(expanded), path
