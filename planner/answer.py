@@ -25,6 +25,8 @@ version. The same errors as :func:`planner.plan`, in the same order.
 >>> r = answer(t, "a", "b", options=PlanOptions(algorithm="improved"))
 >>> r.method, r.gap_pct
 ('search', 0.0)
+>>> answer(t, (1, 0), (2, 0), options=PlanOptions(algorithm="exact")).method
+'landmarks'
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from dataclasses import replace
 
 from planner.errors import GoalBlocked, StartBlocked
 from planner.fields import FieldSet, fields_of, route_from_field
+from planner.landmarks import plan_with_landmarks
 from planner.search import PlanOptions, PlanResult, Point, plan, resolve_point
 from planner.terrain import Terrain
 from planner.vehicle import VehicleProfile
@@ -69,6 +72,12 @@ def answer(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile 
             return route_from_field(at_goal, terrain, s, profile)
         assert at_start is not None
         return route_from_field(at_start, terrain, g, profile, reverse=True)
+    if options.algorithm == "exact":
+        landmarks = fields.serving(profile, conn)
+        if landmarks:
+            return plan_with_landmarks(terrain, s, g, landmarks, profile, connectivity=conn,
+                                       max_expansions=options.max_expansions,
+                                       max_time_s=options.max_time_s)
     result = plan(terrain, s, g, profile, options)
     if at_goal is not None:
         return replace(result, optimal_cost=at_goal.cost_from(terrain, s))

@@ -182,6 +182,11 @@ def test_answer_reads_exact_routes_out_of_fields_and_prices_the_others(algorithm
         if algorithm == "exact" and covered:
             assert got.method == "field" and got.nodes_expanded == 0
             assert got.cost == pytest.approx(exact.cost, rel=1e-9)
+        elif algorithm == "exact":  # the two fields are landmarks: exact, fewer expansions
+            assert got.method == "landmarks" and got.optimal_cost == got.cost
+            assert got.cost == pytest.approx(exact.cost, rel=1e-9)
+            assert got.nodes_expanded <= exact.nodes_expanded
+            continue
         else:
             searched = plan(t, start, goal, loaded, options)
             assert got.method == "search" and got.cells == searched.cells
