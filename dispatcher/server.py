@@ -44,7 +44,7 @@ def site_fields(site: Site) -> FieldPolicy:
     Built by one background thread per two cores (at least one), so planning keeps the rest.
     """
     return field_policy(list(site.profiles.values()), site.planner.field_memory_mb,
-                        threads=(os.cpu_count() or 1) // 2)
+                        threads=(os.cpu_count() or 1) // 2, landmarks=site.planner.landmarks)
 
 
 class Server:

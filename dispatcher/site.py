@@ -54,6 +54,7 @@ errors, so a typo never passes silently; each table is a pydantic model below
     # max_expansions = 2000000     # unset: max(2,000,000, 2 x the terrain's cells)
     max_time_s = 2.0
     field_memory_mb = 512.0        # distance fields of the named places (0: none; 8 B a cell)
+    landmarks = 4                  # more fields, as landmarks for exact routes between any cells
 
     [shift]                        # kept raw for the shift simulation (fleet_sim)
 
@@ -159,6 +160,9 @@ class PlannerDefaults:
     max_time_s: float = 2.0
     field_memory_mb: float = 512.0
     """The memory the distance fields of the named locations may take (0: no fields)."""
+    landmarks: int = 4
+    """Distance fields kept beside the named places' as landmarks for exact routes between
+    other cells (per distinct grade limit and rolling resistance), within the memory cap."""
 
     def expansion_budget(self, shape: tuple[int, int]) -> int:
         """The expansion budget of a request that names none, on a terrain of ``shape``.
@@ -482,6 +486,7 @@ class _Planner(_Table):
     max_expansions: _PositiveInt | None = None
     max_time_s: _Positive | None = None
     field_memory_mb: Annotated[float, Field(ge=0, le=1_000_000, allow_inf_nan=False)] | None = None
+    landmarks: Annotated[int, Field(ge=0, le=64)] | None = None
 
     @model_validator(mode="after")
     def _plannable(self) -> Self:

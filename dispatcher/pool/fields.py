@@ -27,6 +27,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from planner.fields import DistanceField, build_fields, field_bytes, fields_of
+from planner.landmarks import pick_landmarks
 from planner.terrain import Terrain
 from planner.vehicle import VehicleProfile
 
@@ -37,12 +38,18 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class FieldPolicy:
-    """Which fields to keep: the site's ``profiles``, within ``max_bytes`` (0: none)."""
+    """Which fields to keep: the site's ``profiles``, within ``max_bytes`` (0: none).
+
+    Beside the named places' fields, ``landmarks`` more per distinct profile
+    kind at cells picked to serve landmark A* (:func:`planner.landmarks.pick_landmarks`,
+    farthest from the places); built after the places' and only as the cap allows.
+    """
 
     profiles: tuple[VehicleProfile, ...]
     max_bytes: int
     threads: int = 1
     connectivity: int = 8
+    landmarks: int = 0
 
 
 @dataclass(frozen=True)
@@ -94,27 +101,44 @@ class FieldKeeper:
 
     def _count(self, terrain: Terrain) -> tuple[int, int]:
         """``(fields to build, fields the memory cap leaves out)`` for ``terrain``."""
-        kinds = len({(p.grade_limit, p.rolling_resistance) for p in self.policy.profiles})
-        wanted = kinds * len(terrain.locations)
+        kinds = len(self._kinds())
+        wanted = kinds * (len(terrain.locations) + self.policy.landmarks)
         fit = self.policy.max_bytes // field_bytes(terrain)
         return min(wanted, fit), max(0, wanted - fit)
+
+    def _kinds(self) -> list[VehicleProfile]:
+        """One profile of each distinct (grade limit, rolling resistance)."""
+        kinds: dict[tuple[float, float], VehicleProfile] = {}
+        for p in self.policy.profiles:
+            kinds.setdefault((p.grade_limit, p.rolling_resistance), p)
+        return list(kinds.values())
 
     def _build(self, terrain: Terrain, stop: threading.Event, done: threading.Event) -> None:
         def progress(n: int, total: int, f: DistanceField) -> None:
             log.info("field %s of terrain %s built in %.0f ms (%d/%d, %.1f MB)",
                      f.name or f.source, terrain.version, f.build_ms, n, total, f.nbytes / 1e6)
 
+        p = self.policy
+        places = sorted(terrain.locations)
         try:
-            report = build_fields(terrain, sorted(terrain.locations), self.policy.profiles,
-                                  connectivity=self.policy.connectivity,
-                                  threads=self.policy.threads, max_bytes=self.policy.max_bytes,
-                                  progress=progress, stop=stop, keep=self._keep)
-            for source, reason in report.skipped:
+            reports = [build_fields(terrain, places, p.profiles, connectivity=p.connectivity,
+                                    threads=p.threads, max_bytes=p.max_bytes,
+                                    progress=progress, stop=stop, keep=self._keep)]
+            for kind in self._kinds() if p.landmarks else ():
+                if stop.is_set():
+                    break
+                cells = pick_landmarks(terrain, kind, p.landmarks,
+                                       connectivity=p.connectivity, seed_points=places)
+                reports.append(build_fields(terrain, cells, [kind], connectivity=p.connectivity,
+                                            threads=p.threads, max_bytes=p.max_bytes,
+                                            progress=progress, stop=stop, keep=self._keep))
+            for source, reason in (s for r in reports for s in r.skipped):
                 if reason != "stopped":
                     log.warning("no field for %s on terrain %s: %s", source, terrain.version,
                                 reason)
             log.info("fields of terrain %s: %d built in %.1f s, %.0f MB", terrain.version,
-                     len(report.built), report.wall_ms / 1e3, report.nbytes / 1e6)
+                     sum(len(r.built) for r in reports), sum(r.wall_ms for r in reports) / 1e3,
+                     sum(r.nbytes for r in reports) / 1e6)
         except Exception:
             log.exception("building the fields of terrain %s failed; its routes are searched",
                           terrain.version)
@@ -149,7 +173,8 @@ class FieldKeeper:
             thread.join(timeout)
 
 
-def field_policy(profiles: Sequence[VehicleProfile], memory_mb: float, *,
-                 threads: int = 1) -> FieldPolicy:
-    """The policy of a site's profiles and ``[planner] field_memory_mb``."""
-    return FieldPolicy(tuple(profiles), int(memory_mb * 1e6), threads=max(1, threads))
+def field_policy(profiles: Sequence[VehicleProfile], memory_mb: float, *, threads: int = 1,
+                 landmarks: int = 0) -> FieldPolicy:
+    """The policy of a site's profiles, ``[planner] field_memory_mb`` and ``landmarks``."""
+    return FieldPolicy(tuple(profiles), int(memory_mb * 1e6), threads=max(1, threads),
+                       landmarks=max(0, landmarks))

@@ -19,11 +19,13 @@ from dispatcher.site import builtin_site
 from dispatcher.terrain_edit import apply_update
 from planner import PlanOptions, Terrain, plan
 from planner.fields import field_bytes
+from planner.landmarks import pick_landmarks
 
 SITE = builtin_site("demo")
 LOADED = SITE.profile("loaded")
 EXACT = PlanOptions(algorithm="exact")
 TIMEOUT = 60.0  # generous: a busy machine
+KEPT = len(SITE.terrain.locations) + SITE.planner.landmarks  # one profile kind: loaded = empty
 
 
 class Gate:
@@ -79,8 +81,13 @@ def test_fields_are_built_in_the_background_and_routes_read_from_them(pool: Plan
     assert pool.fields is not None and pool.fields.wait(TIMEOUT)
     status = pool.fields.status()
     assert status.terrain_version == SITE.terrain.version
-    assert (status.ready, status.pending, status.skipped) == (len(SITE.terrain.locations), 0, 0)
+    assert (status.ready, status.pending, status.skipped) == (KEPT, 0, 0)
     assert status.nbytes == status.ready * field_bytes(SITE.terrain)
+    # the places' fields, and the landmarks picked farthest from them
+    assert sorted(f.name for f in status.fields if f.name) == sorted(SITE.terrain.locations)
+    picked = pick_landmarks(SITE.terrain, LOADED, SITE.planner.landmarks,
+                            seed_points=sorted(SITE.terrain.locations))
+    assert sorted(f.source for f in status.fields if f.name is None) == sorted(picked)
     got = ask(pool, SITE.terrain, "park", "crusher")
     assert got.result is not None and got.result.method == "field"
     assert got.result.cost == pytest.approx(plan(SITE.terrain, "park", "crusher", LOADED,
@@ -98,8 +105,7 @@ def test_until_the_new_versions_fields_are_built_its_routes_are_searched(
     pool.set_terrain(new)
     assert gate.waiting.wait(TIMEOUT)
     status = pool.fields.status()
-    assert (status.terrain_version, status.ready, status.pending) == (
-        new.version, 0, len(new.locations))
+    assert (status.terrain_version, status.ready, status.pending) == (new.version, 0, KEPT)
     want = plan(new, "park", "crusher", LOADED, EXACT)
     searched = ask(pool, new, "park", "crusher")
     assert searched.result is not None and searched.result.method == "search"
@@ -117,11 +123,12 @@ def test_until_the_new_versions_fields_are_built_its_routes_are_searched(
 
 
 def test_a_cap_below_one_field_keeps_none_and_says_so() -> None:
-    policy = pool_fields.field_policy(list(SITE.profiles.values()), 0.1)  # 0.1 MB
+    policy = pool_fields.field_policy(list(SITE.profiles.values()), 0.1,  # 0.1 MB
+                                      landmarks=SITE.planner.landmarks)
     terrain = SITE.terrain.replace()  # its own object: no field any other test built
     with ThreadPool(terrain, workers=1, fields=policy) as p:
         assert p.fields is not None and p.fields.wait(TIMEOUT)
         status = p.fields.status()
-        assert (status.ready, status.pending, status.skipped) == (0, 0, len(terrain.locations))
+        assert (status.ready, status.pending, status.skipped) == (0, 0, KEPT)
         got = ask(p, terrain, "park", "crusher")
         assert got.result is not None and got.result.method == "search"

@@ -1086,7 +1086,8 @@ def test_exact_routes_to_named_places_come_from_fields_and_others_carry_the_opti
     rig = make_rig(pool=fields_pool)
     wait_fields(rig)
     status = rig.pool.fields.status() if rig.pool.fields else None
-    assert status is not None and status.ready == len(LOC) and status.pending == 0  # one kind
+    kept = len(LOC) + SITE.planner.landmarks  # one profile kind: loaded and empty share
+    assert status is not None and status.ready == kept and status.pending == 0
     exact = oracle("park", "crusher", algorithm="exact")
     got = rig.route(route_request("park", "crusher", "e1", algorithm="exact"))
     assert got.method == "field" and got.nodes_expanded == 0 and got.optimal
@@ -1105,19 +1106,26 @@ def test_exact_routes_to_named_places_come_from_fields_and_others_carry_the_opti
     assert improved.optimal_cost == pytest.approx(exact.cost, rel=1e-9)
     assert improved.gap_pct == pytest.approx((searched.cost - exact.cost) / exact.cost * 100,
                                              rel=1e-6)
-    # neither endpoint named: searched, no optimum known
-    free = rig.route(route_request({"cell": list(cell)}, {"cell": list(route_cells(got)[1])},
-                                   "f1", algorithm="exact"))
-    assert free.method == "search" and free.optimal_cost is None and free.gap_pct is None
-    m = rig.rec.wait_metrics(lambda m: sum(m.plans.values()) == 4, "four plans counted")
-    assert m.plans == {"field": 2, "search": 2}
-    assert m.fields_ready == len(LOC) and m.fields_pending == 0
+    # neither endpoint named: exact by A* with the fields as landmarks
+    a, b = cell, route_cells(improved)[3]
+    free = rig.route(route_request({"cell": list(a)}, {"cell": list(b)}, "f1",
+                                   algorithm="exact"))
+    want = oracle(a, b, algorithm="exact")
+    assert free.method == "landmarks" and free.optimal
+    assert free.cost == pytest.approx(want.cost, rel=1e-9) and free.gap_pct == 0.0
+    assert free.nodes_expanded <= want.nodes_expanded
+    # ... and the paper's algorithm between them: no field knows the optimum
+    unknown = rig.route(route_request({"cell": list(a)}, {"cell": list(b)}, "f2"))
+    assert unknown.method == "search" and unknown.optimal_cost is None
+    m = rig.rec.wait_metrics(lambda m: sum(m.plans.values()) == 5, "five plans counted")
+    assert m.plans == {"field": 2, "search": 2, "landmarks": 1}
+    assert m.fields_ready == kept and m.fields_pending == 0
     assert m.field_mb == pytest.approx(status.nbytes / 1e6)
-    assert m.gap_pct is not None and m.gap_pct.count == 3
+    assert m.gap_pct is not None and m.gap_pct.count == 4
     text = rig.dispatcher.metrics.text().decode()
     assert 'pitdispatch_plans_total{dispatcher="d1",method="field"} 2.0' in text
-    assert 'pitdispatch_route_gap_pct_count{dispatcher="d1"} 3.0' in text
-    assert f'pitdispatch_fields{{dispatcher="d1",state="ready"}} {len(LOC)}.0' in text
+    assert 'pitdispatch_route_gap_pct_count{dispatcher="d1"} 4.0' in text
+    assert f'pitdispatch_fields{{dispatcher="d1",state="ready"}} {kept}.0' in text
 
 
 def test_a_road_closed_is_avoided_at_once_and_never_read_from_an_older_field(

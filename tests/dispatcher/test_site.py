@@ -173,6 +173,8 @@ profile = "small"
 algorithm = "exact"
 max_expansions = 5000
 max_time_s = 0.5
+field_memory_mb = 64
+landmarks = 2
 
 [shift]
 hours = 8
@@ -194,7 +196,7 @@ shovels = ["a", "c"]
     assert site.fleet == (TruckSpec("t1", "a", 100.0), TruckSpec("t2", "c", 40.5, "small"))
     assert site.profile_for("t2", loaded=False).name == "small-empty"
     assert site.planner == PlannerDefaults(algorithm="exact", max_expansions=5000,
-                                           max_time_s=0.5)
+                                           max_time_s=0.5, field_memory_mb=64.0, landmarks=2)
     assert dict(site.shift) == {"hours": 8, "shovels": ["a", "c"]}
     # the site plans
     r = plan(t, "a", "c", site.profile("loaded"), site.planner.options())
@@ -329,6 +331,7 @@ def test_an_unknown_key_names_the_allowed_keys(tmp_path: Path) -> None:
     ("[planner]\nmax_expansions = 1.5",
      "planner.max_expansions: should be a valid integer, got 1.5"),
     ('[planner]\nmax_time_s = "2"', "planner.max_time_s: should be a valid number, got '2'"),
+    ("[planner]\nlandmarks = 2.5", "planner.landmarks: should be a valid integer, got 2.5"),
     ("[[fleet]]\ntruck_id = 7\nstart = 'park'",
      "fleet[0].truck_id: should be a valid string, got 7"),
     ("[profiles.small]\nloaded = 1", "profiles.small.loaded: should be a valid boolean, got 1"),
