@@ -70,7 +70,7 @@ BYTES_PER_CELL = 250
 
 
 def _size(entry: _Entry) -> int:
-    return len(entry.body or b"") + BYTES_PER_CELL * len(entry.result.cells)
+    return len(entry.body or b"") + BYTES_PER_CELL * len(entry.result.path)
 
 
 class RouteCache:
@@ -197,7 +197,7 @@ class RouteCache:
                 self._add_index(key, built)
 
     def _indexed(self, entry: _Entry) -> _Entry:
-        cells = np.asarray(entry.result.cells, dtype=np.int64).reshape(-1, 2)
+        cells = entry.result.path
         cols, rows = cells[:, 0].copy(), cells[:, 1].copy()
         tiles = frozenset(zip((cols // self.tile).tolist(), (rows // self.tile).tolist(),
                               strict=True))

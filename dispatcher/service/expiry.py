@@ -61,7 +61,8 @@ class DeadlineWatch:
                 self._thread.start()
             heapq.heappush(self._heap, (deadline, next(self._seq), job_id, done,
                                         time.monotonic()))
-            self._cond.notify()
+            if self._heap[0][3] is done:  # the new earliest deadline: the loop waits less now
+                self._cond.notify()
 
     def stop(self) -> None:
         with self._cond:

@@ -85,7 +85,9 @@ def same_route(got, want) -> bool:
 
 @pytest.fixture(scope="module")
 def demo() -> Terrain:
-    return builtin_terrain("demo")
+    # a copy of its own: another test's dispatcher may have built distance fields on the shared
+    # built-in object, and a pool answers with the optimum where a field covers the route
+    return builtin_terrain("demo").replace()
 
 
 @pytest.fixture(scope="module")
