@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from bench import _common
+from bench import fields as bench_fields
 from bench._common import (
     environment_section,
     fmt,
@@ -80,7 +81,8 @@ TARGET_MNODES_S = 5.0
 TARGET_NX_SPEEDUP = 30.0
 TARGET_UNREACHABLE_MS = 1.0
 TARGET_FIRST_QUERY_S = 1.0
-GOAL_CREF_RATIO = 1.3
+KERNEL_CREF_RATIO = 1.3  # issue 12: exact and astar against the C reference
+KERNEL_RATE_OF_ASTAR = 0.8  # issue 12: two-sided searches' expansion rate against astar's
 
 
 # --------------------------------------------------------------------------- helpers
@@ -597,11 +599,17 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
         both = max(v["import_s"] + v["first_plan_s"] for v in fq["per_algorithm"].values())
         add(f"the same, counting `import planner` too <= {TARGET_FIRST_QUERY_S:g} s", both,
             both <= TARGET_FIRST_QUERY_S, "s", "a stricter reading of the target")
-    for alg in ("astar", "improved"):
-        r = {x["impl"]: x for x in big["rows"]}[alg] if big else None
-        ratio = r and r["ratio_to_cref"]
-        add(f"goal past this issue: `{alg}` at 2000² <= {GOAL_CREF_RATIO:g}x the C reference",
-            ratio, bool(ratio and ratio <= GOAL_CREF_RATIO), "x", "not a target of this issue")
+    rows = {x["impl"]: x for x in big["rows"]} if big else {}
+    for alg in ("exact", "astar"):
+        ratio = rows[alg]["ratio_to_cref"] if alg in rows else None
+        add(f"`{alg}` at 2000² floor → rim <= {KERNEL_CREF_RATIO:g}x the C reference", ratio,
+            bool(ratio and ratio <= KERNEL_CREF_RATIO), "x", "issue 12; same run")
+    astar_rate = rows["astar"]["mnodes_per_s"] if "astar" in rows else None
+    for alg in ("improved", "bidirectional"):
+        rate = rows[alg]["mnodes_per_s"] if alg in rows else None
+        rel = rate / astar_rate if (rate and astar_rate) else None
+        add(f"`{alg}` >= {KERNEL_RATE_OF_ASTAR:g}x `astar`'s expansions per second at 2000²",
+            rel, bool(rel and rel >= KERNEL_RATE_OF_ASTAR), "x", "issue 12; same run")
     return out
 
 
@@ -802,6 +810,9 @@ def write_report(res: dict[str, Any], path: Path) -> None:
                  f"and every `plan()` cost equals its route re-costed by `path_metrics`.")
     L.extend(f"- {c}" for c in checks)
     L.append("")
+    if "fields" in res:
+        L.extend(bench_fields.section(res["fields"]))
+        L.append("")
     path.write_text("\n".join(L))
 
 
@@ -831,6 +842,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--seed", type=int, default=0, help="synthetic pit seed")
     ap.add_argument("--cref", type=Path, default=CREF, help="path of astar_ref.py")
     ap.add_argument("--no-skimage", dest="skimage", action="store_false")
+    ap.add_argument("--no-fields", dest="fields", action="store_false",
+                    help="leave out the distance-field section (bench/fields.py)")
+    bench_fields.add_args(ap)
     ap.add_argument("--render", type=Path, default=None, metavar="JSON",
                     help="measure nothing: rewrite planner.md in --out from an earlier "
                          "planner.json")
@@ -849,6 +863,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     a.overhead_calls = 5 if a.quick else 20
     a.unreachable_calls = 20 if a.quick else 200
     a.first_query_repeats = 1 if a.quick else 3
+    bench_fields.settle_args(a)
     if a.skimage:
         try:
             import skimage.graph  # noqa: F401
@@ -894,6 +909,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 res["consistency"].extend(res["maze"]["consistency"])
             else:
                 log.warning("%s not found: maze512 skipped", MAZE)
+        if args.fields:
+            res["fields"] = bench_fields.run(args, tmp)
     if pit_maps:
         log.info("== first query in fresh processes")
         res["first_query"] = bench_first_query(args.first_query_repeats, args.seed)
