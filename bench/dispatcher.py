@@ -22,6 +22,11 @@ built-in ``demo`` site:
    128 in flight;
 5. memory (PSS/USS from ``/proc/<pid>/smaps_rollup``) of the server and its
    worker processes if any, and the size of the shared-memory terrain block;
+6. at ``--workers 0`` only (worker processes map the same fields, as
+   tests/dispatcher/test_pool_fields.py shows, but are not timed here): field
+   routes, ``algorithm="exact"`` from a fresh cell to a named location,
+   answered from the server's distance fields: how long after ``serving`` the
+   fields were ready, sequential latency, and throughput with 64 in flight;
 
 and, for the worker-process counts, memory again on a 2000 x 2000 synthetic pit
 (a site TOML with a ``[terrain.synthetic]`` table in a temporary directory)
@@ -81,6 +86,13 @@ TARGET_CACHED_RPS = 5000.0
 CACHED_IN_FLIGHT = 128
 PLAN_IN_FLIGHT = 64
 CACHED_ROUTES = 64  # distinct routes the cached phase asks for, planned once before timing
+# field routes (issue 12): exact routes with a named endpoint, read out of a distance field
+TARGET_FIELD_P50_MS = 2.0
+TARGET_FIELD_RPS = 1000.0
+FIELD_IN_FLIGHT = PLAN_IN_FLIGHT
+FIELD_WARMUP = 16  # field requests before the timed field phases (not counted)
+FIELD_READY_POLLS = 400  # at most this many requests (fresh cells) wait for the fields
+FIELD_READY_TIMEOUT_S = 60.0
 
 GET_TIMEOUT_S = 10.0
 START_TIMEOUT_S = 300.0  # the 2000² pit builds its terrain and move graph before serving
@@ -101,12 +113,13 @@ def _pct(values: Sequence[float] | np.ndarray, q: float) -> float | None:
 
 
 def _summary(values: Sequence[float]) -> dict[str, Any]:
-    """p50 / p99 / mean / min / max of a list of milliseconds."""
+    """p50 / p95 / p99 / mean / min / max of a list of milliseconds."""
     if not values:
-        return {"n": 0, "p50": None, "p99": None, "mean": None, "min": None, "max": None}
+        return {"n": 0, "p50": None, "p95": None, "p99": None, "mean": None, "min": None,
+                "max": None}
     a = np.asarray(values, dtype=float)
-    return {"n": int(a.size), "p50": _pct(a, 50), "p99": _pct(a, 99), "mean": float(a.mean()),
-            "min": float(a.min()), "max": float(a.max())}
+    return {"n": int(a.size), "p50": _pct(a, 50), "p95": _pct(a, 95), "p99": _pct(a, 99),
+            "mean": float(a.mean()), "min": float(a.min()), "max": float(a.max())}
 
 
 # --------------------------------------------------------------------------- /proc
@@ -316,6 +329,7 @@ class Server:
         self.proc: subprocess.Popen[str] | None = None
         self.banner = ""
         self.startup_s = math.nan
+        self.serving_t = math.nan  # perf_counter() when the `serving` line was read
         self.exit_code: int | None = None
         self.stop_s = math.nan
         self.shm_left: list[str] = []
@@ -334,7 +348,8 @@ class Server:
             assert self.proc is not None and self.proc.stdout is not None
             for line in self.proc.stdout:  # ends at EOF, when the server exits
                 lines.append(line.rstrip())
-                if "serving" in line:
+                if "serving" in line and not seen.is_set():
+                    self.serving_t = time.perf_counter()
                     seen.set()
 
         threading.Thread(target=read, daemon=True, name="serve-stdout").start()
@@ -398,7 +413,30 @@ class Client:
         self._fifo = zenoh.handlers.FifoChannel
         self._encoding = zenoh.Encoding.APPLICATION_JSON
         self.session = zenoh.open(zenoh.Config.from_json5(json.dumps(client_config([endpoint]))))
-        self.key = Keys(PREFIX, site).plan()
+        self.keys = Keys(PREFIX, site)
+        self.key = self.keys.plan()
+        self._metrics_sub: Any = None
+        self.metrics: list[tuple[float, bytes]] = []  # (perf_counter, Metrics JSON), newest last
+
+    def watch_metrics(self) -> None:
+        """Keep the server's Metrics messages (published once a second) in :attr:`metrics`."""
+        def on_sample(sample: Any) -> None:
+            self.metrics.append((time.perf_counter(), sample.payload.to_bytes()))
+            del self.metrics[:-8]
+
+        self._metrics_sub = self.session.declare_subscriber(self.keys.metrics_all(), on_sample)
+
+    def metrics_after(self, t: float, timeout: float = 3.0) -> dict[str, Any] | None:
+        """The first Metrics message received after ``perf_counter()`` ``t`` (decoded), or None."""
+        from dispatcher.protocol import Metrics, decode
+
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            for at, data in list(self.metrics):
+                if at > t:
+                    return decode(Metrics, data).model_dump(mode="json")
+            time.sleep(0.05)
+        return None
 
     def issue(self, payload: bytes) -> Any:
         return self.session.get(self.key, self._fifo(4), payload=payload,
@@ -438,6 +476,8 @@ class Client:
         return kind, data, (t_reply - t0) * 1e3
 
     def close(self) -> None:
+        if self._metrics_sub is not None:
+            self._metrics_sub.undeclare()
         self.session.close()
 
     def __enter__(self) -> Client:
@@ -512,6 +552,19 @@ class Workload:
         self.names[name] = n
         return list(zip(chunk[0::2], chunk[1::2], strict=True))
 
+    def singles(self, n: int, name: str, skip: set[tuple[int, int]]) -> list[tuple[int, int]]:
+        """``n`` new cells, none of them in ``skip`` (passed over, never handed out)."""
+        out: list[tuple[int, int]] = []
+        while len(out) < n:
+            if self.pos >= len(self.cells):
+                raise ValueError(f"workload exhausted: {n} cells asked for {name}")
+            c = self.cells[self.pos]
+            self.pos += 1
+            if c not in skip:
+                out.append(c)
+        self.names[name] = n
+        return out
+
 
 def request_bytes(rid: str, start: Any, goal: Any, algorithm: str | None = None) -> bytes:
     from dispatcher.protocol import Point, RouteRequest, encode
@@ -525,17 +578,20 @@ def request_bytes(rid: str, start: Any, goal: Any, algorithm: str | None = None)
 
 # --------------------------------------------------------------------------- phases
 def run_window(client: Client, payloads: list[bytes], rids: list[str], window: int,
-               *, expect_hit: bool | None, sample_every: int = 0) -> dict[str, Any]:
+               *, expect_hit: bool | None, sample_every: int = 0,
+               method: str | None = None, keep_samples: bool = False) -> dict[str, Any]:
     """Keep ``window`` gets outstanding (a FIFO handler each, drained oldest first).
 
     Latency runs from issuing a get to draining its reply, so it includes the
     wait behind older outstanding gets. Each reply is checked cheaply (its
-    request id, the cache-hit flag) while timing; a sample is decoded after.
+    request id, the cache-hit flag, with ``method`` the Route's ``method``) while
+    timing; a sample is decoded after (``keep_samples``: also returned, ``_samples``).
     """
     n = len(payloads)
     lat: list[float] = []
     errors: dict[str, int] = {}
-    hits = misses = wrong_id = replies_bytes = 0
+    hits = misses = wrong_id = replies_bytes = method_ok = 0
+    method_tag = f'"method":"{method}"'.encode() if method else b""
     samples: list[tuple[str, bytes]] = []
     outstanding: deque[tuple[int, float, Any]] = deque()
     deadline = time.monotonic() + PHASE_DEADLINE_S
@@ -560,6 +616,8 @@ def run_window(client: Client, payloads: list[bytes], rids: list[str], window: i
                     misses += 1
                 if f'"request_id":"{rids[i]}"'.encode() not in data:
                     wrong_id += 1
+                if method_tag and method_tag in data:
+                    method_ok += 1
                 if sample_every and i % sample_every == 0:
                     samples.append((rids[i], data))
             else:
@@ -575,13 +633,19 @@ def run_window(client: Client, payloads: list[bytes], rids: list[str], window: i
             r = decode(Route, data)
             if r.request_id != rid or (expect_hit is not None and r.cache_hit != expect_hit):
                 bad_samples += 1
-    return {"requests": issued, "window": window, "elapsed_s": elapsed,
-            "replies_per_s": issued / elapsed if elapsed > 0 else None,
-            "ok": ok, "errors": errors, "n_errors": sum(errors.values()), "cache_hits": hits,
-            "cache_misses": misses, "wrong_request_id": wrong_id,
-            "mean_reply_bytes": replies_bytes / n_ok if n_ok else None,
-            "decoded_samples": len(samples), "bad_samples": bad_samples,
-            "stopped_early": issued < n, "latency_ms": _summary(lat), "_lat": lat}
+    out: dict[str, Any] = {
+        "requests": issued, "window": window, "elapsed_s": elapsed,
+        "replies_per_s": issued / elapsed if elapsed > 0 else None,
+        "ok": ok, "errors": errors, "n_errors": sum(errors.values()), "cache_hits": hits,
+        "cache_misses": misses, "wrong_request_id": wrong_id,
+        "mean_reply_bytes": replies_bytes / n_ok if n_ok else None,
+        "decoded_samples": len(samples), "bad_samples": bad_samples,
+        "stopped_early": issued < n, "latency_ms": _summary(lat), "_lat": lat}
+    if method:
+        out["method"], out["method_replies"] = method, method_ok
+    if keep_samples:
+        out["_samples"] = samples
+    return out
 
 
 def phase_latency(client: Client, site: Any, pairs: list[Any], tag: str) -> dict[str, Any]:
@@ -715,18 +779,28 @@ def _cpu_delta(before: dict[int, float], after: dict[int, float],
 
 
 def phase_throughput(client: Client, server: Server, pairs_per_rep: list[list[Any]],
-                     window: int, tag: str, *, expect_hit: bool) -> dict[str, Any]:
-    """``len(pairs_per_rep)`` timed runs, ``window`` requests in flight."""
+                     window: int, tag: str, *, expect_hit: bool, algorithm: str | None = None,
+                     method: str | None = None) -> dict[str, Any]:
+    """``len(pairs_per_rep)`` timed runs, ``window`` requests in flight.
+
+    With ``method``, replies are counted by it while timing and the decoded samples
+    are returned too (``_samples``: ``(pair, request id, reply)``, for the caller).
+    """
     runs = []
     lat_all: list[float] = []
+    kept: list[tuple[Any, str, bytes]] = []
     for rep, pairs in enumerate(pairs_per_rep):
         rids = [f"{tag}-r{rep}-{i}" for i in range(len(pairs))]
-        payloads = [request_bytes(rid, a, b) for rid, (a, b) in zip(rids, pairs, strict=True)]
+        payloads = [request_bytes(rid, a, b, algorithm)
+                    for rid, (a, b) in zip(rids, pairs, strict=True)]
         tree = process_tree(server.pid)
         before, self0, load0 = cpu_times(server.pid), _self_cpu(), os.getloadavg()[0]
         threads0, host0 = thread_times(server.pid), host_busy_cpu()
         r = run_window(client, payloads, rids, window, expect_hit=expect_hit,
-                       sample_every=max(1, len(payloads) // 50))
+                       sample_every=max(1, len(payloads) // 50), method=method,
+                       keep_samples=method is not None)
+        by_rid = dict(zip(rids, pairs, strict=True))
+        kept += [(by_rid[rid], rid, data) for rid, data in r.pop("_samples", [])]
         host = host_busy_cpu() - host0
         cpu = _cpu_delta(before, cpu_times(server.pid), tree)
         cpu["load_generator"] = _self_cpu() - self0
@@ -742,7 +816,11 @@ def phase_throughput(client: Client, server: Server, pairs_per_rep: list[list[An
                  r["latency_ms"]["p50"] or math.nan, r["latency_ms"]["p99"] or math.nan,
                  r["n_errors"], r["cache_hits"])
     rps = [r["replies_per_s"] for r in runs if r["replies_per_s"]]
-    return {"window": window, "runs": runs, "requests": sum(r["requests"] for r in runs),
+    extra: dict[str, Any] = {}
+    if method is not None:
+        extra = {"method": method, "_samples": kept,
+                 "method_replies": sum(r["method_replies"] for r in runs)}
+    return {**extra, "window": window, "runs": runs, "requests": sum(r["requests"] for r in runs),
             "replies_per_s": median(rps), "replies_per_s_min": min(rps, default=None),
             "replies_per_s_max": max(rps, default=None), "latency_ms": _summary(lat_all),
             "errors": sum(r["n_errors"] for r in runs),
@@ -775,6 +853,179 @@ def _merge(dicts: list[dict[str, int]]) -> dict[str, int]:
     return out
 
 
+# --------------------------------------------------------------------------- field routes
+def _server_log_lines(server: Server, needle: str) -> list[str]:
+    try:
+        return [line for line in server.log_path.read_text().splitlines() if needle in line]
+    except OSError:
+        return []
+
+
+def wait_fields(client: Client, server: Server, site: Any, cells: list[tuple[int, int]],
+                tag: str) -> dict[str, Any]:
+    """Until every named location's field answers: ``exact`` requests from fresh cells.
+
+    Round-robin over the locations not yet answered by a field (one request each a
+    round, 20 ms apart), bounded by ``len(cells)`` requests and FIELD_READY_TIMEOUT_S;
+    raises with the server log otherwise. The time is from the `serving` line to the
+    reply that completed the set.
+    """
+    names = sorted(site.terrain.locations)
+    first: dict[str, float] = {}
+    polls: list[dict[str, Any]] = []
+    it = iter(cells)
+    t_begin = time.perf_counter()
+    deadline = time.monotonic() + FIELD_READY_TIMEOUT_S
+    while len(first) < len(names):
+        for name in [n for n in names if n not in first]:
+            cell = next(it, None)
+            if cell is None or time.monotonic() > deadline:
+                tail = server.log_path.read_text()[-3000:]
+                raise RuntimeError(
+                    f"the server's fields were not ready after {len(polls)} requests and "
+                    f"{time.perf_counter() - t_begin:.1f} s: fields answered {sorted(first)} "
+                    f"of {names}; last replies {polls[-3:]}; server log ...{tail}")
+            kind, data, ms = client.timed_get(
+                request_bytes(f"{tag}-{len(polls)}", cell, name, "exact"))
+            method = None
+            if kind == "ok":
+                method = "field" if b'"method":"field"' in data else (
+                    "search" if b'"method":"search"' in data else "other")
+            polls.append({"to": name, "kind": kind, "method": method, "e2e_ms": round(ms, 3),
+                          **({"error": error_code(data, message=True)} if kind == "err" else {})})
+            if method == "field":
+                first[name] = time.perf_counter()
+        if len(first) < len(names):
+            time.sleep(0.02)
+    t_ready = max(first.values())
+    metrics = client.metrics_after(t_ready)
+    return {"polls": len(polls), "poll_methods": _merge([{str(p["method"] or p["kind"]): 1}
+                                                         for p in polls]),
+            "first_replies": polls[:3],
+            "ready_after_serving_s": t_ready - server.serving_t,
+            "first_field_after_serving_s": {n: t - server.serving_t for n, t in first.items()},
+            "waited_s": t_ready - t_begin, "serving_to_first_poll_s": t_begin - server.serving_t,
+            "metrics_after_ready": None if metrics is None else {
+                k: metrics.get(k) for k in ("fields_ready", "fields_pending", "field_mb",
+                                            "plans", "uptime_s")},
+            "server_log": _server_log_lines(server, "field")[-12:]}
+
+
+def field_requests(cells: list[tuple[int, int]], names: list[str]) -> list[tuple[Any, str]]:
+    """``(cell, location)``: each fresh cell to a named location, taken round-robin."""
+    return [(c, names[i % len(names)]) for i, c in enumerate(cells)]
+
+
+def _exact_cost(site: Any, start: Any, goal: Any) -> float:
+    """The independent oracle: ``planner.plan(..., PlanOptions(algorithm="exact"))`` here."""
+    from planner import PlanOptions, plan
+
+    return float(plan(site.terrain, start, goal, site.profile("loaded"),
+                      PlanOptions(algorithm="exact")).cost)
+
+
+def _cost_differs(a: float, b: float) -> bool:
+    return not math.isclose(a, b, rel_tol=1e-9, abs_tol=1e-9)
+
+
+def phase_field_latency(client: Client, site: Any, reqs: list[tuple[Any, str]],
+                        tag: str) -> dict[str, Any]:
+    """Field routes one at a time through the service (each start cell fresh: uncached).
+
+    After the timing: every reply decoded and checked (method, cache flag, request
+    id, cost against the exact search in this process), and the server's pieces
+    timed here on the same requests with this process's own fields: ``answer()``
+    (the read-out), ``planned_part()`` (the encoding in the pool thread) and
+    ``route_json()`` (the reply's splice).
+    """
+    from datetime import UTC, datetime
+
+    from dispatcher.protocol import Route, decode
+    from dispatcher.protocol.route_body import planned_part, route_json
+    from planner.answer import answer
+    from planner.fields import FieldSet, build_fields
+
+    payloads = [request_bytes(f"{tag}-{i}", a, b, "exact") for i, (a, b) in enumerate(reqs)]
+    rows: list[dict[str, Any]] = []
+    with _gc_paused():
+        for i, p in enumerate(payloads):
+            kind, data, e2e_ms = client.timed_get(p)
+            rows.append({"start": list(reqs[i][0]), "goal": reqs[i][1], "kind": kind,
+                         "e2e_ms": e2e_ms, "_data": data})
+    for i, row in enumerate(rows):  # decoded and checked after the timing
+        data = row.pop("_data")
+        if row["kind"] != "ok":
+            row["error"] = error_code(data) if row["kind"] == "err" else "no reply"
+            continue
+        r = decode(Route, data)
+        row.update(method=r.method, cache_hit=r.cache_hit, cost=r.cost, plan_ms=r.plan_ms,
+                   nodes_expanded=r.nodes_expanded, request_id_ok=r.request_id == f"{tag}-{i}",
+                   waypoints=len(r.waypoints), reply_bytes=len(data),
+                   oracle_cost=_exact_cost(site, tuple(row["start"]), row["goal"]))
+        row["added_reply_ms"] = row["e2e_ms"] - r.plan_ms
+    # the server's pieces, in this process (its own FieldSet: nothing else here sees it)
+    terrain, profile = site.terrain, site.profile("loaded")
+    options = site.planner.options(algorithm="exact")
+    fs = FieldSet(terrain.version)
+    build = build_fields(terrain, sorted(terrain.locations), [profile], into=fs, threads=1)
+    pieces: dict[str, list[float]] = {"answer": [], "planned_part": [], "route_json": []}
+    stamp = datetime.now(UTC)
+    with _gc_paused():
+        for i, (a, b) in enumerate(reqs):
+            t0 = time.perf_counter()
+            res = answer(terrain, a, b, profile, options, fields=fs)
+            t1 = time.perf_counter()
+            planned = planned_part(res)
+            t2 = time.perf_counter()
+            route_json(sender="bench", seq=i, stamp=stamp, route_id=f"rq-{tag}-{i}", revision=1,
+                       request_id=f"{tag}-{i}", terrain_version=terrain.version,
+                       planned=planned, cache_hit=False)
+            t3 = time.perf_counter()
+            pieces["answer"].append((t1 - t0) * 1e3)
+            pieces["planned_part"].append((t2 - t1) * 1e3)
+            pieces["route_json"].append((t3 - t2) * 1e3)
+    ok = [r for r in rows if r["kind"] == "ok"]
+    errors = _merge([{r["error"]: 1} for r in rows if r["kind"] != "ok"])
+    return {
+        "requests": len(rows), "ok": len(ok), "errors": len(rows) - len(ok),
+        "error_codes": errors,
+        "method_field": sum(r["method"] == "field" for r in ok),
+        "methods": _merge([{r["method"]: 1} for r in ok]),
+        "cache_hits": sum(bool(r["cache_hit"]) for r in ok),
+        "nonzero_expanded": sum(r["nodes_expanded"] != 0 for r in ok),
+        "wrong_request_id": sum(not r["request_id_ok"] for r in ok),
+        "cost_mismatch": sum(_cost_differs(r["cost"], r["oracle_cost"]) for r in ok),
+        "e2e_ms": _summary([r["e2e_ms"] for r in ok]),
+        "plan_ms_reply": _summary([r["plan_ms"] for r in ok]),
+        "added_reply_ms": _summary([r["added_reply_ms"] for r in ok]),
+        "mean_waypoints": float(np.mean([r["waypoints"] for r in ok])) if ok else None,
+        "mean_reply_bytes": float(np.mean([r["reply_bytes"] for r in ok])) if ok else None,
+        "here_ms": {k: _summary(v) for k, v in pieces.items()},
+        "here_fields_built": len(build.built), "here_fields_build_ms": build.wall_ms,
+        "rows": rows}
+
+
+def phase_field_throughput(client: Client, server: Server, site: Any,
+                           reqs_per_rep: list[list[tuple[Any, str]]],
+                           tag: str) -> dict[str, Any]:
+    """Distinct field routes, FIELD_IN_FLIGHT in flight; the decoded samples' costs checked."""
+    from dispatcher.protocol import Route, decode
+
+    t = phase_throughput(client, server, reqs_per_rep, FIELD_IN_FLIGHT, tag, expect_hit=False,
+                         algorithm="exact", method="field")
+    bad = {"method": 0, "cache_hit": 0, "request_id": 0, "nodes_expanded": 0, "cost": 0}
+    samples = t.pop("_samples")
+    for (a, b), rid, data in samples:
+        r = decode(Route, data)
+        bad["method"] += r.method != "field"
+        bad["cache_hit"] += r.cache_hit
+        bad["request_id"] += r.request_id != rid
+        bad["nodes_expanded"] += r.nodes_expanded != 0
+        bad["cost"] += _cost_differs(r.cost, _exact_cost(site, a, b))
+    t["sample_checks"] = {"decoded": len(samples), "failing": bad}
+    return t
+
+
 # --------------------------------------------------------------------------- one server
 def plan_once(client: Client, pairs: list[Any], tag: str) -> dict[str, Any]:
     """Each pair planned once through the service, 8 in flight (warm-up, cache priming)."""
@@ -792,8 +1043,17 @@ def bench_demo(workers: int, args: argparse.Namespace, site: Any, plan_sets: dic
     log.info("   planner pool alone (in this process, no Zenoh)")
     out["pool_hop"] = phase_pool_hop(workers, site, plan_sets["latency"])
     log.info("      hop p50 %.3f ms", out["pool_hop"]["hop_ms"]["p50"] or math.nan)
+    fields = workers == 0 and "field_ready" in plan_sets  # timed at the default pool only
     with Server(SITE, workers, log_dir) as server, Client(server.endpoint, SITE) as client:
+        if fields:
+            client.watch_metrics()
         wait_ready(client, request_bytes(f"ready-w{workers}", "nowhere", "crusher"))
+        if fields:  # before the other phases: the build is over before they start
+            log.info("   waiting for the distance fields")
+            out["fields_ready"] = fr = wait_fields(client, server, site,
+                                                   plan_sets["field_ready"], f"fready-w{workers}")
+            log.info("      fields ready %.2f s after `serving` (%d requests), metrics %s",
+                     fr["ready_after_serving_s"], fr["polls"], fr["metrics_after_ready"])
         log.info("   warm-up")
         out["warmup"] = plan_once(client, plan_sets["warm"], f"warm-w{workers}")
 
@@ -830,6 +1090,30 @@ def bench_demo(workers: int, args: argparse.Namespace, site: Any, plan_sets: dic
                                          f"ch-w{workers}", expect_hit=True)
 
         out["memory"] = memory_snapshot(server.pid)
+        if fields:  # after the memory snapshot: its routes would fill the route cache first
+            names = sorted(site.terrain.locations)
+            log.info("   field routes: warm-up, %d sequential", len(plan_sets["field_latency"]))
+            out["field_warmup"] = phase_sequential(client, [
+                request_bytes(f"fwarm-w{workers}-{i}", a, b, "exact") for i, (a, b) in
+                enumerate(field_requests(plan_sets["field_warm"], names))])
+            out["field_latency"] = fl = phase_field_latency(
+                client, site, field_requests(plan_sets["field_latency"], names),
+                f"flat-w{workers}")
+            log.info("      e2e p50 %.3f / p95 %.3f / p99 %.3f ms, plan_ms p50 %.3f, method "
+                     "field %d/%d, cache hits %d, cost mismatches %d", fl["e2e_ms"]["p50"],
+                     fl["e2e_ms"]["p95"], fl["e2e_ms"]["p99"], fl["plan_ms_reply"]["p50"],
+                     fl["method_field"], fl["requests"], fl["cache_hits"], fl["cost_mismatch"])
+            log.info("   field-route throughput: %d x %d distinct requests, %d in flight",
+                     len(plan_sets["field_tput"]), len(plan_sets["field_tput"][0]),
+                     FIELD_IN_FLIGHT)
+            out["field_tput"] = ft = phase_field_throughput(
+                client, server, site,
+                [field_requests(cells, names) for cells in plan_sets["field_tput"]],
+                f"ft-w{workers}")
+            log.info("      median %.0f/s, field replies %d/%d, sample checks %s",
+                     ft["replies_per_s"], ft["method_replies"], ft["requests"],
+                     ft["sample_checks"])
+            out["field_metrics_end"] = client.metrics_after(time.perf_counter())
         out["loadavg_end"] = [round(v, 2) for v in os.getloadavg()]
     out["server"] = server.summary()
     return out
@@ -962,6 +1246,38 @@ def targets(res: dict[str, Any]) -> list[dict[str, Any]]:
         c = d["cached"]
         v = c["replies_per_s"]
         add(cached, v, v is not None and v >= TARGET_CACHED_RPS, "/s", _rps_note(c))
+    f_lat = (f"p50 e2e of a field route (`exact`, a fresh start cell to a named location, "
+             f"sequential, uncached) <= {TARGET_FIELD_P50_MS:g} ms, {at}")
+    f_rps = (f"distinct (uncached) field routes >= {TARGET_FIELD_RPS:,.0f}/s, "
+             f"{FIELD_IN_FLIGHT} in flight, {at}")
+    if d is None or "field_latency" not in d:
+        missing = (f"`--workers` did not include {DEFAULT_WORKERS}" if d is None
+                   else "field routes not measured in this run")
+        add(f_lat, None, None, "ms", missing)
+        add(f_rps, None, None, "/s", missing)
+    else:
+        fl, ft = d["field_latency"], d["field_tput"]
+        clean = (fl["errors"] == 0 and fl["cache_hits"] == 0 and fl["cost_mismatch"] == 0
+                 and fl["method_field"] == fl["requests"])
+        v = fl["e2e_ms"]["p50"]
+        add(f_lat, v, clean and v is not None and v <= TARGET_FIELD_P50_MS, "ms",
+            f"p95 {fmt_ms(fl['e2e_ms']['p95'])} / p99 {fmt_ms(fl['e2e_ms']['p99'])} ms; reply "
+            f"`plan_ms` p50 {fmt_ms(fl['plan_ms_reply']['p50'])} ms; {fl['requests']} requests: "
+            f"{fl['method_field']} `method` field, {fl['cache_hits']} cache hits, "
+            f"{fl['errors']} errors, {fl['cost_mismatch']} costs differing from `exact` here"
+            + ("" if clean else "; NOT all clean uncached field routes"))
+        fails = sum(ft["sample_checks"]["failing"].values())
+        clean = (ft["errors"] == 0 and ft["cache_hits"] == 0 and fails == 0
+                 and ft["method_replies"] == ft["requests"])
+        v = ft["replies_per_s"]
+        add(f_rps, v, clean and v is not None and v >= TARGET_FIELD_RPS, "/s",
+            f"median of {len(ft['runs'])} runs ({fmt(ft['replies_per_s_min'], ',.0f')}–"
+            f"{fmt(ft['replies_per_s_max'], ',.0f')}); {ft['method_replies']:,} of "
+            f"{ft['requests']:,} replies `method` field, {ft['cache_hits']} cache hits, "
+            f"{ft['errors']} errors; {ft['sample_checks']['decoded']} decoded samples, "
+            f"{fails} failing (cost against `exact` here); busiest server thread "
+            f"{_share(ft['cpu_s'].get('server_busiest_thread', 0.0), ft['elapsed_s'])} of a "
+            f"core" + ("" if clean else "; NOT all clean uncached field routes"))
     errs = sum(d["cached"]["errors"] for d in demo.values())
     add("cached-reply runs without errors (every `--workers` count)", float(errs), errs == 0,
         "errors", f"{sum(d['cached']['requests'] for d in demo.values()):,} requests")
@@ -1011,6 +1327,138 @@ def _share(part: float, whole: float) -> str:
 
 def _pp(s: dict[str, Any]) -> str:
     return f"{fmt_ms(s['p50'])} / {fmt_ms(s['p99'])}"
+
+
+def field_section(res: dict[str, Any]) -> list[str]:
+    """The report's "Field routes" section (empty list if they were not measured)."""
+    st = res["settings"]
+    d = next((d for d in res["demo"] if d["workers"] == DEFAULT_WORKERS
+              and "field_latency" in d), None)
+    L: list[str] = ["## Field routes (demo site, `--workers 0`)", ""]
+    if d is None:
+        return [*L, "Not measured in this run (`--workers` without 0, or an older run).", ""]
+    fr, fl, ft = d["fields_ready"], d["field_latency"], d["field_tput"]
+    names = sorted(fr["first_field_after_serving_s"])
+    L.append(textwrap.dedent(f"""\
+        A RouteRequest with `algorithm: "exact"` whose start or goal is a named location's
+        cell is answered from that location's distance field (one exact single-source
+        search over the terrain, built by the server in the background when the terrain
+        loads): the route is read out with no search, `method: "field"`,
+        `nodes_expanded` 0. Measured on the same server as the phases above, at the
+        default `--workers 0` only: worker processes (`--workers N`) map the same
+        fields from shared memory (tested in tests/dispatcher/test_pool_fields.py) but
+        are not timed here, so they have no rows.
+
+        - Ready: right after the server first answered (before the warm-up of the phases
+          above, so they all ran with the fields built), `exact` requests from fresh cells
+          to each of the {len(names)} named locations in turn ({', '.join(names)}), one a
+          location a round, 20 ms apart, until each had been answered from its field
+          (bounded: {st.get('field_ready_polls_max', FIELD_READY_POLLS)} requests,
+          {FIELD_READY_TIMEOUT_S:.0f} s). Ready = the reply that completed the set,
+          counted from the moment this process read the server's `serving` line.
+        - Latency: after the phases above and the memory snapshot (so their route-cache
+          contents are what the memory table measured), {FIELD_WARMUP} field requests as
+          warm-up, then {st['field_requests']} sequential requests, each from a fresh
+          random reachable cell (never used by any request before: the cache key includes
+          the start cell, so none is cached) to a named location taken round-robin,
+          `algorithm: "exact"`, profile `loaded`. e2e as for the latency phase. Every
+          reply decoded after timing: `method` must be `field`, `cache_hit` false,
+          `nodes_expanded` 0, the request id its own, and the cost equal (relative
+          1e-9) to `planner.plan(..., PlanOptions(algorithm="exact"))` run in this
+          process (an independent search, after the timing).
+        - Throughput: {st['reps']} run(s) of {st['field_tput_requests']:,} more distinct
+          requests of the same kind, W = {FIELD_IN_FLIGHT} (the sliding window of the
+          planning-bound phase). Every reply checked while timing (`"method":"field"`,
+          `cache_hit`, request id, error replies by code); about 50 a run decoded after,
+          their costs checked against `exact` here as above.
+        - Where the time goes: the server's own steps timed in this process on the same
+          {st['field_requests']} requests, with fields built here (not the server's):
+          `planner.answer.answer()` (the read-out: resolving the points, the field lookup,
+          the descent and the route's metrics), `planned_part()` (the JSON of the planned
+          part, which the pool's thread encodes) and `route_json()` (the reply around it,
+          spliced on the pool's thread)."""))
+    L.append("")
+    m = fr.get("metrics_after_ready") or {}
+    L.append(f"Fields ready **{fr['ready_after_serving_s']:.2f} s** after `serving` "
+             f"({fr['polls']} requests, by method: "
+             + ", ".join(f"{k} {v}" for k, v in sorted(fr["poll_methods"].items()))
+             + f"; the first request {fr['serving_to_first_poll_s']:.2f} s after `serving`); "
+             f"each location's first field reply at "
+             + ", ".join(f"{n} {fr['first_field_after_serving_s'][n]:.2f} s" for n in names)
+             + f". The server's next Metrics message: fields_ready {m.get('fields_ready')}, "
+               f"fields_pending {m.get('fields_pending')}, field_mb {fmt(m.get('field_mb'), '.1f')}"
+               f". Server startup to `serving`: {d['server']['startup_s']:.1f} s.")
+    built = [line.split(" ", 3)[-1] for line in fr.get("server_log", [])
+             if "fields of terrain" in line]
+    if built:
+        L.append("")
+        L.append("The server's log: `" + built[-1] + "`.")
+    L.append("")
+    L.append("### Latency (sequential, uncached)")
+    L.append("")
+    e, pm, ad = fl["e2e_ms"], fl["plan_ms_reply"], fl["added_reply_ms"]
+    L.append(md_table(
+        ["requests", "method field", "cache hits", "errors", "costs ≠ `exact`",
+         "e2e p50 / p95 / p99 ms", "reply plan_ms p50 / p99", "e2e − plan_ms p50 / p99",
+         "waypoints (mean)", "reply kB (mean)"],
+        [[fl["requests"], fl["method_field"], fl["cache_hits"],
+          ", ".join(f"{k} {v}" for k, v in fl["error_codes"].items()) or "0",
+          fl["cost_mismatch"],
+          f"{fmt_ms(e['p50'])} / {fmt_ms(e['p95'])} / {fmt_ms(e['p99'])}",
+          _pp(pm), _pp(ad), fmt(fl["mean_waypoints"], ".0f"),
+          fmt(fl["mean_reply_bytes"] / 1e3 if fl["mean_reply_bytes"] else None, ".1f")]]))
+    L.append("")
+    h = fl["here_ms"]
+    L.append(f"Wrong request ids {fl['wrong_request_id']}; replies with `nodes_expanded` ≠ 0: "
+             f"{fl['nonzero_expanded']}. The same requests' steps in this process (no Zenoh, "
+             f"no pool), p50 / p99 ms: `answer()` {_pp(h['answer'])}, `planned_part()` "
+             f"{_pp(h['planned_part'])}, `route_json()` {_pp(h['route_json'])}; for "
+             f"comparison the sequential floor above: a cache hit (no pool, no read-out) "
+             f"{fmt_ms(d['floor_hit']['e2e_ms']['p50'])} ms p50 e2e, the `ThreadPool` hop "
+             f"alone {fmt_ms(d.get('pool_hop', {}).get('hop_ms', {}).get('p50'))} ms.")
+    L.append("")
+    L.append(f"### Throughput (distinct requests, {FIELD_IN_FLIGHT} in flight)")
+    L.append("")
+    body = []
+    for i, r in enumerate(ft["runs"]):
+        cpu = r["cpu_s"]
+        body.append([i + 1, f"{r['requests']:,}", fmt(r["replies_per_s"], ",.0f"),
+                     fmt_ms(r["latency_ms"]["p50"]), fmt_ms(r["latency_ms"]["p99"]),
+                     f"{r['method_replies']:,}", r["cache_hits"],
+                     ", ".join(f"{k} {v}" for k, v in r["errors"].items()) or "0",
+                     f"{cpu['server']:.1f} / {cpu['load_generator']:.1f} / "
+                     f"{r['elapsed_s']:.1f}",
+                     f"{cpu['server_busiest_thread']['cpu_s']:.1f} "
+                     f"({cpu['server_busiest_thread']['name']})",
+                     fmt(cpu.get("other_jobs"), ".1f"),
+                     fmt(cpu["server"] / r["requests"] * 1e6 if r["requests"] else None,
+                         ",.0f"), r["loadavg_1m_before"]])
+    L.append(md_table(["run", "requests", "replies/s", "p50 ms", "p99 ms", "method field",
+                       "cache hits", "errors", "CPU s: server / load gen. / wall",
+                       "busiest server thread CPU s", "other jobs' CPU s",
+                       "server CPU µs / request", "load avg (1 min) before"], body))
+    L.append("")
+    sc = ft["sample_checks"]
+    L.append(f"Median {fmt(ft['replies_per_s'], ',.0f')} replies/s over {len(ft['runs'])} "
+             f"run(s) ({fmt(ft['replies_per_s_min'], ',.0f')}–"
+             f"{fmt(ft['replies_per_s_max'], ',.0f')}); wrong request ids "
+             f"{ft['wrong_request_id']}; {sc['decoded']} decoded samples, failing: "
+             + ", ".join(f"{k} {v}" for k, v in sc["failing"].items())
+             + ". Mean reply "
+             + f"{fmt(ft['mean_reply_bytes'] / 1e3 if ft['mean_reply_bytes'] else None, '.1f')}"
+             + " kB.")
+    me = d.get("field_metrics_end") or {}
+    if me:
+        L.append("")
+        L.append("The server's Metrics after the field phases: plans by method "
+                 + ", ".join(f"{k} {v:,}" for k, v in sorted((me.get("plans") or {}).items()))
+                 + f" (every field request of this section: the "
+                   f"{fr['poll_methods'].get('field', 0)} ready polls answered from a field, "
+                   f"{FIELD_WARMUP} warm-up, {fl['requests']} + {ft['requests']:,} timed); "
+                   f"fields_ready {me.get('fields_ready')}, fields_pending "
+                   f"{me.get('fields_pending')}.")
+    L.append("")
+    return L
 
 
 def write_report(res: dict[str, Any], path: Path) -> None:
@@ -1089,7 +1537,8 @@ def write_report(res: dict[str, Any], path: Path) -> None:
           the option for crash isolation: a crash in a kernel takes down one worker, not
           the service. The issue's targets are judged at the default; the worker-process
           rows are measured beside it for comparison, and the memory targets (terrain
-          counted once) are theirs."""))
+          counted once) are theirs.
+        - Field routes (`--workers 0` only): see "Field routes" below."""))
     L.append("")
 
     demo = res["demo"]
@@ -1212,6 +1661,8 @@ def write_report(res: dict[str, Any], path: Path) -> None:
              + " ".join(busy(d) for d in demo))
     L.append("")
 
+    L += field_section(res)
+
     L.append("## Memory")
     L.append("")
     body = []
@@ -1247,16 +1698,20 @@ def write_report(res: dict[str, Any], path: Path) -> None:
         block = m2["block_allocated"]
         grow = m2["host_total"] - m1["host_total"]
         L.append(
-            f"On {pits[1]['site']} the terrain block (elevation, blocked mask and the move "
-            f"graph, one tmpfs file) is {block / 1e6:.0f} MB. Its pages mapped by the "
+            f"On {pits[1]['site']} the shared blocks (the terrain's: elevation, blocked mask "
+            f"and the move graph; and each distance field built by then, 32 MB at 2000²; one "
+            f"tmpfs file each) hold {block / 1e6:.0f} MB. Their pages mapped by the "
             f"processes sum to {m1['sum_terrain_pss'] / 1e6:.0f} MB of PSS with 1 worker and "
             f"{m2['sum_terrain_pss'] / 1e6:.0f} MB with 2, while each of the 2 workers maps "
             f"{each(m2['worker_terrain_rss'])} MB of it: the same pages, counted once and "
             f"split between the workers. (A shared-memory page mapped by one process only is "
             f"private to it, so with 1 worker the terrain shows in its USS; the USS column "
             f"leaves the terrain mapping out.) The second worker adds {grow / 1e6:.0f} MB to "
-            f"the host total: its own interpreter, numpy and numba (USS without the terrain "
-            f"{each(m2['worker_uss_excl_terrain'])} MB for the two workers), less what the "
+            f"the host total: its own interpreter, numpy and numba, and the search arrays each "
+            f"planning thread keeps (`planner.kernels.workspace`: 28 bytes a cell a side, "
+            f"touched pages only; about 130 MB after a two-sided search at 2000²) (USS "
+            f"without the shared blocks {each(m2['worker_uss_excl_terrain'])} MB for the two "
+            f"workers), less what the "
             f"others' PSS drops as the shared libraries are split one way more; a private "
             f"terrain copy per worker would add up to {block / 1e6:.0f} MB more each. Startup "
             f"to the `serving` line: "
@@ -1374,6 +1829,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     a.planning_requests = 150 if a.quick else 600
     a.cached_requests = 2000 if a.quick else 10_000
     a.warmup_requests = 16
+    a.field_requests = 40 if a.quick else 300
+    a.field_tput_requests = 500 if a.quick else 3000
     return a
 
 
@@ -1406,6 +1863,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         "planning": [work.pairs(args.planning_requests, f"planning{r}")
                      for r in range(args.reps)],
         "cached": work.pairs(CACHED_ROUTES, "cached")}
+    if DEFAULT_WORKERS in args.workers:  # field routes: fresh start cells, not the places'
+        places = set(site.terrain.locations.values())
+        plan_sets["field_ready"] = work.singles(FIELD_READY_POLLS, "field_ready", places)
+        plan_sets["field_warm"] = work.singles(FIELD_WARMUP, "field_warm", places)
+        plan_sets["field_latency"] = work.singles(args.field_requests, "field_latency", places)
+        plan_sets["field_tput"] = [work.singles(args.field_tput_requests, f"field_tput{r}",
+                                                places) for r in range(args.reps)]
     for a, b in plan_sets["warm"]:  # this process's plan(): kernels and MoveGraph warm
         plan(site.terrain, a, b, site.profile("loaded"), site.planner.options())
     res: dict[str, Any] = {"env": env, "demo": [], "pit_memory": [], "servers": []}
@@ -1435,6 +1899,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         "planning_requests": args.planning_requests, "cached_requests": args.cached_requests,
         "cached_routes": CACHED_ROUTES, "plan_in_flight": PLAN_IN_FLIGHT,
         "cached_in_flight": CACHED_IN_FLIGHT, "get_timeout_s": GET_TIMEOUT_S,
+        "field_requests": args.field_requests, "field_tput_requests": args.field_tput_requests,
+        "field_in_flight": FIELD_IN_FLIGHT, "field_warmup": FIELD_WARMUP,
+        "field_ready_polls_max": FIELD_READY_POLLS,
         "cells_used": work.pos, "cells_available": len(work.cells),
         "command": " ".join([".venv/bin/python", "-m", "bench.dispatcher",
                              *(sys.argv[1:] if argv is None else argv)]),
