@@ -6,7 +6,9 @@
     ├── BadRequest                bad_request
     ├── Overloaded                overloaded
     ├── Conflict                  conflict
-    └── Unavailable               unavailable (retryable: try again later)
+    ├── Unavailable               unavailable (retryable: try again later)
+    ├── NoAnswer                  timeout (no dispatcher answered in time)
+    └── Answered                  the code a dispatcher answered with (clients raise it)
 
 ``to_error`` maps these (the store's :class:`~dispatcher.store.StoreError` is an
 ``Unavailable``: the database is down or restarting), the planner's exception
@@ -24,7 +26,8 @@ from pydantic import ValidationError
 from dispatcher.protocol import Error, ErrorCode
 from planner.errors import PlannerError
 
-__all__ = ["BadRequest", "Conflict", "DispatchError", "Overloaded", "Unavailable", "to_error"]
+__all__ = ["Answered", "BadRequest", "Conflict", "DispatchError", "NoAnswer", "Overloaded",
+           "Unavailable", "to_error"]
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +57,18 @@ class Conflict(DispatchError):
 
 class Unavailable(DispatchError):
     code = ErrorCode.UNAVAILABLE
+
+
+class NoAnswer(DispatchError):
+    code = ErrorCode.TIMEOUT
+
+
+class Answered(DispatchError):
+    """A wire :class:`Error` a dispatcher answered with, raised by a client that asked."""
+
+    def __init__(self, error: Error) -> None:
+        super().__init__(error.message, field=error.field)
+        self.code = error.code
 
 
 _PLANNER_CODES: dict[str, ErrorCode] = {

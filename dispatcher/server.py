@@ -164,8 +164,10 @@ def in_process(site: Site, *, prefix: str = "mine", dispatcher_id: str = "embedd
     """
     bus = InMemoryBus()
     client = bus.connect()
-    pool = ThreadPool(site.terrain, workers=threads, grade_limits=_grade_limits(site),
-                      fields=site_fields(site))
+    # the pool plans on a terrain object of its own (the same version): its distance fields
+    # live with that object, not on a built-in site's shared one that other code plans on
+    pool = ThreadPool(site.terrain.replace(), workers=threads,
+                      grade_limits=_grade_limits(site), fields=site_fields(site))
     dispatcher = Dispatcher(site, bus, pool, keys=Keys(prefix, site.name),
                             dispatcher_id=dispatcher_id,
                             cache=RouteCache(cache_entries, max_bytes=int(cache_mb * 1e6)),

@@ -124,6 +124,7 @@ class MineControl:
         self._heard: dict[str, float] = {}  # outstanding task -> wall time it was last heard of
         self._done_events: dict[str, simpy.Event] = {}
         self._done: set[str] = set()
+        self._ended: set[str] = set()  # failed after their routes came (_ended_under_way)
         self._counter = 0
         self._delivered = {f: 0.0 for f in plan.feeds}
         self._inflight = {f: 0 for f in plan.feeds}
@@ -178,7 +179,8 @@ class MineControl:
         """Own task ``task_id``'s load is dumped: count it to its feed."""
         feed = self.tasks[task_id].feed
         self._delivered[feed] += tonnes
-        self._inflight[feed] -= 1
+        if task_id not in self._ended:  # (an ended one left the tally already)
+            self._inflight[feed] -= 1
 
     def task_done(self, task_id: str) -> simpy.Event:
         """An event that fires once the dispatcher has said the task is ``done``."""
@@ -242,6 +244,9 @@ class MineControl:
             ev = self._done_events.pop(status.task_id, None)
             if ev is not None:
                 ev.succeed()
+        elif status.status == "failed" and status.task_id not in self._awaiting_routes \
+                and status.task_id not in self._done:
+            self._ended_under_way(status)
         elif status.status == "failed" and status.task_id in self._awaiting_routes:
             self._awaiting_routes.discard(status.task_id)
             self._inflight[info.feed] -= 1
@@ -256,6 +261,24 @@ class MineControl:
             if err is not None and err.code == ErrorCode.CONFLICT and err.field == "truck_id" \
                     and info.task.truck_id is not None:
                 self._hold_for_foreign(truck)
+
+    def _ended_under_way(self, status: TaskStatus) -> None:
+        """A task whose routes came failed (an operator cancelled it, or the dispatcher took
+        it off its truck): it delivers nothing; a truck waiting for its ``done`` goes on.
+        The truck itself stops on the cancelled route (:meth:`Truck.on_route`) and asks
+        for its next task."""
+        info = self.tasks[status.task_id]
+        self._done.add(status.task_id)  # ended: counted once, whatever comes after
+        self._ended.add(status.task_id)
+        self._heard.pop(status.task_id, None)
+        self._inflight[info.feed] -= 1
+        self.failed_tasks += 1
+        err = status.error
+        log.warning("task %s ended under way: %s %s", status.task_id,
+                    err.code.value if err else "?", err.message if err else "")
+        ev = self._done_events.pop(status.task_id, None)
+        if ev is not None:
+            ev.succeed()
 
     def _hold_for_foreign(self, truck: Truck) -> None:
         """The dispatcher refused an own task for ``truck`` as busy (named mode) while the sim

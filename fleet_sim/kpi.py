@@ -195,6 +195,7 @@ def report(result: SimResult) -> dict[str, Any]:
         "trips": len(result.dumps), **_travel(result.trips),
         "queued_s": float(sum(t["queued_s"] for t in trucks.values())),
         "trucks": len(result.truck_ids), "failed_tasks": result.failed_tasks,
+        "cancelled_tasks": len(result.cancelled),
         "utilisation_pct": (float(np.mean([t["utilisation_pct"] for t in trucks.values()]))
                             if trucks else 0.0),
         "cycle": cycle_stats(result.dumps),

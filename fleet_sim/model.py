@@ -178,6 +178,7 @@ class Simulation:
             duration_s=end, seed=self.seed, truck_ids=tuple(fleet.trucks),
             trips=tuple(fleet.trips), dumps=tuple(fleet.dumps),
             failed_tasks=self.control.failed_tasks, foreign=tuple(fleet.foreign),
+            cancelled=tuple(fleet.cancelled),
             services=tuple(fleet.services),
             status_s={t.id: t.time_in_status(end) for t in fleet.trucks.values()},
             shovels=tuple(dict.fromkeys(f.shovel for f in self.plan.feeds)),

@@ -129,6 +129,8 @@ class SimResult:
     shovels: tuple[str, ...] = ()
     paths: tuple[PathUse, ...] = ()
     foreign: tuple[DumpRecord, ...] = ()
+    cancelled: tuple[tuple[str, str, float], ...] = ()
+    """``(truck_id, task_id, t_s)`` of each task a truck stopped on a cancelled route."""
 
     def report(self) -> dict[str, Any]:
         """Per-truck, per-shovel and fleet KPIs (plain JSON): :func:`fleet_sim.kpi.report`,

@@ -7,7 +7,10 @@ haul loaded, queue and dump, at the planner's slope speeds
 (:func:`~fleet_sim.kinematics.leg_times`). It publishes a TruckState on every
 status change and a TripReport at the end of every leg. A higher revision of
 the route being driven is ``process.interrupt(route)``: the truck drives on
-from where it is.
+from where it is. A revision marked ``cancelled`` (an operator cancelled the
+task) stops the truck where it is, queued or at a station too: it drops the
+task (keeping a load it has) and is free for the next one
+(:meth:`TaskDesk.truck_free`, or :meth:`TaskDesk.foreign_done` for a foreign task).
 
 What a truck needs of mine control is the small :class:`TaskDesk` (is a task
 one it issued, and for which feed; a load delivered; the event of a task's
@@ -113,6 +116,7 @@ class Fleet:
         self.services: list[ServiceRecord] = []
         self.dumps: list[DumpRecord] = []  # loads of own tasks
         self.foreign: list[DumpRecord] = []  # loads of tasks this mine control did not issue
+        self.cancelled: list[tuple[str, str, float]] = []  # (truck, task, sim time) stopped
         self._paths: dict[tuple[Any, Any, bool], list[Any]] = {}
         self._legs: dict[tuple[Waypoints, Place, VehicleProfile], LegTimes] = {}
         self._stamp_at, self._stamp = 0.0, start_time
@@ -219,6 +223,9 @@ class Truck:
         if route.task_id is None or route.leg is None:
             ignore_route(route, self.id, "it is not a task leg (no task_id or leg)")
             return
+        if route.cancelled:
+            self._cancelled(route)
+            return
         known = self.latest.get(rid)
         if known is not None and route.revision <= known.revision:
             ignore_route(route, self.id, f"stale revision {route.revision} "
@@ -247,6 +254,20 @@ class Truck:
             if self.wake is not None and not self.wake.triggered:
                 self.wake.succeed()
                 self.fleet.waiting -= 1
+
+    def _cancelled(self, route: Route) -> None:
+        """The task of ``route`` was cancelled: forget it, or stop the cycle under way."""
+        task_id = route.task_id
+        if task_id == self.task_id:
+            log.info("truck %s: task %s cancelled; stopping", self.id, task_id)
+            self.proc.interrupt(route)
+        elif task_id in self.legs:
+            log.info("truck %s: task %s cancelled before it started", self.id, task_id)
+            del self.legs[task_id]
+            if task_id in self.ready:
+                self.ready.remove(task_id)
+        else:
+            ignore_route(route, self.id, "a cancel of a task it is not on")
 
     # -- state ------------------------------------------------------------------------
     def state(self) -> TruckState:
@@ -301,15 +322,32 @@ class Truck:
             task_id = self.ready.pop(0)
             legs = self.legs.pop(task_id)
             feed = desk.own_feed(task_id)
-            if feed is None:
-                yield from self._foreign(task_id, legs)
+            try:
+                if feed is None:
+                    yield from self._foreign(task_id, legs)
+                    continue
+                rec = yield from self._cycle(task_id, legs, feed)
+            except simpy.Interrupt as intr:  # only a cancel gets here (_drive takes re-routes)
+                assert isinstance(intr.cause, Route) and intr.cause.cancelled
+                self._stop(task_id)
+                if feed is None:
+                    desk.foreign_done(self)
+                else:
+                    desk.truck_free(self)
                 continue
-            rec = yield from self._cycle(task_id, legs, feed)
             fleet.dumps.append(rec)
             desk.delivered(task_id, self.spec.payload_t)
             self.set_status("idle")
             yield desk.task_done(task_id)
             desk.truck_free(self)
+
+    def _stop(self, task_id: str) -> None:
+        """Stop where it is, off the task (a load stays on)."""
+        if self.drive is not None:
+            self.pos, _, _ = self.drive.sample(self.env.now - self.drive_t0)
+        self.route, self.drive, self.task_id = None, None, None
+        self.fleet.cancelled.append((self.id, task_id, float(self.env.now)))
+        self.set_status("idle")
 
     def _foreign(self, task_id: str, legs: dict[str, Route]) -> Any:
         """Drive a task this mine control did not issue; record it apart; no ``done`` awaited.
@@ -384,9 +422,11 @@ class Truck:
                 length += lt.length_m
                 break
             except simpy.Interrupt as intr:
+                assert isinstance(intr.cause, Route)  # only on_route interrupts a truck
+                if intr.cause.cancelled:
+                    raise  # the cycle stops (Truck._run), the truck where it is now
                 self.pos, _, driven = lt.sample(env.now - self.drive_t0)
                 length += driven
-                assert isinstance(intr.cause, Route)  # only on_route interrupts a truck
                 route = intr.cause
                 replans += 1
                 fleet.link.publish_state(self.state())

@@ -26,6 +26,16 @@ from dispatcher.protocol.messages import (
     decode,
     encode,
 )
+from dispatcher.protocol.operator import (
+    TaskCancel,
+    TaskList,
+    TaskQuery,
+    TerrainApplied,
+    TerrainHistory,
+    TerrainHistoryEntry,
+    TruckInfo,
+    TruckList,
+)
 
 __all__ = [
     "ALGORITHMS",
@@ -42,11 +52,19 @@ __all__ = [
     "Region",
     "Route",
     "RouteRequest",
+    "TaskCancel",
+    "TaskList",
+    "TaskQuery",
     "TaskState",
     "TaskStatus",
+    "TerrainApplied",
+    "TerrainHistory",
+    "TerrainHistoryEntry",
     "TerrainOp",
     "TerrainUpdate",
     "TripReport",
+    "TruckInfo",
+    "TruckList",
     "TruckState",
     "TruckStatus",
     "check_id",

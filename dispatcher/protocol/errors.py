@@ -23,6 +23,10 @@ class ErrorCode(StrEnum):
     TIMEOUT = "timeout"
     UNAVAILABLE = "unavailable"
     CONFLICT = "conflict"
+    CANCELLED = "cancelled"
+    UNAUTHORIZED = "unauthorized"
+    FORBIDDEN = "forbidden"
+    NOT_FOUND = "not_found"
     INTERNAL = "internal"
 
 

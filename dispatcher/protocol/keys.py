@@ -60,6 +60,21 @@ class Keys:
     def task_status_all(self) -> str:
         return f"{self.root}/tasks/*/status"
 
+    def task_cancel(self, task_id: str) -> str:
+        """Queried with a TaskCancel; the reply is the task's final status or an Error."""
+        return f"{self.root}/tasks/{check_id(task_id, 'task_id')}/cancel"
+
+    def task_cancel_all(self) -> str:
+        return f"{self.root}/tasks/*/cancel"
+
+    def tasks_query(self) -> str:
+        """Queried for a TaskList from each dispatcher (the tasks it holds)."""
+        return f"{self.root}/query/tasks"
+
+    def trucks_query(self) -> str:
+        """Queried for a TruckList from each dispatcher (the trucks it knows)."""
+        return f"{self.root}/query/trucks"
+
     def truck_route(self, truck_id: str) -> str:
         return f"{self.root}/trucks/{check_id(truck_id, 'truck_id')}/route"
 
@@ -80,6 +95,17 @@ class Keys:
 
     def terrain_updates(self) -> str:
         return f"{self.root}/terrain/updates"
+
+    def terrain_applied(self, dispatcher_id: str) -> str:
+        """Where a dispatcher says what it made of each terrain update (TerrainApplied)."""
+        return f"{self.root}/terrain/applied/{check_id(dispatcher_id, 'dispatcher_id')}"
+
+    def terrain_applied_all(self) -> str:
+        return f"{self.root}/terrain/applied/*"
+
+    def terrain_history(self) -> str:
+        """Queried for a TerrainHistory from each dispatcher."""
+        return f"{self.root}/terrain/history"
 
     def metrics(self, dispatcher_id: str) -> str:
         return f"{self.root}/dispatchers/{check_id(dispatcher_id, 'dispatcher_id')}/metrics"

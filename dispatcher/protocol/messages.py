@@ -210,6 +210,10 @@ class Route(Message):
     gap_pct: NonNegative | None = None
     """``(cost - optimal_cost) / optimal_cost`` in %, where ``optimal_cost`` is known."""
     cache_hit: bool = False
+    cancelled: Literal[True] | None = None
+    """Set on the last revision of a leg whose task was cancelled: the truck stops where it
+    is and drops the task. Its one waypoint is the truck's last reported position (the
+    leg's start if it never reported); length, cost and ETA are 0."""
 
     @property
     def points(self) -> NDArray[np.float64]:

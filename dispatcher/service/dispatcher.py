@@ -26,14 +26,28 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from datetime import UTC, datetime
 from typing import Any
 
-from dispatcher.errors import to_error
+from dispatcher.errors import BadRequest, to_error
 from dispatcher.metrics import DispatcherMetrics
 from dispatcher.pool import PlannerPool
-from dispatcher.protocol import Error, ErrorCode, Keys, encode
+from dispatcher.protocol import (
+    Error,
+    ErrorCode,
+    Keys,
+    TaskCancel,
+    TaskQuery,
+    TerrainApplied,
+    TerrainHistory,
+    TerrainHistoryEntry,
+    TerrainUpdate,
+    decode,
+    encode,
+)
+from dispatcher.protocol.operator import MAX_LISTED
 from dispatcher.route_cache import RouteCache
 from dispatcher.service.leases import LeaseKeeper
 from dispatcher.service.planning import Headers, Planning
@@ -117,7 +131,9 @@ class Dispatcher:
         self.terrains = TerrainVersions(site.terrain)
         self.terrain_worker = TerrainWorker(
             site.terrain, pool, store, post=lambda swap: self._post("swap", (swap,)),
-            count=self._count_terrain, poll_s=lease_ttl_s / 4)
+            count=self._count_terrain, told=self._tell_terrain, poll_s=lease_ttl_s / 4)
+        self.history: deque[TerrainHistoryEntry] = deque(maxlen=MAX_LISTED)
+        self._edits_applied = 0
         self.cache = cache
         self.planning = Planning(site, pool, queue_bound=queue_bound,
                                  max_expansions_cap=max_expansions_cap,
@@ -180,6 +196,10 @@ class Dispatcher:
             self.bus.subscribe(k.terrain_updates(), self.terrain_worker.submit),
             self.bus.subscribe(k.task_status_all(), post("status")),
             self.bus.queryable(k.task_status_all(), self._on_status_query),
+            self.bus.queryable(k.task_cancel_all(), post("cancel")),
+            self.bus.queryable(k.tasks_query(), post("tasks_query")),
+            self.bus.queryable(k.trucks_query(), post("trucks_query")),
+            self.bus.queryable(k.terrain_history(), post("history_query")),
             self.bus.queryable(k.plan(), self.routes.on_query, direct=True),
             self.bus.token(k.alive_dispatcher(self.dispatcher_id)),
         ]
@@ -227,7 +247,9 @@ class Dispatcher:
             "truck_alive": b.on_truck_alive, "dispatcher_alive": b.on_dispatcher_alive,
             "planned": b.on_planned, "candidates": b.on_candidates,
             "swap": self._on_swap, "leases": b.on_leases, "tick": b.on_tick,
-            "retry_plan": self._retry_plan,
+            "retry_plan": self._retry_plan, "cancel": self._on_cancel,
+            "tasks_query": self._on_tasks_query, "trucks_query": self._on_trucks_query,
+            "history_query": self._on_history_query,
         }
         while True:
             item = self._inbox.get()
@@ -252,7 +274,17 @@ class Dispatcher:
         """A new terrain version (the worker logged it and gave it to the pool): install it,
         then plan again the legs it touches, then the requests that waited for it."""
         install(self.terrains, swap, self.cache)
-        self.book.replan_crossing(swap.touched)
+        self._edits_applied += 1
+        self.history.append(TerrainHistoryEntry(
+            seq=self._edits_applied, update=swap.update, version_before=swap.old.version,
+            version_after=swap.new.version, changed_cells=swap.changed_cells,
+            applied_at=self.headers.clock()))
+        rerouted = self.book.replan_crossing(swap.touched)
+        self.bus.put(self.keys.terrain_applied(self.dispatcher_id), encode(TerrainApplied(
+            header=self.headers.next(), dispatcher_id=self.dispatcher_id,
+            update_id=swap.update.update_id, outcome="applied",
+            version_before=swap.old.version, version_after=swap.new.version,
+            changed_cells=swap.changed_cells, rerouted=tuple(rerouted))))
         self.book.release_versions()
         if self.terrains.current is self.terrain_worker.latest:
             waiting, self._retries = self._retries, []
@@ -266,6 +298,14 @@ class Dispatcher:
             self.routes.on_query(query, t0, retried=True)
         else:
             self._retries.append((query, t0))
+
+    def _tell_terrain(self, update: TerrainUpdate, outcome: str, error: Error | None) -> None:
+        """An update that made no new version (the terrain worker's thread): say so."""
+        version = self.terrain_worker.latest.version
+        self.bus.put(self.keys.terrain_applied(self.dispatcher_id), encode(TerrainApplied(
+            header=self.headers.next(), dispatcher_id=self.dispatcher_id,
+            update_id=update.update_id, outcome=outcome,  # type: ignore[arg-type]
+            version_before=version, version_after=version, error=error)))
 
     def _count_terrain(self, code: str) -> None:
         self.metrics.request("terrain", code)
@@ -292,6 +332,49 @@ class Dispatcher:
                                          message=f"no task {task_id!r}", field="task_id")))
         else:
             query.finalize()
+
+    # -- the operator's queries (control thread) --------------------------------------------
+    def _on_cancel(self, query: Query) -> None:
+        """``get tasks/{id}/cancel`` with a TaskCancel: the final status, or an Error."""
+        try:
+            cancel = decode(TaskCancel, query.payload)
+            key_id = self.keys.chunk(query.key, 1)
+            if cancel.task_id != key_id:
+                raise BadRequest(f"task_id {cancel.task_id!r} differs from the key's "
+                                 f"{key_id!r}", field="task_id")
+            answer = self.book.cancel(cancel.task_id, cancel.reason)
+        except (StoreError, Fenced) as exc:  # answered, then the control loop's to handle
+            query.reply_err(encode(to_error(exc, context="cancel")))
+            raise
+        except Exception as exc:
+            query.reply_err(encode(to_error(exc, context="cancel")))
+            return
+        if answer is None:
+            query.finalize()
+        elif isinstance(answer, Error):
+            self.metrics.request("cancel", answer.code.value)
+            query.reply_err(encode(answer))
+        else:
+            self.metrics.request("cancel", "cancelled")
+            query.reply(query.key, encode(answer))  # zenoh drops a reply off the query's key
+
+    def _on_tasks_query(self, query: Query) -> None:
+        try:
+            wanted = decode(TaskQuery, query.payload) if query.payload.strip() else TaskQuery()
+        except Exception as exc:
+            query.reply_err(encode(to_error(exc, context="tasks query")))
+            return
+        query.reply(query.key, encode(self.book.task_list(wanted)))
+
+    def _on_trucks_query(self, query: Query) -> None:
+        query.reply(query.key, encode(self.book.truck_list()))
+
+    def _on_history_query(self, query: Query) -> None:
+        entries = tuple(self.history)
+        query.reply(query.key, encode(TerrainHistory(
+            header=self.headers.next(), dispatcher_id=self.dispatcher_id,
+            base_version=self.site.terrain.version, current_version=self.terrains.current.version,
+            entries=entries, truncated=bool(entries) and entries[0].seq > 1)))
 
     # -- the metrics thread ------------------------------------------------------------------
     def _metrics_loop(self) -> None:

@@ -17,12 +17,12 @@ from collections.abc import Callable
 
 from dispatcher.errors import to_error
 from dispatcher.metrics import DispatcherMetrics
+from dispatcher.points import cell_of_point
 from dispatcher.pool import PlanOutcome
 from dispatcher.protocol import Error, ErrorCode, Keys, RouteRequest, decode, encode
 from dispatcher.protocol.route_body import planned_part, route_json
 from dispatcher.route_cache import RouteCache
 from dispatcher.service.planning import Headers, Planning
-from dispatcher.service.points import cell_of_point
 from dispatcher.service.terrain import TerrainVersions
 from dispatcher.transport import Query
 

@@ -17,7 +17,8 @@ modules of their own, over the same state:
 - :mod:`dispatcher.service.handover`: the other dispatchers, leases, claimed
   tasks, fencing and store failures;
 - :mod:`dispatcher.service.reports`: what trucks report, and the deadlines;
-- :mod:`dispatcher.service.outcomes`: how tasks end, refusals, and publishing.
+- :mod:`dispatcher.service.outcomes`: how tasks end, refusals, and publishing;
+- :mod:`dispatcher.service.console`: an operator's cancel, and the task and truck lists.
 
 Mixins rather than collaborator objects: the parts share every record (a
 lease round assigns a waiting task; a truck's report finishes one, or starts
@@ -46,17 +47,18 @@ from pydantic import ValidationError
 
 from dispatcher.errors import BadRequest, Conflict, Overloaded, to_error
 from dispatcher.metrics import DispatcherMetrics
+from dispatcher.points import cell_of_point
 from dispatcher.pool import PlanOutcome
 from dispatcher.protocol import Error, ErrorCode, HaulTask, Keys, check_id, decode
 from dispatcher.protocol.route_body import planned_part, route_json
 from dispatcher.route_cache import CacheKey, RouteCache
 from dispatcher.service import assign, deadlines
+from dispatcher.service.console import Console
 from dispatcher.service.handover import Handover
 from dispatcher.service.leases import LeaseKeeper
 from dispatcher.service.outcomes import Outcomes
 from dispatcher.service.peers import Peers
 from dispatcher.service.planning import Headers, Planning
-from dispatcher.service.points import cell_of_point
 from dispatcher.service.records import LIVE, Leg, TaskRecord, TruckRecord, stored_leg
 from dispatcher.service.reports import TruckReports
 from dispatcher.service.terrain import TerrainVersions, crosses
@@ -72,7 +74,7 @@ Post = Callable[[str, tuple[Any, ...]], None]
 """``post(kind, args)``: hand work to the control thread (from a pool thread)."""
 
 
-class TaskBook(Handover, TruckReports, Outcomes):
+class TaskBook(Handover, TruckReports, Outcomes, Console):
     """Tasks, legs and trucks of one dispatcher; every method runs on the control thread."""
 
     def __init__(self, *, dispatcher_id: str, bus: Bus, keys: Keys, planning: Planning,
@@ -230,10 +232,13 @@ class TaskBook(Handover, TruckReports, Outcomes):
                                  collect(truck.truck_id))
 
     def on_candidates(self, task_id: str, answers: dict[str, PlanOutcome]) -> None:
-        rec = self._tasks[task_id]  # accepted, so still in memory
         for truck_id in answers:
             if self._trucks[truck_id].task_id == task_id:
                 self._trucks[truck_id].task_id = None
+        rec = self._tasks.get(task_id)
+        if rec is None or rec.status != "accepted":  # cancelled while its candidates planned
+            self.dispatch_pending()
+            return
         etas: dict[str, float | Error] = {
             t: (o.result.eta_s if o.result is not None else
                 o.error or Error(code=ErrorCode.INTERNAL, message="no result"))
@@ -350,8 +355,10 @@ class TaskBook(Handover, TruckReports, Outcomes):
             self._publish_status(rec)
         self.release_versions()
 
-    def replan_crossing(self, touched: NDArray[np.bool_]) -> None:
-        """Plan again every unfinished leg whose route passes a ``touched`` cell."""
+    def replan_crossing(self, touched: NDArray[np.bool_]) -> list[str]:
+        """Plan again every unfinished leg whose route passes a ``touched`` cell; return the
+        trucks of those legs, by id."""
+        trucks: set[str] = set()
         for rec in self._tasks.values():
             if rec.status not in LIVE or rec.truck_id is None:
                 continue
@@ -362,6 +369,8 @@ class TaskBook(Handover, TruckReports, Outcomes):
                 on_it = truck.state is not None and truck.state.route_id == leg.route_id
                 start = self._truck_cell(truck) if on_it or i == 0 else rec.legs[i - 1].goal
                 self._plan_leg(leg, start)
+                trucks.add(truck.truck_id)
+        return sorted(trucks)
 
     def _truck_cell(self, truck: TruckRecord) -> Cell:
         terrain = self.terrains.current

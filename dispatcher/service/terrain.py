@@ -23,7 +23,7 @@ from numpy.typing import NDArray
 
 from dispatcher.errors import Unavailable, to_error
 from dispatcher.pool import PlannerPool
-from dispatcher.protocol import TerrainUpdate, decode
+from dispatcher.protocol import Error, TerrainUpdate, decode
 from dispatcher.route_cache import RouteCache
 from dispatcher.store import StoreError, TaskStore, terrain_digest
 from dispatcher.terrain_edit import TerrainEdit, apply_update
@@ -102,7 +102,10 @@ class TerrainWorker:
     the control thread as a :class:`Swap` (``post``).
 
     An update already applied (the same message: :func:`~dispatcher.store.terrain_digest`)
-    is not applied again. Errors are counted (``count(code)``), never raised.
+    is not applied again. Errors are counted (``count(code)``), never raised. What
+    became of an update that made no new version is told to ``told(update,
+    outcome, error)`` (``unchanged``, ``repeat``, or ``failed`` with the error), on
+    this worker's thread; a new version is told by the :class:`Swap`.
 
     Caveat: between one dispatcher logging an edit and another applying it (the
     bus's latency; at most ``poll_s`` if its message was lost) the second still
@@ -113,12 +116,14 @@ class TerrainWorker:
 
     def __init__(self, terrain: Terrain, pool: PlannerPool, store: TaskStore | None, *,
                  post: Callable[[Swap], None], count: Callable[[str], None],
+                 told: Callable[[TerrainUpdate, str, Error | None], None] | None = None,
                  poll_s: float = 1.0) -> None:
         self.latest = terrain  # the newest version computed (this worker's thread)
         self.pool = pool
         self.store = store
         self.post = post
         self.count = count
+        self.told = told or (lambda update, outcome, error: None)
         self.poll_s = poll_s
         self.seq = 0  # the last log entry applied
         self._applied: OrderedDict[str, None] = OrderedDict()  # digests, newest last
@@ -153,30 +158,37 @@ class TerrainWorker:
                 payload = b""
             if payload is None:
                 return
+            update: TerrainUpdate | None = None
             try:
-                for swap in self._apply(payload) if payload else self._catch_up():
+                update = decode(TerrainUpdate, payload) if payload else None
+                for swap in self._apply(update) if update else self._catch_up():
                     self.post(swap)
             except Exception as exc:
-                self.count(to_error(exc, context="terrain update").code.value)
+                error = to_error(exc, context="terrain update")
+                self.count(error.code.value)
+                if update is not None:
+                    self.told(update, "failed", error)
 
-    def _apply(self, payload: bytes) -> list[Swap]:
-        update = decode(TerrainUpdate, payload)
+    def _apply(self, update: TerrainUpdate) -> list[Swap]:
         digest = terrain_digest(update)
         swaps = self._catch_up()
         if digest in self._applied:
             self.count("repeat")
+            if not any(terrain_digest(s.update) == digest for s in swaps):
+                self.told(update, "repeat", None)  # (else its swap tells it: just caught up)
             return swaps
         for _ in range(self.RETRIES):
             edit = apply_update(self.latest, update)
             if not edit.changed.any():
                 self.count("unchanged")
+                self.told(update, "unchanged", None)
                 return swaps
             seq = (self.store.add_terrain_update(update, self.latest.version,
                                                  edit.terrain.version)
                    if self.store is not None else self.seq)
             if seq is None:  # another dispatcher's edits came first: those, then this one
                 swaps += self._catch_up()
-                if digest in self._applied:
+                if digest in self._applied:  # another logged it first: its swap tells it
                     return swaps
                 continue
             if seq > self.seq + 1:  # logged by another dispatcher after edits not seen yet

@@ -41,6 +41,7 @@ from pydantic import BaseModel, ValidationError
 
 from dispatcher.errors import DispatchError, to_error
 from dispatcher.metrics import DispatcherMetrics
+from dispatcher.points import cell_of_point
 from dispatcher.pool import ThreadPool
 from dispatcher.protocol import (
     Error,
@@ -69,7 +70,6 @@ from dispatcher.protocol.messages import (
 )
 from dispatcher.route_cache import RouteCache
 from dispatcher.service import Dispatcher
-from dispatcher.service.points import cell_of_point
 from dispatcher.site import builtin_site
 from dispatcher.terrain_edit import apply_update
 from dispatcher.transport import InMemoryBus

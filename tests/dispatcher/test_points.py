@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dispatcher.points import cell_of_point
 from dispatcher.protocol import Point
-from dispatcher.service.points import cell_of_point
 from dispatcher.site import Site, builtin_site
 from planner.errors import OutOfBounds, UnknownLocation
 from planner.terrain import Terrain

@@ -478,7 +478,7 @@ MakeRig = Callable[..., Rig]
 
 @pytest.fixture
 def make_rig() -> Iterator[MakeRig]:
-    """Factory: ``make_rig(dispatcher_id="d1", queue_bound=64, pool=None, net=None, site=SITE)``.
+    """Factory: ``make_rig(dispatcher_id="d1", queue_bound=64, pool=None, net=None, site=None)``.
 
     ``pool`` is a factory ``terrain -> PlannerPool`` (default ThreadPool with 2
     workers; ``HeldPool`` for one that holds jobs); ``net`` an existing session
@@ -488,7 +488,10 @@ def make_rig() -> Iterator[MakeRig]:
 
     def make(*, dispatcher_id: str = "d1", queue_bound: int = 64,
              pool: Callable[[Terrain], PlannerPool] | None = None,
-             net: InMemoryBus | None = None, site: Site = SITE, **kwargs: Any) -> Rig:
+             net: InMemoryBus | None = None, site: Site | None = None, **kwargs: Any) -> Rig:
+        # a terrain object of its own (the same version): distance fields another test's
+        # dispatcher built on the shared built-in object would answer its exact routes
+        site = site or dataclasses.replace(SITE, terrain=SITE.terrain.replace())
         bus = net.connect() if net is not None else InMemoryBus()
         client = bus.connect()
         rec = Recorder(client)
@@ -2066,3 +2069,153 @@ def test_a_restart_that_missed_the_haul_trip_ends_the_task_on_the_trucks_idle_re
         again.report("truck-1", "crusher", "idle")  # dumped: idle, empty, free
         assert again.rec.wait_status("t1", "done").truck_id == "truck-1"
         again.close()
+
+
+# =========================================================================== operator console
+def ask(rig: Rig, key: str, payload: dict[str, Any] | bytes = b"") -> list[Any]:
+    """A get whose every reply is decoded: an Error for an error reply, else the JSON."""
+    replies = rig.client.get(key, raw(payload), timeout_s=TIMEOUT)
+    assert replies and replies[-1].payload != b"Timeout", replies
+    return [json.loads(r.payload) if r.ok else decode(Error, r.payload) for r in replies]
+
+
+def cancel(rig: Rig, task_id: str, reason: str | None = None) -> TaskStatus | Error:
+    body: dict[str, Any] = {"task_id": task_id} | ({"reason": reason} if reason else {})
+    (got,) = ask(rig, KEYS.task_cancel(task_id), body)
+    return got if isinstance(got, Error) else TaskStatus.model_validate(got)
+
+
+def test_cancelling_a_task_under_way_stops_its_truck_and_frees_it(rig: Rig) -> None:
+    rig.alive("truck-1")
+    rig.report("truck-1", "park", "idle")
+    rig.put_task("t1", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    rig.rec.wait_route("t1.to_origin")
+    to_origin = route_cells(rig.rec.wait_route("t1.to_origin"))
+    at = to_origin[len(to_origin) // 2]
+    rig.report("truck-1", at, "to_origin", task_id="t1", route_id="t1.to_origin", revision=1)
+    rig.rec.wait_status("t1", "in_progress")
+    got = cancel(rig, "t1", "shovel-1 broke down")
+    assert isinstance(got, TaskStatus) and got.status == "failed" and got.error is not None
+    assert got.error.code == ErrorCode.CANCELLED and "shovel-1 broke down" in got.error.message
+    assert rig.rec.wait_status("t1", "failed") == got  # published as answered
+    stop = rig.rec.wait_route("t1.to_origin", revision=2, truck_id="truck-1")
+    assert stop.cancelled is True and stop.eta_s == 0.0 and stop.task_id == "t1"
+    assert route_cells(stop) == [at]  # where the truck last said it was
+    assert not [r for r in rig.rec.routes() if r.route_id == "t1.haul" and r.revision > 1]
+    # the truck is free at once: a new task for it is planned from where it stopped
+    rig.put_task("t2", "shovel-2", "dump-1", truck_id="truck-1")
+    assert rig.rec.wait_status("t2", "assigned").truck_id == "truck-1"
+    assert route_cells(rig.rec.wait_route("t2.to_origin"))[0] == at
+    # a finished task stands as it ended; an unknown one is unknown; a key that differs refused
+    again = cancel(rig, "t1")
+    assert isinstance(again, Error) and again.code == ErrorCode.CONFLICT
+    assert isinstance(cancel(rig, "nope"), Error)
+    assert cancel(rig, "nope").code == ErrorCode.UNKNOWN_TASK  # type: ignore[union-attr]
+    (odd,) = ask(rig, KEYS.task_cancel("t2"), {"task_id": "t1"})
+    assert isinstance(odd, Error) and odd.code == ErrorCode.BAD_REQUEST
+    (bad,) = ask(rig, KEYS.task_cancel("t2"), b"{not json")
+    assert isinstance(bad, Error) and bad.code == ErrorCode.BAD_REQUEST
+    assert rig.rec.states("t2")[-1] == "assigned"  # neither touched t2
+    m = rig.rec.wait_metrics(lambda m: m.requests.get("cancel:cancelled") == 1, "a cancel")
+    assert m.requests.get("cancel:conflict") == 1
+
+
+def test_cancelling_a_queued_task_takes_it_out_of_the_queue(rig: Rig) -> None:
+    rig.put_task("t1")  # unnamed, and no truck has reported: it waits for one
+    rig.rec.wait_status("t1", "accepted")
+    got = cancel(rig, "t1")
+    assert isinstance(got, TaskStatus) and got.error is not None
+    assert (got.status, got.error.code, got.truck_id) == ("failed", ErrorCode.CANCELLED, None)
+    rig.put_task("t2", truck_id="truck-2")  # a barrier task: the truck reports after it
+    rig.rec.wait_status("t2", "assigned")
+    rig.alive("truck-3")
+    rig.report("truck-3", "park", "idle")  # a free truck comes: t1 is not given to it
+    rig.put_task("t3", truck_id="truck-3")
+    assert rig.rec.wait_status("t3", "assigned").truck_id == "truck-3"
+    assert rig.rec.states("t1") == ["accepted", "failed"]
+    assert not [r for r in rig.rec.routes() if r.task_id == "t1"]
+
+
+def test_the_task_list_is_newest_first_filtered_and_bounded(rig: Rig) -> None:
+    rig.put_task("t1", truck_id="truck-1")
+    rig.put_task("t2", truck_id="truck-2")
+    rig.put_task("t3", truck_id="truck-99")  # unknown truck: failed
+    rig.rec.wait_status("t2", "assigned")
+    rig.rec.wait_status("t1", "assigned")
+    rig.rec.wait_status("t3", "failed")
+    (everything,) = ask(rig, KEYS.tasks_query())
+    assert everything["dispatcher_id"] == "d1" and not everything["truncated"]
+    assert [t["task_id"] for t in everything["tasks"]] == ["t3", "t2", "t1"]
+    assert [t["status"] for t in everything["tasks"]] == ["failed", "assigned", "assigned"]
+    assert everything["tasks"][1] == json.loads(encode(rig.rec.statuses("t2")[-1]))
+    (live,) = ask(rig, KEYS.tasks_query(), {"status": ["assigned"], "limit": 1})
+    assert [t["task_id"] for t in live["tasks"]] == ["t2"] and live["truncated"]
+    (bad,) = ask(rig, KEYS.tasks_query(), {"status": ["lost"]})
+    assert isinstance(bad, Error) and bad.code == ErrorCode.BAD_REQUEST
+
+
+def test_the_truck_list_shows_each_trucks_report_task_and_time_left(rig: Rig) -> None:
+    rig.alive("truck-1")
+    rig.report("truck-1", "park", "idle")
+    rig.put_task("t1", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    legs = [rig.rec.wait_route("t1.to_origin"), rig.rec.wait_route("t1.haul")]
+    at = route_cells(legs[0])[3]
+    rig.report("truck-1", at, "to_origin", task_id="t1", route_id="t1.to_origin", revision=1,
+               progress=0.25)
+    rig.rec.wait_status("t1", "in_progress")
+    (reply,) = ask(rig, KEYS.trucks_query())
+    trucks = {t["truck_id"]: t for t in reply["trucks"]}
+    assert sorted(trucks) == sorted(t.truck_id for t in SITE.fleet)
+    one = trucks["truck-1"]
+    x, y, z = SITE.terrain.world(*at)
+    assert (one["alive"], one["status"], one["task_id"], one["task_status"]) == (
+        True, "to_origin", "t1", "in_progress")
+    assert (one["x"], one["y"], one["z"]) == pytest.approx((x, y, z))
+    assert one["eta_s"] == pytest.approx(0.75 * legs[0].eta_s + legs[1].eta_s)
+    other = trucks["truck-2"]
+    assert (other["alive"], other.get("status"), other.get("task_id"), other.get("eta_s")) == (
+        False, None, None, None)
+
+
+def test_each_terrain_update_says_what_it_made_and_the_history_lists_them(rig: Rig) -> None:
+    applied_key = KEYS.terrain_applied("d1")
+
+    def applied(update_id: str) -> list[dict[str, Any]]:
+        return [json.loads(p) for k, p in rig.rec.puts
+                if k == applied_key and json.loads(p)["update_id"] == update_id]
+
+    rig.put_task("t1", "crusher", "shovel-1", truck_id="truck-1")
+    rig.rec.wait_status("t1", "assigned")
+    haul = route_cells(rig.rec.wait_route("t1.haul"))
+    slide = block("slide", block_across(haul))
+    rig.update_terrain(slide)
+    (told,) = rig.rec.wait(lambda: applied("slide"), "the slide's outcome")
+    after = edited(slide)
+    assert told["outcome"] == "applied" and told["rerouted"] == ["truck-1"]
+    assert (told["version_before"], told["version_after"]) == (SITE.terrain.version,
+                                                               after.version)
+    assert told["changed_cells"] == 9
+    far = block("far", (2, 2, 3, 3))
+    rig.update_terrain(far)
+    (told_far,) = rig.rec.wait(lambda: applied("far"), "the far block's outcome")
+    assert told_far["outcome"] == "applied" and told_far.get("rerouted", []) == []
+    rig.update_terrain(far)  # the same message again
+    rig.update_terrain(block("again", (2, 2, 3, 3)))  # another id, but changes nothing
+    off = block("off", (SITE.terrain.cols + 1, 0, SITE.terrain.cols + 5, 3))  # wholly off
+    rig.update_terrain(off)
+    outcomes = rig.rec.wait(lambda: (len(applied("far")) == 2 and applied("again")
+                                     and applied("off")) and
+                            (applied("far")[1], applied("again")[0], applied("off")[0]),
+                            "the outcomes of a repeat, a no-op and a bad update")
+    assert [o["outcome"] for o in outcomes] == ["repeat", "unchanged", "failed"]
+    assert outcomes[2]["error"]["code"] == "out_of_bounds"
+    assert outcomes[0]["version_after"] == edited(far, after).version
+    (history,) = ask(rig, KEYS.terrain_history())
+    assert history["base_version"] == SITE.terrain.version
+    assert history["current_version"] == edited(far, after).version
+    assert [(e["seq"], e["update"]["update_id"], e["version_before"]) for e in
+            history["entries"]] == [(1, "slide", SITE.terrain.version), (2, "far", after.version)]
+    assert history["entries"][0]["update"] == TerrainUpdate.model_validate(slide).model_dump(
+        mode="json", exclude_none=True)
