@@ -15,7 +15,12 @@ Usage::
                     [--out DIR]
     pitdispatch dashboard [--connect EP] [--connect-timeout S] [--zenoh-config F] [--port N]
                           [--site S]
+    pitdispatch dashboard --replay FILE [--speed N] [--loop] [--port N] [--site S]
     pitdispatch demo [--listen EP] [--port N] [--metrics-port P] [--speedup N] [--out DIR]
+    pitdispatch record --out FILE [--force] [--max-mb MB] [--duration S] [--site S]
+                       [--prefix P] [--connect EP] [--connect-timeout S] [--zenoh-config F]
+    pitdispatch replay FILE [--speed N] [--loop] [--connect EP] [--connect-timeout S]
+                       [--zenoh-config F]
 
 ``pitdispatch COMMAND --help`` lists every option with its default.
 
@@ -49,8 +54,9 @@ map, blocked, no route, search budget).
 
 Exit status:
 
-- 0: done; ``serve``, ``dashboard`` and ``demo`` stopped by SIGINT or SIGTERM
-  (also while waiting for their router); ``sim`` stopped by one, its report
+- 0: done; ``serve``, ``dashboard``, ``demo``, ``record`` and ``replay`` stopped by
+  SIGINT or SIGTERM (also while waiting for their router); ``record`` stopped by
+  ``--duration`` or ``--max-mb`` (it says which); ``sim`` stopped by one, its report
   covering the shift so far (``run.stopped``).
   With ``--pairs``, 0 once every pair has its line, including pairs that
   failed (their failure is in their line, not in the status);
@@ -63,9 +69,9 @@ Exit status:
   that did not accept the session within ``--connect-timeout`` or a port in
   use (the same command can work later); ``bad_request`` for everything the
   user can fix in the arguments or files: an option or truck value, a terrain,
-  site, settings, Zenoh config or pairs file. The planner's own ``bad_terrain``
-  and ``budget_exceeded`` print as ``bad_request`` and ``timeout``, as the
-  dispatcher sends them. :mod:`dispatcher.cli.output` holds the map;
+  site, settings, Zenoh config, pairs or recording file. The planner's own
+  ``bad_terrain`` and ``budget_exceeded`` print as ``bad_request`` and
+  ``timeout``, as the dispatcher sends them. :mod:`dispatcher.cli.output` holds the map;
 - 2: a usage error (argparse), with the usage on stderr.
 
 Any other exception is a bug and propagates with its traceback.
@@ -87,7 +93,19 @@ import argparse
 import logging
 from collections.abc import Callable, Sequence
 
-from dispatcher.cli import dashboard, demo, matrix, plan, serve, sim
+from dispatcher.cli import (
+    credentials,
+    dashboard,
+    demo,
+    matrix,
+    plan,
+    record,
+    serve,
+    sim,
+    task,
+    terrain,
+    trucks,
+)
 from dispatcher.cli.args import Subparsers, add_verbose
 from dispatcher.cli.output import PROG, error_of, fail, setup_logging
 from dispatcher.errors import DispatchError
@@ -99,7 +117,8 @@ __all__ = ["SUBCOMMANDS", "build_parser", "main"]
 logger = logging.getLogger(__name__)
 
 SUBCOMMANDS: tuple[Callable[[Subparsers], None], ...] = (
-    plan.add, matrix.add, serve.add, sim.add, dashboard.add, demo.add)
+    plan.add, matrix.add, serve.add, sim.add, dashboard.add, demo.add, record.add, task.add,
+    terrain.add, trucks.add, credentials.add)
 """Each adds one subcommand, in the order ``--help`` lists them."""
 
 _FAILURES = (PlannerError, DispatchError, SiteError)

@@ -38,6 +38,7 @@ from types import TracebackType
 from typing import Any
 
 import uvicorn
+from fastapi import FastAPI
 from starlette.applications import Starlette
 from starlette.requests import Request
 from starlette.responses import (
@@ -50,6 +51,9 @@ from starlette.responses import (
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
+from dispatcher.client import ConsoleClient
+from dispatcher.credentials import Credentials
+from dispatcher.dashboard.api import BodyLimit, create_api
 from dispatcher.dashboard.state import DashboardState, TerrainInfo
 from dispatcher.dashboard.terrain_view import TerrainView
 from dispatcher.protocol import Keys
@@ -85,7 +89,8 @@ class _Control:
 
 def create_app(state: DashboardState, terrain_png: Callable[[str | None], bytes | None],
                *, push_s: float = 0.5,
-               heartbeat_s: float = 15.0, control: _Control | None = None) -> Starlette:
+               heartbeat_s: float = 15.0, control: _Control | None = None,
+               api: FastAPI | None = None) -> Starlette:
     """The Starlette app of the dashboard over ``state``.
 
     Parameters
@@ -104,6 +109,9 @@ def create_app(state: DashboardState, terrain_png: Callable[[str | None], bytes 
     control
         Shared closing flag and stream counter (made here when None); a
         :class:`Dashboard` passes its own.
+    api
+        The HTTP API (:func:`dispatcher.dashboard.api.create_api`), mounted at
+        ``/api/v1`` with its schema at ``/openapi.json``; None: no API.
     """
     ctl = control or _Control()
     app_control = ctl
@@ -169,14 +177,22 @@ def create_app(state: DashboardState, terrain_png: Callable[[str | None], bytes 
 
         return StreamingResponse(stream(), media_type="text/event-stream", headers=_SSE_HEADERS)
 
-    app = Starlette(routes=[
+    routes = [
         Route("/", index),
         Route("/events", events),
         Route("/api/state", api_state),
         Route("/terrain.png", terrain),
         Route("/healthz", healthz),
         Mount("/static", app=StaticFiles(directory=STATIC_DIR), name="static"),
-    ])
+    ]
+    if api is not None:
+        schema = {**api.openapi(), "servers": [{"url": "/api/v1"}]}
+
+        async def openapi(request: Request) -> Response:
+            return JSONResponse(schema)
+
+        routes += [Route("/openapi.json", openapi), Mount("/api/v1", app=BodyLimit(api))]
+    app = Starlette(routes=routes)
     app.state.control = app_control
     return app
 
@@ -201,6 +217,9 @@ class Dashboard:
 
     close_bus
         Close ``bus`` in :meth:`close` too (for a session made just for the dashboard).
+    credentials, api
+        The HTTP API (``api``: served at ``/api/v1``, :mod:`dispatcher.dashboard.api`) and
+        who may use it (None: anyone may read, nobody may act).
     start_timeout_s
         How long the constructor waits for uvicorn to serve.
 
@@ -231,7 +250,8 @@ class Dashboard:
     def __init__(self, bus: Bus, keys: Keys, site: Any | None = None, *,
                  host: str = "127.0.0.1", port: int = 8050, push_s: float = 0.5,
                  sample_s: float = 1.0, history_s: float = 600.0, close_bus: bool = False,
-                 start_timeout_s: float = 10.0) -> None:
+                 start_timeout_s: float = 10.0, credentials: Credentials | None = None,
+                 api: bool = True) -> None:
         if not (push_s > 0 and sample_s > 0):
             raise ValueError("push_s and sample_s must be > 0")
         terrain = getattr(site, "terrain", None)
@@ -239,7 +259,10 @@ class Dashboard:
         self.state = DashboardState(keys, info, history_s=history_s, sample_s=sample_s)
         self.map = TerrainView(terrain, self.state) if terrain is not None else None
         self._control = _Control()
-        self.app = create_app(self.state, self._picture, push_s=push_s, control=self._control)
+        console = (create_api(ConsoleClient(bus, keys, sender="dashboard"), site, credentials)
+                   if api else None)
+        self.app = create_app(self.state, self._picture, push_s=push_s, control=self._control,
+                              api=console)
         self.sample_s = float(sample_s)
         self._bus = bus
         self._close_bus = close_bus
@@ -336,7 +359,8 @@ class Dashboard:
 def run_dashboard(bus: Bus, keys: Keys, site: Any | None, host: str, port: int,
                   stop_event: threading.Event, *,
                   on_ready: Callable[[Dashboard], None] | None = None,
-                  push_s: float = 0.5) -> None:
+                  push_s: float = 0.5, credentials: Credentials | None = None,
+                  api: bool = True) -> None:
     """Serve the dashboard for ``site`` on ``host:port`` until ``stop_event`` is set.
 
     Blocks the calling thread (any thread: no signal handlers are installed).
@@ -350,7 +374,8 @@ def run_dashboard(bus: Bus, keys: Keys, site: Any | None, host: str, port: int,
     ConnectionError
         If ``host:port`` cannot be bound (nothing is left running).
     """
-    with Dashboard(bus, keys, site, host=host, port=port, push_s=push_s) as dash:
+    with Dashboard(bus, keys, site, host=host, port=port, push_s=push_s,
+                   credentials=credentials, api=api) as dash:
         if on_ready is not None:
             on_ready(dash)
         stop_event.wait()
