@@ -7,7 +7,10 @@
     hauling: "#ff5a4e", dumping: "#c28a5c", offline: "#222222", unknown: "#d0d0d0",
   };
   const $ = (id) => document.getElementById(id);
-  const D = window.__dash = { snap: null, hist: [], routes: {}, events: 0, connected: false };
+  // hooks: the console (console.js) paints on the map (draw: f(ctx, geometry), under the routes)
+  // and follows the snapshots (state: f(snap), after each render)
+  const D = window.__dash = { snap: null, hist: [], routes: {}, events: 0, connected: false,
+    hooks: { draw: [], state: [] } };
 
   // -- formatting ---------------------------------------------------------------------
   const fmtNum = (v, d = 1) => (v === null || v === undefined || !isFinite(v)) ? "–" : Number(v).toFixed(d);
@@ -32,6 +35,7 @@
     (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" }[c]));
   // a long id keeps its end (where ids differ: "…05-00013"); the whole id is the tooltip
   const shortId = (id) => (id && id.length > 12 ? "…" + id.slice(-9) : id);
+  D.fmt = { esc, eta: fmtEta };  // for console.js
 
   function setTile(id, text, value, sub, cls, title) {
     const el = $(id);
@@ -56,8 +60,14 @@
       w, h,
       px: (x) => (x - xmin) / (xmax - xmin) * w,
       py: (y) => (ymax - y) / (ymax - ymin) * h,
+      // back from canvas pixels (CSS px from the canvas's top left) to world metres
+      wx: (X) => xmin + X / w * (xmax - xmin),
+      wy: (Y) => ymax - Y / h * (ymax - ymin),
+      mPerPx: (xmax - xmin) / w,
     };
   }
+  D.geometry = mapGeometry;
+  D.redraw = () => { if (D.snap) drawMap(); };
 
   function drawMap() {
     const g = mapGeometry();
@@ -75,6 +85,7 @@
     ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
     ctx.clearRect(0, 0, g.w, g.h);
     const snap = D.snap;
+    for (const paint of D.hooks.draw) paint(ctx, g);
     // locations
     ctx.font = "11px DejaVu Sans, sans-serif";
     for (const [name, [x, y]] of Object.entries(snap.terrain.locations || {})) {
@@ -118,6 +129,9 @@
   }
   img.addEventListener("load", drawMap);
   window.addEventListener("resize", () => { drawMap(); resizeCharts(); });
+  // the console below the map can change height (a login form shown, closures listed): the
+  // picture is resized then with no window resize, and the canvas must follow it
+  if (window.ResizeObserver) new ResizeObserver(() => D.redraw()).observe(img);
 
   function drawLegend() {
     $("legend").innerHTML = Object.entries(STATUS_COLOURS).map(([s, c]) =>
@@ -283,13 +297,33 @@
     }).join("");
   }
 
+  // the task rows are patched cell by cell, not rewritten: a cancel button under the pointer
+  // must survive the next state event (the age column changes every second)
   function renderTasks(s) {
     const counts = s.task_counts, total = Object.values(counts).reduce((a, b) => a + b, 0);
     $("taskcount").textContent = `(${total} known; active first)`;
-    $("tasks").tBodies[0].innerHTML = s.tasks.map((t) =>
-      `<tr class="st-${esc(t.status)}"><td class="id" title="${esc(t.task_id)}">${esc(shortId(t.task_id))}</td><td>${esc(t.status)}</td><td>${esc(t.truck_id || "–")}</td>` +
-      `<td class="num">${fmtEta(t.eta_s)}</td><td class="num">${fmtAge(s.now, t.updated_at)}</td>` +
-      `<td title="${esc(t.error ? t.error.message : "")}">${esc(t.error ? t.error.code : "")}</td></tr>`).join("");
+    const body = $("tasks").tBodies[0];
+    s.tasks.forEach((t, i) => {
+      const active = t.status !== "done" && t.status !== "failed";
+      const cells = [
+        ["id", t.task_id, esc(shortId(t.task_id))], ["", "", esc(t.status)], ["", "", esc(t.truck_id || "–")],
+        ["num", "", fmtEta(t.eta_s)], ["num", "", fmtAge(s.now, t.updated_at)],
+        // a finished task's error code, or an active task's cancel button (console.js acts on it)
+        active ? ["act", "", `<button type="button" class="cancel" data-task="${esc(t.task_id)}" title="cancel task ${esc(t.task_id)}">cancel</button>`]
+          : ["", t.error ? t.error.message : "", esc(t.error ? t.error.code : "")],
+      ];
+      let row = body.rows[i];
+      if (!row) { row = body.insertRow(); for (let k = 0; k < cells.length; k++) row.insertCell(); }
+      row.className = "st-" + t.status;
+      row.dataset.task = t.task_id;
+      cells.forEach(([cls, title, html], k) => {  // title: a DOM property, so not escaped
+        const td = row.cells[k];
+        if (td.className !== cls) td.className = cls;
+        if (td.title !== title) td.title = title;
+        if (td._html !== html) { td.innerHTML = html; td._html = html; }
+      });
+    });
+    while (body.rows.length > s.tasks.length) body.deleteRow(-1);
   }
 
   // -- the stream --------------------------------------------------------------------------
@@ -298,7 +332,10 @@
     const conn = $("conn");
     es.onopen = () => { D.connected = true; D.hist = []; conn.textContent = "live"; conn.className = "pill pill-ok"; };
     es.onerror = () => { D.connected = false; conn.textContent = "reconnecting"; conn.className = "pill pill-bad"; };
-    es.addEventListener("state", (e) => { D.snap = JSON.parse(e.data); D.events++; render(); });
+    es.addEventListener("state", (e) => {
+      D.snap = JSON.parse(e.data); D.events++; render();
+      for (const follow of D.hooks.state) follow(D.snap);
+    });
     es.addEventListener("history", (e) => {
       const pts = JSON.parse(e.data);
       const last = D.hist.length ? D.hist[D.hist.length - 1].seq : 0;
