@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # an editable install is being made, on every install (the filter matches that text only)
 QUIET_EDITABLE := PYTHONWARNINGS='ignore:Editable installation'
 
-.PHONY: demo test lint bench bench-dispatcher bench-sim bench-memory bench-reliability paper clean
+.PHONY: demo demo-secure test lint bench bench-dispatcher bench-sim bench-memory bench-reliability paper clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -19,6 +19,9 @@ $(STAMP): $(BIN)/python pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/pitdispatch demo
+
+demo-secure: $(STAMP)
+	$(BIN)/pitdispatch demo --secure
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -n 2 -q

@@ -8,16 +8,29 @@
 #                 e.g. router.pit.example,10.20.0.5 (the first is also its CN)
 #   CLIENT_CN     one certificate per client; the CN is the identity the router's access
 #                 control matches: dispatcher-1, truck-7, dashboard, operator, ...
+#                 @FILE reads CNs from FILE, one a line: the identities `pitdispatch acl
+#                 --names FILE` writes for a site (one certificate per truck of its fleet)
 #
 # Writes ca.pem + ca.key (keep ca.key offline), router.pem + router.key, and CN.pem + CN.key
 # for each client. EC P-256 keys, valid 825 days. Needs openssl.
 set -euo pipefail
 if [ $# -lt 2 ]; then
-    sed -n '3,13p' "$0" >&2
+    sed -n '3,15p' "$0" >&2
     exit 2
 fi
 dir=$1 names=$2
 shift 2
+cns=()
+for arg in "$@"; do
+    if [[ $arg == @* ]]; then
+        while IFS= read -r line || [ -n "$line" ]; do
+            [ -n "$line" ] && cns+=("$line")
+        done < "${arg#@}"
+    else
+        cns+=("$arg")
+    fi
+done
+set -- "${cns[@]}"
 mkdir -p "$dir"
 cd "$dir"
 umask 077
@@ -49,6 +62,7 @@ subjectAltName=${san%,}
 extendedKeyUsage=serverAuth"
 
 for cn in "$@"; do
+    [[ $cn =~ ^[A-Za-z0-9][A-Za-z0-9_.:-]*$ ]] || { echo "not an identity: '$cn'" >&2; exit 2; }
     sign "$cn" "$cn" "basicConstraints=CA:FALSE
 extendedKeyUsage=clientAuth"
 done

@@ -94,6 +94,7 @@ import logging
 from collections.abc import Callable, Sequence
 
 from dispatcher.cli import (
+    acl,
     credentials,
     dashboard,
     demo,
@@ -118,7 +119,7 @@ logger = logging.getLogger(__name__)
 
 SUBCOMMANDS: tuple[Callable[[Subparsers], None], ...] = (
     plan.add, matrix.add, serve.add, sim.add, dashboard.add, demo.add, record.add, task.add,
-    terrain.add, trucks.add, credentials.add)
+    terrain.add, trucks.add, credentials.add, acl.add)
 """Each adds one subcommand, in the order ``--help`` lists them."""
 
 _FAILURES = (PlannerError, DispatchError, SiteError)

@@ -44,6 +44,10 @@ def add(subparsers: Subparsers) -> None:
                    help="dispatcher Prometheus /metrics port (default %(default)s)")
     p.add_argument("--workers", type=int, default=setting_default("workers"), metavar="N",
                    help=workers_help(setting_default("workers")))
+    p.add_argument("--secure", action="store_true",
+                   help="TLS with client certificates and deny-by-default access control, "
+                        "certificates made on the fly (openssl), the dashboard behind a "
+                        "login (default: plain TCP, open)")
     add_shift_args(p, speedup=20.0)
     add_verbose(p)
     p.set_defaults(handler=_cmd_demo)
@@ -57,7 +61,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                        dashboard_port=None if args.no_dashboard else args.port,
                        workers=args.workers, speedup=args.speedup, hours=args.hours,
                        trucks=args.trucks, seed=args.seed,
-                       out=Path(args.out) if args.out else None)
+                       out=Path(args.out) if args.out else None, secure=args.secure)
     try:
         with stop_on_signals() as stop:
             report = run_demo(opts, stop, out)

@@ -92,3 +92,59 @@ def test_demo_runs_router_dispatcher_fleet_and_dashboard_until_sigint(
         row["tonnes"] for row in report["trucks"].values())
     assert all(row["tonnes"] == row["trips"] * payload_t[tid]
                for tid, row in report["trucks"].items())
+
+
+def test_secure_demo_runs_over_mtls_with_access_control_and_a_login(
+        tmp_path: Path, free_port: Callable[[], int], cli_process: Callable[..., object]) -> None:
+    """``demo --secure``: the router speaks TLS with client certificates only, the fleet
+    drives under the generated access control, and the dashboard's API needs the login
+    the demo prints."""
+    import re
+
+    import httpx
+    import pytest
+
+    router, metrics, dashboard = free_port(), free_port(), free_port()
+    demo = cli_process(["demo", "--secure", "--listen", f"tcp/127.0.0.1:{router}",
+                        "--metrics-port", str(metrics), "--port", str(dashboard),
+                        "--speedup", "200", "--hours", "3"], tmp_path / "demo.stderr")
+    try:
+        assert demo.wait_line("Ctrl-C", START_S), (demo.lines, demo.stderr())  # type: ignore[attr-defined]
+        text = "\n".join(demo.lines)  # type: ignore[attr-defined]
+        endpoint = f"tls/127.0.0.1:{router}"
+        assert f"router      {endpoint}" in text and "deny by default" in text
+        config = re.search(r"--zenoh-config (\S+)\)", text)
+        password = re.search(r"password (\S+)\)", text)
+        assert config and password, text
+        with pytest.raises(ConnectionError):  # plain TCP: nobody listens for it
+            ZenohBus(client_config([f"tcp/127.0.0.1:{router}"]))
+        with pytest.raises(ConnectionError):  # TLS without a certificate of the site's CA
+            ZenohBus(client_config([endpoint]))
+        moved = threading.Event()
+        positions: dict[str, set[tuple[float, float]]] = {}
+
+        def on_state(_key: str, payload: bytes) -> None:
+            s = decode(TruckState, payload)
+            positions.setdefault(s.truck_id, set()).add((s.x, s.y))
+            if len(positions[s.truck_id]) >= 3:
+                moved.set()
+
+        keys = Keys("mine", "demo")
+        with ZenohBus(client_config([endpoint]), base_file=config.group(1)) as bus:  # a dashboard
+            bus.subscribe(keys.truck_states_all(), on_state)
+            assert moved.wait(WAIT_S), positions
+        url = f"http://127.0.0.1:{dashboard}"
+        with httpx.Client(base_url=url, timeout=WAIT_S) as http:
+            assert http.get("/api/v1/trucks").status_code == 401
+            login = http.post("/api/v1/session", json={"name": "operator",
+                                                       "password": password.group(1)})
+            assert login.status_code == 200, login.text
+            trucks = http.get("/api/v1/trucks").json()
+            assert {t["truck_id"] for t in trucks} == {t.truck_id for t in
+                                                       builtin_site("demo").fleet}
+            assert any(t.get("task_id") for t in trucks)  # the fleet works, under the ACL
+    finally:
+        rc = demo.stop(sig=signal.SIGINT)  # type: ignore[attr-defined]
+    log = (tmp_path / "demo.stderr").read_text()
+    assert rc == 0, log
+    assert password.group(1) not in log  # printed once, on stdout; never logged

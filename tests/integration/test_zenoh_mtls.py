@@ -212,13 +212,8 @@ def test_a_truck_cannot_forge_routes_or_answer_route_requests(
 
     fake: list[Any] = []
     truck.queryable(KEYS.plan(), fake.append)  # denied: a truck posing as the dispatcher
-    probe = "mine/demo/trucks/truck-1/probe"
-    truck.queryable(probe, lambda q: q.reply(probe, b"here"))  # allowed, declared after
-    for _ in range(50):  # once the probe answers, the router has taken both declarations
-        if any(r.ok for r in operator.get(probe, b"", timeout_s=1.0)):
-            break
-    else:
-        pytest.fail("the truck's probe queryable never answered")
+    truck.put(KEYS.truck_state("truck-1"), encode(state))  # allowed, after the declaration
+    assert seen.wait(KEYS.truck_state("truck-1"))  # ... so the router has seen both
     replies = operator.get(KEYS.plan(), request("mtls-2"), timeout_s=GET_S)
     assert [r.ok for r in replies] == [True], replies
     assert decode(Route, replies[0].payload).request_id == "mtls-2"
@@ -229,15 +224,22 @@ def test_a_dashboard_only_listens_and_an_operator_puts_tasks(
         session: Callable[[str], ZenohBus]) -> None:
     observer, dashboard, operator = (session("dispatcher-2"), session("dashboard"),
                                      session("operator"))
-    seen = Seen(observer, KEYS.tasks_all(), "probe/dashboard", "probe/operator")
-    seen.settle(dashboard, "probe/dashboard")
-    seen.settle(operator, "probe/operator")
-    seen.keys.clear()
+    seen = Seen(observer, KEYS.tasks_all())
+    probe = f"{KEYS.root}/query/probe"  # a read query a dashboard may ask
+    asked: list[str] = []
+    observer.queryable(probe, lambda q: (asked.append(q.key), q.reply(q.key, b"{}")))
+    for _ in range(50):
+        if any(r.ok for r in dashboard.get(probe, b"", timeout_s=1.0)):
+            break
+    else:
+        pytest.fail("the dashboard's read query never got through")
+    seen.settle(operator, KEYS.task("t-op-0"))
     task = HaulTask(task_id="t-dash", origin=Point(location="shovel-1"),
                     destination=Point(location="crusher"), truck_id="truck-1")
+    asked.clear()
     dashboard.put(KEYS.task("t-dash"), encode(task))  # denied
-    dashboard.put("probe/dashboard", b"{}")
-    assert seen.wait("probe/dashboard")
+    assert any(r.ok for r in dashboard.get(probe, b"", timeout_s=GET_S))  # allowed, after it
+    assert asked == [probe]
     operator.put(KEYS.task("t-op"), encode(task.model_copy(update={"task_id": "t-op"})))
     assert seen.wait(KEYS.task("t-op"))
     assert KEYS.task("t-dash") not in seen.keys
