@@ -43,7 +43,6 @@ from numpy.typing import NDArray
 
 from planner import kernels, landmark_kernels
 from planner.errors import (
-    BudgetExceeded,
     GoalBlocked,
     InvalidOptions,
     StartBlocked,
@@ -55,6 +54,7 @@ from planner.search import (
     PlanOptions,
     PlanResult,
     Point,
+    check_status,
     path_metrics,
     resolve_point,
     route_arrays,
@@ -184,15 +184,7 @@ def plan_with_landmarks(terrain: Terrain, start: Point, goal: Point,
             graph.cell_y, s, g, 1.0 / profile.rolling_resistance, 1.0 / graph.grade_limit,
             graph.connectivity == 8, lm, lm_goal, 0.0, options.max_expansions or _NO_LIMIT,
             options.max_time_s or 0.0)
-    if status in (kernels.OUT_OF_EXPANSIONS, kernels.OUT_OF_TIME):
-        reason = "expansions" if status == kernels.OUT_OF_EXPANSIONS else "time"
-        limit = (f"{max_expansions} expansions" if reason == "expansions"
-                 else f"{max_time_s:g} s")
-        raise BudgetExceeded(f"search stopped at its budget of {limit} after {expanded} "
-                             f"expansions, before reaching the goal", reason=reason,
-                             nodes_expanded=int(expanded))
-    if status != kernels.FOUND:  # pragma: no cover - components make this unreachable
-        raise Unreachable(f"no route from {s_cell} to {g_cell}", field="goal")
+    check_status(status, expanded, s_cell, g_cell, max_expansions, max_time_s)
     cells, world = route_arrays(terrain, graph, path)
     length, _, eta, max_grade = path_metrics(terrain, cells, profile)
     return PlanResult(

@@ -324,15 +324,7 @@ def plan(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile | 
             f"no route from {s_cell} to {g_cell} with {options.connectivity} moves, grades up "
             f"to {profile.grade_limit * 100:g} % and the current obstacles", field="goal")
     status, cost, expanded, path = _run(graph, s, g, profile, options)
-    if status in (kernels.OUT_OF_EXPANSIONS, kernels.OUT_OF_TIME):
-        reason = "expansions" if status == kernels.OUT_OF_EXPANSIONS else "time"
-        limit = (f"{options.max_expansions} expansions" if reason == "expansions"
-                 else f"{options.max_time_s:g} s")
-        raise BudgetExceeded(f"search stopped at its budget of {limit} after {expanded} "
-                             f"expansions, before reaching the goal", reason=reason,
-                             nodes_expanded=int(expanded))
-    if status != kernels.FOUND:  # pragma: no cover - components make this unreachable
-        raise Unreachable(f"no route from {s_cell} to {g_cell}", field="goal")
+    check_status(status, expanded, s_cell, g_cell, options.max_expansions, options.max_time_s)
     cells, world = route_arrays(terrain, graph, path)
     length, _, eta, max_grade = path_metrics(terrain, cells, profile)
     return PlanResult(
@@ -342,6 +334,27 @@ def plan(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile | 
         optimal=options.proves_optimum, alpha=options.effective_alpha,
         heuristic=options.effective_heuristic, terrain_version=terrain.version,
         profile=profile.name)
+
+
+def check_status(status: int, expanded: int, s_cell: Cell, g_cell: Cell,
+                 max_expansions: int | None, max_time_s: float | None) -> None:
+    """Raise what a kernel's ``status`` means when it is not ``FOUND``.
+
+    Raises
+    ------
+    BudgetExceeded
+        The search stopped at ``max_expansions`` or ``max_time_s``.
+    Unreachable
+        It ran out of nodes (the components check makes this unreachable in practice).
+    """
+    if status in (kernels.OUT_OF_EXPANSIONS, kernels.OUT_OF_TIME):
+        reason = "expansions" if status == kernels.OUT_OF_EXPANSIONS else "time"
+        limit = f"{max_expansions} expansions" if reason == "expansions" else f"{max_time_s:g} s"
+        raise BudgetExceeded(f"search stopped at its budget of {limit} after {expanded} "
+                             f"expansions, before reaching the goal", reason=reason,
+                             nodes_expanded=int(expanded))
+    if status != kernels.FOUND:  # pragma: no cover - components make this unreachable
+        raise Unreachable(f"no route from {s_cell} to {g_cell}", field="goal")
 
 
 def _run(graph: MoveGraph, s: int, g: int, profile: VehicleProfile,
