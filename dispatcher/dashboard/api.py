@@ -15,7 +15,10 @@ Mounted at ``/api/v1`` (its schema at ``/openapi.json``)::
     DELETE /api/v1/session                     anyone     log out
 
 Who: ``Authorization: Bearer <token>`` or the session cookie a login sets,
-checked against the credentials file (:mod:`dispatcher.credentials`). Without
+checked against the credentials file (:mod:`dispatcher.credentials`) by an
+:class:`Auth`, which the dashboard shares with its own routes: with a
+credentials file, its live view (``/events``, ``/api/state``,
+``/terrain.png``) needs the same login or token, any role. Without
 a credentials file every request is an anonymous viewer: reads work, actions
 are refused (403), so a dashboard started without one stays read-only. With
 one, a request without valid credentials gets 401 and one without the role
@@ -53,6 +56,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import HTTPConnection
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from dispatcher.client import ConsoleClient, Edit
@@ -78,7 +82,8 @@ from dispatcher.protocol import (
 from dispatcher.protocol.messages import Id, PayloadT
 from planner.errors import PlannerError
 
-__all__ = ["HTTP_STATUS", "MAX_BODY", "SESSION_COOKIE", "create_api"]
+__all__ = ["HTTP_STATUS", "MAX_BODY", "SESSION_COOKIE", "Auth", "Sessions", "create_api",
+           "error_response"]
 
 MAX_BODY = 64 * 1024
 """Bytes of a request body, at most."""
@@ -109,7 +114,8 @@ class ApiError(Exception):
         self.status = status or HTTP_STATUS.get(code, 400)
 
 
-def _error_response(error: Error, status: int) -> JSONResponse:
+def error_response(error: Error, status: int) -> JSONResponse:
+    """``error`` as the JSON body of an HTTP ``status`` answer (never cached)."""
     return JSONResponse(error.model_dump(mode="json", exclude_none=True), status_code=status,
                         headers={"Cache-Control": "no-store"})
 
@@ -229,6 +235,53 @@ class Sessions:
             self._by_id.pop(sid or "", None)
 
 
+# -- who a request is -----------------------------------------------------------------------
+class Auth:
+    """Who a request is: a bearer token or a login's session cookie, against ``credentials``.
+
+    Made once per dashboard and shared by the API (which logs in, out, and checks roles)
+    and the dashboard's own routes (which only ask :meth:`identify`), so one login opens
+    both. Without a credentials file every request is an anonymous viewer.
+    """
+
+    def __init__(self, credentials: Credentials | None, sessions: Sessions | None = None) -> None:
+        self.credentials = credentials
+        self.sessions = sessions if sessions is not None else Sessions()
+
+    def who(self, request: HTTPConnection) -> tuple[Identity, _Session | None]:
+        """The request's identity and its session (None for a token or an anonymous viewer).
+
+        Raises
+        ------
+        ApiError
+            ``unauthorized``: a malformed Authorization header, an unknown token, or (with
+            a credentials file) neither a token nor a live session.
+        """
+        auth = request.headers.get("authorization")
+        if auth is not None:
+            scheme, _, token = auth.partition(" ")
+            if scheme.lower() != "bearer" or not token.strip():
+                raise ApiError(ErrorCode.UNAUTHORIZED, "Authorization must be 'Bearer <token>'")
+            identity = self.credentials.token(token.strip()) if self.credentials else None
+            if identity is None:
+                raise ApiError(ErrorCode.UNAUTHORIZED, "unknown token")
+            return identity, None
+        s = self.sessions.get(request.cookies.get(SESSION_COOKIE))
+        if s is not None:
+            return s.identity, s
+        if self.credentials is None:
+            return Identity("anonymous", "viewer", "anonymous"), None
+        raise ApiError(ErrorCode.UNAUTHORIZED, "log in (POST /api/v1/session) or send "
+                                               "'Authorization: Bearer <token>'")
+
+    def identify(self, request: HTTPConnection) -> Identity | None:
+        """The request's identity, or None where :meth:`who` would refuse it."""
+        try:
+            return self.who(request)[0]
+        except ApiError:
+            return None
+
+
 # -- the body limit -------------------------------------------------------------------------
 class BodyLimit:
     """ASGI middleware: a body past ``limit`` bytes is refused 413 before it is read whole."""
@@ -242,7 +295,7 @@ class BodyLimit:
             await self.app(scope, receive, send)
             return
         declared = dict(scope.get("headers") or []).get(b"content-length")
-        too_big = _error_response(Error(code=ErrorCode.BAD_REQUEST, message=(
+        too_big = error_response(Error(code=ErrorCode.BAD_REQUEST, message=(
             f"the request body is larger than {self.limit} bytes")), 413)
         if declared is not None and (not declared.isdigit() or int(declared) > self.limit):
             await too_big(scope, receive, send)
@@ -270,14 +323,20 @@ class _TooBig(Exception):
 
 # -- the app --------------------------------------------------------------------------------
 def create_api(client: ConsoleClient, site: Any | None, credentials: Credentials | None, *,
-               secure_cookie: bool = False) -> FastAPI:
+               secure_cookie: bool = False, auth: Auth | None = None) -> FastAPI:
     """The API app over ``client`` (mount it at ``/api/v1``).
 
     ``site`` (a :class:`dispatcher.site.Site`) places terrain edits in world
     metres on its grid; without one, terrain edits are refused.
     ``secure_cookie``: mark the session cookie ``Secure`` (behind HTTPS).
+    ``auth``: who requests are (its logins are kept there); None: one of its own over
+    ``credentials``. Pass the one the dashboard's routes ask, so a login opens both.
     """
-    sessions = Sessions()
+    if auth is None:
+        auth = Auth(credentials)
+    elif auth.credentials is not credentials:
+        raise ValueError("auth checks another credentials file than the one given")
+    sessions, who = auth.sessions, auth.who
     api = FastAPI(title="pitdispatch", version="1", docs_url=None, redoc_url=None,
                   openapi_url="/openapi.json",
                   description="The operator's console of a pitdispatch site. Errors are the "
@@ -285,17 +344,17 @@ def create_api(client: ConsoleClient, site: Any | None, credentials: Credentials
 
     @api.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
-        return _error_response(exc.error, exc.status)
+        return error_response(exc.error, exc.status)
 
     @api.exception_handler(DispatchError)
     async def _dispatch_error(request: Request, exc: DispatchError) -> JSONResponse:
         err = to_error(exc)
-        return _error_response(err, HTTP_STATUS.get(err.code, 400))
+        return error_response(err, HTTP_STATUS.get(err.code, 400))
 
     @api.exception_handler(PlannerError)
     async def _planner_error(request: Request, exc: PlannerError) -> JSONResponse:
         err = to_error(exc)
-        return _error_response(err, HTTP_STATUS.get(err.code, 400))
+        return error_response(err, HTTP_STATUS.get(err.code, 400))
 
     @api.exception_handler(RequestValidationError)
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -307,36 +366,18 @@ def create_api(client: ConsoleClient, site: Any | None, credentials: Credentials
             msg = "the body is not valid JSON"
         else:
             msg = f"{field + ': ' if field else ''}{first.get('msg', 'invalid')}"
-        return _error_response(Error(code=ErrorCode.BAD_REQUEST, message=msg[:2000],
+        return error_response(Error(code=ErrorCode.BAD_REQUEST, message=msg[:2000],
                                      field=field), 400)
 
     @api.exception_handler(StarletteHTTPException)
     async def _http(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = {401: ErrorCode.UNAUTHORIZED, 403: ErrorCode.FORBIDDEN,
                 404: ErrorCode.NOT_FOUND}.get(exc.status_code, ErrorCode.BAD_REQUEST)
-        return _error_response(Error(code=code, message=str(exc.detail)), exc.status_code)
+        return error_response(Error(code=code, message=str(exc.detail)), exc.status_code)
 
     @api.exception_handler(Exception)
     async def _bug(request: Request, exc: Exception) -> JSONResponse:
-        return _error_response(to_error(exc, context=f"HTTP {request.url.path}"), 500)
-
-    def who(request: Request) -> tuple[Identity, _Session | None]:
-        auth = request.headers.get("authorization")
-        if auth is not None:
-            scheme, _, token = auth.partition(" ")
-            if scheme.lower() != "bearer" or not token.strip():
-                raise ApiError(ErrorCode.UNAUTHORIZED, "Authorization must be 'Bearer <token>'")
-            identity = credentials.token(token.strip()) if credentials else None
-            if identity is None:
-                raise ApiError(ErrorCode.UNAUTHORIZED, "unknown token")
-            return identity, None
-        s = sessions.get(request.cookies.get(SESSION_COOKIE))
-        if s is not None:
-            return s.identity, s
-        if credentials is None:
-            return Identity("anonymous", "viewer", "anonymous"), None
-        raise ApiError(ErrorCode.UNAUTHORIZED, "log in (POST /api/v1/session) or send "
-                                               "'Authorization: Bearer <token>'")
+        return error_response(to_error(exc, context=f"HTTP {request.url.path}"), 500)
 
     def needs(role: Literal["viewer", "operator"]) -> Callable[[Request], Awaitable[Identity]]:
         async def check(request: Request) -> Identity:

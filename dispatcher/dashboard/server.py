@@ -11,6 +11,10 @@ Endpoints
 ``/static/...``   the page's script, style and vendored uPlot (no CDN)
 ``/healthz``      ``ok``
 
+With a credentials file, ``/events``, ``/api/state`` and ``/terrain.png`` answer 401
+(``{"code": "unauthorized", ...}``) unless the request is logged in (the API's session
+cookie) or carries a bearer token of any role; the rest stays open.
+
 :class:`Dashboard` owns the state's subscriptions on a bus, a sampler thread
 and a uvicorn server on a background thread; :func:`run_dashboard` runs one
 until an event is set (the CLI and ``pitdispatch demo`` use it).
@@ -21,18 +25,19 @@ An open SSE stream would keep uvicorn from shutting down (it waits for open
 responses). Every stream therefore also watches the dashboard's closing flag
 and ends within one push period of :meth:`Dashboard.close`;
 ``timeout_graceful_shutdown`` is a backstop. A stream ends too when its client
-disconnects (checked every push period).
+disconnects, or when its login ends (both checked every push period).
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import json
 import logging
 import socket
 import threading
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from pathlib import Path
 from types import TracebackType
 from typing import Any
@@ -52,11 +57,11 @@ from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
 from dispatcher.client import ConsoleClient
-from dispatcher.credentials import Credentials
-from dispatcher.dashboard.api import BodyLimit, create_api
+from dispatcher.credentials import Credentials, Identity
+from dispatcher.dashboard.api import Auth, BodyLimit, create_api, error_response
 from dispatcher.dashboard.state import DashboardState, TerrainInfo
 from dispatcher.dashboard.terrain_view import TerrainView
-from dispatcher.protocol import Keys
+from dispatcher.protocol import Error, ErrorCode, Keys
 from dispatcher.transport import Bus
 
 __all__ = ["STATIC_DIR", "Dashboard", "create_app", "run_dashboard"]
@@ -67,6 +72,8 @@ STATIC_DIR = Path(__file__).with_name("static")
 """The page's files (package data)."""
 
 _SSE_HEADERS = {"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
+_LOCKED = Error(code=ErrorCode.UNAUTHORIZED, message=(
+    "log in (POST /api/v1/session) or send 'Authorization: Bearer <token>' to see the site"))
 
 
 def _json(obj: Any) -> str:
@@ -90,7 +97,8 @@ class _Control:
 def create_app(state: DashboardState, terrain_png: Callable[[str | None], bytes | None],
                *, push_s: float = 0.5,
                heartbeat_s: float = 15.0, control: _Control | None = None,
-               api: FastAPI | None = None) -> Starlette:
+               api: FastAPI | None = None,
+               identify: Callable[[Request], Identity | None] | None = None) -> Starlette:
     """The Starlette app of the dashboard over ``state``.
 
     Parameters
@@ -112,9 +120,28 @@ def create_app(state: DashboardState, terrain_png: Callable[[str | None], bytes 
     api
         The HTTP API (:func:`dispatcher.dashboard.api.create_api`), mounted at
         ``/api/v1`` with its schema at ``/openapi.json``; None: no API.
+    identify
+        Who a request is (:meth:`dispatcher.dashboard.api.Auth.identify`, the API's
+        own): when given, ``/events``, ``/api/state`` and ``/terrain.png`` answer 401
+        to a request it gives None (any role will do), and an open stream ends once
+        its login does (a logout, an expired session). None: they are open to all.
+        ``/``, ``/static`` and ``/healthz`` are always open (the login is on the page).
     """
     ctl = control or _Control()
     app_control = ctl
+
+    def allowed(request: Request) -> bool:
+        return identify is None or identify(request) is not None
+
+    def locked(endpoint: Callable[[Request], Awaitable[Response]]
+               ) -> Callable[[Request], Awaitable[Response]]:
+        """``endpoint`` answering 401 (the API's error body) to whom ``identify`` refuses."""
+        @functools.wraps(endpoint)  # the route keeps its name
+        async def check(request: Request) -> Response:
+            if not allowed(request):
+                return error_response(_LOCKED, 401)
+            return await endpoint(request)
+        return check
 
     async def index(request: Request) -> Response:
         return FileResponse(STATIC_DIR / "index.html", media_type="text/html",
@@ -168,8 +195,8 @@ def create_app(state: DashboardState, terrain_png: Callable[[str | None], bytes 
                     elif now - last_sent >= heartbeat_s:
                         yield ": heartbeat\n\n"
                         last_sent = now
-                    if await request.is_disconnected():
-                        break
+                    if await request.is_disconnected() or not allowed(request):
+                        break  # the client left, or its login ended
                     await asyncio.sleep(push_s)
             finally:
                 with ctl.lock:
@@ -179,9 +206,9 @@ def create_app(state: DashboardState, terrain_png: Callable[[str | None], bytes 
 
     routes = [
         Route("/", index),
-        Route("/events", events),
-        Route("/api/state", api_state),
-        Route("/terrain.png", terrain),
+        Route("/events", locked(events)),
+        Route("/api/state", locked(api_state)),
+        Route("/terrain.png", locked(terrain)),
         Route("/healthz", healthz),
         Mount("/static", app=StaticFiles(directory=STATIC_DIR), name="static"),
     ]
@@ -219,7 +246,9 @@ class Dashboard:
         Close ``bus`` in :meth:`close` too (for a session made just for the dashboard).
     credentials, api
         The HTTP API (``api``: served at ``/api/v1``, :mod:`dispatcher.dashboard.api`) and
-        who may use it (None: anyone may read, nobody may act).
+        who may use it (None: anyone may read, nobody may act). With credentials the
+        live view (``/events``, ``/api/state``, ``/terrain.png``) needs a login or a
+        token too, any role; without the API that leaves tokens only.
     start_timeout_s
         How long the constructor waits for uvicorn to serve.
 
@@ -259,10 +288,12 @@ class Dashboard:
         self.state = DashboardState(keys, info, history_s=history_s, sample_s=sample_s)
         self.map = TerrainView(terrain, self.state) if terrain is not None else None
         self._control = _Control()
-        console = (create_api(ConsoleClient(bus, keys, sender="dashboard"), site, credentials)
-                   if api else None)
+        auth = Auth(credentials)  # one for both: a login on the API opens the live view
+        console = (create_api(ConsoleClient(bus, keys, sender="dashboard"), site, credentials,
+                              auth=auth) if api else None)
         self.app = create_app(self.state, self._picture, push_s=push_s, control=self._control,
-                              api=console)
+                              api=console,
+                              identify=auth.identify if credentials is not None else None)
         self.sample_s = float(sample_s)
         self._bus = bus
         self._close_bus = close_bus

@@ -6,7 +6,9 @@ import time
 from collections.abc import Callable
 from datetime import UTC, datetime
 
-from dispatcher.protocol import Header
+from dispatcher.protocol import Header, Keys, TruckState, encode
+from dispatcher.site import Site
+from dispatcher.transport import Bus, Closeable
 
 SPEEDUP = 30.0
 SIM_S = 360.0  # sim seconds: 12 s of wall time at SPEEDUP
@@ -37,3 +39,27 @@ def wait_until(pred: Callable[[], bool], timeout_s: float, what: str) -> None:
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what}")
         time.sleep(0.02)
+
+
+class Fleet:
+    """A test's trucks: a bus session that keeps their liveliness tokens and reports states."""
+
+    def __init__(self, bus: Bus, keys: Keys, site: Site) -> None:
+        self.bus = bus
+        self.keys = keys
+        self.site = site
+        self._seq = 0
+        self._tokens: list[Closeable] = []
+
+    def online(self, truck_id: str, at: str) -> None:
+        """``truck_id`` alive and idle at the named location ``at``."""
+        self._tokens.append(self.bus.token(self.keys.alive_truck(truck_id)))
+        x, y, z = self.site.terrain.world(*self.site.terrain.locations[at])
+        self._seq += 1
+        self.bus.put(self.keys.truck_state(truck_id), encode(TruckState(
+            header=Header(sender=truck_id, seq=self._seq, stamp=datetime.now(UTC)),
+            truck_id=truck_id, x=x, y=y, z=z, status="idle")))
+
+    def close(self) -> None:
+        for token in self._tokens:
+            token.close()

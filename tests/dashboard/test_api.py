@@ -288,3 +288,39 @@ def test_the_credentials_commands_make_entries_the_file_accepts(tmp_path: Path) 
     dash = cli("dashboard", "--credentials", str(tmp_path / "bad.toml"), "--port", "0")
     assert dash.returncode == 1 and "error [bad_request]: credentials file" in dash.stderr
     assert dash.stderr.count("\n") == 1
+
+
+def test_a_fuzz_of_bodies_paths_and_headers_never_gets_a_500(
+        http: httpx.Client, tokens: dict[str, Any]) -> None:
+    """Random JSON bodies on every POST route, random path segments and header values:
+    every answer is a code and an Error body, never a 500 or a traceback."""
+    from urllib.parse import quote
+
+    from hypothesis import HealthCheck, given, settings
+    from hypothesis import strategies as st
+
+    json_values = st.recursive(
+        st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False)
+        | st.text(max_size=20),
+        lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8),
+                                                                    inner, max_size=4),
+        max_leaves=10)
+    posts = st.sampled_from(["/api/v1/tasks", "/api/v1/tasks/x/cancel", "/api/v1/routes",
+                             "/api/v1/terrain/edits", "/api/v1/session"])
+    op = bearer(tokens, "operator")
+
+    @settings(max_examples=40, deadline=None,
+              suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(path=posts, body=json_values, segment=st.text(min_size=1, max_size=30),
+           header=st.text(max_size=40).filter(lambda h: h.isprintable() and h.isascii()))
+    def probe(path: str, body: Any, segment: str, header: str) -> None:
+        for got in (http.post(path, headers=op, json=body),
+                    http.get(f"/api/v1/tasks/{quote(segment, safe='')}", headers=op),
+                    http.get("/api/v1/trucks", headers={"Authorization": header})):
+            assert got.status_code < 500 or got.status_code in (503, 504), got.text
+            assert "Traceback" not in got.text
+            if got.headers.get("content-type", "").startswith("application/json") and \
+                    got.status_code >= 400:
+                assert {"code", "message"} <= set(got.json())
+
+    probe()

@@ -20,19 +20,18 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
-from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
 import pytest
+from dash_helpers import Fleet
 
 from dispatcher.client import ConsoleClient
 from dispatcher.credentials import load_credentials, password_entry
 from dispatcher.dashboard import Dashboard
-from dispatcher.protocol import HaulTask, Header, Keys, Point, TruckState, encode
+from dispatcher.protocol import HaulTask, Keys, Point
 from dispatcher.server import in_process
 from dispatcher.site import Site
-from dispatcher.transport import Bus, Closeable
 
 pytestmark = pytest.mark.browser
 
@@ -42,28 +41,6 @@ WAIT_S = 60.0
 PASSWORD = "open sesame 42"
 CLOSURE_M = 10.0  # the radius dragged: big enough to need a detour, small enough to have one
 VIEWER_REFUSAL = "bob is a viewer; this needs the operator role"
-
-
-class Fleet:
-    """The test's trucks: a bus session that keeps their liveliness tokens and reports states."""
-
-    def __init__(self, bus: Bus, site: Site) -> None:
-        self.bus = bus
-        self.site = site
-        self._seq = 0
-        self._tokens: list[Closeable] = []
-
-    def online(self, truck_id: str, at: str) -> None:
-        self._tokens.append(self.bus.token(KEYS.alive_truck(truck_id)))
-        x, y, z = self.site.terrain.world(*self.site.terrain.locations[at])
-        self._seq += 1
-        self.bus.put(KEYS.truck_state(truck_id), encode(TruckState(
-            header=Header(sender=truck_id, seq=self._seq, stamp=datetime.now(UTC)),
-            truck_id=truck_id, x=x, y=y, z=z, status="idle")))
-
-    def close(self) -> None:
-        for token in self._tokens:
-            token.close()
 
 
 @dataclass
@@ -82,7 +59,7 @@ def console(dash_site: Site, tmp_path_factory: pytest.TempPathFactory) -> Iterat
         dash = Dashboard(net.connect(), KEYS, dash_site, port=0, push_s=0.1,
                          credentials=load_credentials(creds))
         oracle = ConsoleClient(net.connect(), KEYS, timeout_s=WAIT_S)
-        fleet = Fleet(net.connect(), dash_site)
+        fleet = Fleet(net.connect(), KEYS, dash_site)
         try:
             fleet.online("truck-1", "park")
             fleet.online("truck-2", "crusher")
@@ -197,8 +174,9 @@ def test_an_operator_creates_closes_across_the_route_reopens_and_cancels(
         page: Any, console: Console, dash_site: Site, artifact_dir: Path) -> None:
     oracle = console.oracle
     page.goto(console.dashboard.url)
+    # with a credentials file the live view waits for a login (test_dashboard_login.py)
     page.wait_for_function("() => window.__dash.console && window.__dash.console.api === true"
-                           " && window.__dash.snap", timeout=WAIT_MS)
+                           " && window.__dash.locked === true", timeout=WAIT_MS)
     assert page.locator("#whoami").inner_text().startswith("not logged in")
 
     since = log_length(page)  # a wrong password, in words
@@ -207,6 +185,7 @@ def test_an_operator_creates_closes_across_the_route_reopens_and_cancels(
     since = log_length(page)
     log_in(page, "alice", PASSWORD)
     said(page, since, "log in", True, "logged in as alice (operator)")
+    page.wait_for_function("() => window.__dash.snap", timeout=WAIT_MS)
     assert page.locator("#whoami").inner_text() == "alice · operator"
     assert page.locator("#login-form").is_hidden() and page.locator("#logout").is_visible()
     # the lists: every named location, and the fleet's trucks (from the API)
@@ -298,11 +277,13 @@ def test_a_viewer_is_refused_in_words_and_nothing_changes(
                                      destination=Point(location="dump-1"), truck_id="truck-2"))
     assert watched.status != "failed", watched
     page.goto(console.dashboard.url)
+    # with a credentials file the live view waits for a login (test_dashboard_login.py)
     page.wait_for_function("() => window.__dash.console && window.__dash.console.api === true"
-                           " && window.__dash.snap", timeout=WAIT_MS)
+                           " && window.__dash.locked === true", timeout=WAIT_MS)
     since = log_length(page)
     log_in(page, "bob", PASSWORD)
     said(page, since, "log in", True, "logged in as bob (viewer)")
+    page.wait_for_function("() => window.__dash.snap", timeout=WAIT_MS)
     assert page.locator("#whoami").inner_text() == "bob · viewer (reads only)"
     page.wait_for_function("() => document.querySelector(\"#tasks button.cancel"
                            "[data-task='viewer-watch']\")", timeout=WAIT_MS)

@@ -1,8 +1,10 @@
 /* pitdispatch dashboard console: log in, create and cancel tasks, close and reopen areas on the
    map, through the HTTP API at /api/v1 (dispatcher/dashboard/api.py). Every answer, good or bad,
    is said in words in #console-log. On a read-only dashboard (no credentials file, or no API at
-   all) the controls stay and say the refusal. Loaded after dashboard.js: it paints on the map
-   and follows the snapshots through window.__dash.hooks. */
+   all) the controls stay and say the refusal. With a credentials file the live view itself needs
+   a login: until then the login is all the page shows, and a login (a logout) starts (stops)
+   the view through window.__dash.live. Loaded after dashboard.js: it paints on the map and
+   follows the snapshots and the lock through window.__dash.hooks. */
 "use strict";
 (function () {
   const D = window.__dash;
@@ -108,7 +110,7 @@
     let text;
     if (C.api === false) text = "no console on this dashboard: it is read-only";
     else if (C.api === null) text = "checking who you are…";
-    else if (!s) text = "not logged in: log in to act";
+    else if (!s) text = D.locked ? "not logged in: log in to see the site" : "not logged in: log in to act";
     else if (s.kind === "anonymous") text = "anonymous viewer: no credentials file, so actions are off";
     else text = `${s.name} · ${s.role}` + (s.role === "operator" ? "" : " (reads only)");
     who.textContent = text;
@@ -143,6 +145,7 @@
     setSession(r.data);
     say("log in", true, `logged in as ${r.data.name} (${r.data.role})`);
     refreshTrucks();
+    D.live.start();  // the live view, if it waited for this login (else it runs already)
   });
 
   $("logout").addEventListener("click", async () => {
@@ -151,6 +154,8 @@
     if (!r.ok) { refused("log out", r); return; }
     setSession(null);
     say("log out", true, `${was} logged out`);
+    D.live.stop();  // the view was this login's: gone with it
+    D.live.start();  // ... unless the site is open to all (then it comes back)
     whoami();  // anonymous again, or not logged in
   });
 
@@ -418,6 +423,11 @@
     }
   });
   D.hooks.state.push((snap) => { renderLocations(snap); renderTrucks(); followTasks(snap); });
+  // the server refused the live view (no login yet, a logout elsewhere, an expired session)
+  D.hooks.locked.push((locked) => {
+    if (locked) { apiTrucks = []; renderTrucks(); renderLocations({ terrain: null }); }
+    if (locked && C.session) whoami(); else renderSession();
+  });
 
   renderSession();
   whoami();

@@ -7,10 +7,13 @@
     hauling: "#ff5a4e", dumping: "#c28a5c", offline: "#222222", unknown: "#d0d0d0",
   };
   const $ = (id) => document.getElementById(id);
-  // hooks: the console (console.js) paints on the map (draw: f(ctx, geometry), under the routes)
-  // and follows the snapshots (state: f(snap), after each render)
+  // hooks: the console (console.js) paints on the map (draw: f(ctx, geometry), under the routes),
+  // follows the snapshots (state: f(snap), after each render) and the lock (locked: f(locked))
+  // locked: true once the server said 401 (a credentials file and no login here yet), false
+  // while the live view runs, null before the first answer; D.live.start()/stop() (console.js,
+  // on log in and log out) open and close it
   const D = window.__dash = { snap: null, hist: [], routes: {}, events: 0, connected: false,
-    hooks: { draw: [], state: [] } };
+    locked: null, hooks: { draw: [], state: [], locked: [] } };
 
   // -- formatting ---------------------------------------------------------------------
   const fmtNum = (v, d = 1) => (v === null || v === undefined || !isFinite(v)) ? "–" : Number(v).toFixed(d);
@@ -214,7 +217,9 @@
     const m = s.metrics;
     if (s.terrain && img.dataset.version !== s.terrain.version) {  // the map follows updates
       img.dataset.version = s.terrain.version;
-      img.src = "/terrain.png?v=" + encodeURIComponent(s.terrain.version);
+      img.src = img.dataset.src + "?v=" + encodeURIComponent(s.terrain.version);
+    } else if (!s.terrain && !img.hasAttribute("src")) {
+      img.src = img.dataset.src;  // no terrain in the snapshot: the server's answer decides
     }
     const mapv = s.terrain ? s.terrain.version : null;
     const served = m ? m.terrain_version : mapv;
@@ -327,16 +332,101 @@
   }
 
   // -- the stream --------------------------------------------------------------------------
-  function connect() {
-    const es = new EventSource("/events");
-    const conn = $("conn");
-    es.onopen = () => { D.connected = true; D.hist = []; conn.textContent = "live"; conn.className = "pill pill-ok"; };
-    es.onerror = () => { D.connected = false; conn.textContent = "reconnecting"; conn.className = "pill pill-bad"; };
-    es.addEventListener("state", (e) => {
+  // With a credentials file the server answers /api/state, /events and /terrain.png 401 until
+  // this browser logs in: the page then shows no site, only the console's login. start() asks
+  // /api/state first (an EventSource never tells why it failed); stop() closes the stream and
+  // clears what was shown.
+  const conn = $("conn");
+  const TILES = ["tile-routes", "tile-plan", "tile-e2e", "tile-cache", "tile-queue", "tile-errors",
+    "tile-trucks", "tile-tasks", "tile-gap", "tile-plans", "tile-fields"];
+  let es = null, run = 0, retry = null;
+  const setConn = (text, cls) => { conn.textContent = text; conn.className = "pill " + cls; };
+
+  function setLocked(locked) {
+    const was = D.locked;
+    D.locked = locked;
+    const banner = $("banner");
+    if (locked) {
+      clearView();  // what an ended login showed goes with it
+      setConn("not logged in", "pill-wait");
+      banner.hidden = false; banner.className = "locked";
+      banner.textContent = "log in to see the site (the login is in the console under the map)";
+    } else if (banner.className === "locked") {
+      banner.hidden = true; banner.className = "";
+    }
+    if (was !== locked) for (const f of D.hooks.locked) f(locked);
+  }
+
+  // wait: ms before the stream is opened again (after one the server refused)
+  async function start(wait) {
+    if (D.live.running) return;
+    D.live.running = true;
+    const mine = ++run;
+    setConn("connecting", "pill-wait");
+    let status = 0;
+    try {
+      status = (await fetch("/api/state", { method: "HEAD", credentials: "same-origin",
+        cache: "no-store" })).status;
+    } catch (e) {
+      status = 0;  // the server is away: the stream retries on its own
+    }
+    if (mine !== run) return;  // stopped meanwhile
+    if (status === 401) { D.live.running = false; setLocked(true); return; }
+    setLocked(false);
+    if (wait) retry = setTimeout(() => { retry = null; if (mine === run) connect(mine); }, wait);
+    else connect(mine);
+  }
+
+  function stop() {
+    run++;  // a start in flight is void
+    if (retry) { clearTimeout(retry); retry = null; }
+    if (es) { es.close(); es = null; }
+    D.live.running = false;
+    D.connected = false;
+    setConn("stopped", "pill-wait");
+    clearView();
+  }
+  D.live = { running: false, start: () => start(0), stop };
+
+  function clearView() {
+    D.snap = null; D.hist = []; D.routes = {};
+    $("site").textContent = "site ?";
+    for (const id of ["terrainv", "lastgap", "clock", "truckcount", "taskcount"]) $(id).textContent = "";
+    const disp = $("disp");
+    disp.textContent = "no dispatcher yet"; disp.className = "pill pill-wait";
+    if ($("banner").className !== "locked") $("banner").hidden = true;
+    for (const id of TILES) setTile(id, "–", null, "");
+    $("trucks").tBodies[0].innerHTML = "";
+    $("tasks").tBodies[0].innerHTML = "";
+    updateCharts();
+    img.removeAttribute("src");
+    delete img.dataset.version;
+    canvas.getContext("2d").clearRect(0, 0, canvas.width, canvas.height);
+    canvas.dataset.positions = "{}";
+    canvas.dataset.trucks = "0";
+  }
+
+  function connect(mine) {
+    const src = es = new EventSource("/events");
+    const mineNow = () => es === src && mine === run;
+    src.onopen = () => { if (!mineNow()) return; D.connected = true; D.hist = []; setConn("live", "pill-ok"); };
+    src.onerror = () => {
+      if (!mineNow()) return;
+      D.connected = false; setConn("reconnecting", "pill-bad");
+      // the server answered, but not with a stream (401: a logout, an expired session): the
+      // browser gives up on such an answer, so ask again why, and open it again if allowed
+      if (src.readyState === EventSource.CLOSED) {
+        es = null; D.live.running = false;
+        start(2000);
+      }
+    };
+    src.addEventListener("state", (e) => {
+      if (!mineNow()) return;
       D.snap = JSON.parse(e.data); D.events++; render();
       for (const follow of D.hooks.state) follow(D.snap);
     });
-    es.addEventListener("history", (e) => {
+    src.addEventListener("history", (e) => {
+      if (!mineNow()) return;
       const pts = JSON.parse(e.data);
       const last = D.hist.length ? D.hist[D.hist.length - 1].seq : 0;
       for (const p of pts) if (p.seq > last) D.hist.push(p);
@@ -344,7 +434,7 @@
       while (D.hist.length && D.hist[0].t < cutoff) D.hist.shift();
       updateCharts();
     });
-    es.addEventListener("routes", (e) => { D.routes = JSON.parse(e.data); if (D.snap) drawMap(); });
+    src.addEventListener("routes", (e) => { if (!mineNow()) return; D.routes = JSON.parse(e.data); if (D.snap) drawMap(); });
   }
 
   drawLegend();
@@ -352,5 +442,5 @@
     ["e2e p95", "#ffb454", [5, 3]], ["e2e p99", "#ff7a3c", [5, 3]]], "ms");
   makeChart("chart-throughput", [["routes/s", "#2fb36d"], ["requests/s", "#e0d34a"], ["queue depth", "#e04848", [4, 3]]], "per s");
   resizeCharts();
-  connect();
+  start(0);
 })();
