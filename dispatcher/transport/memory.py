@@ -39,6 +39,10 @@ class _MemoryQuery(Query):
         self._lock = threading.Lock()
 
     def reply(self, key: str, payload: bytes) -> None:
+        if not key_matches(self.key, key):  # as Zenoh: logged, and the query ends unanswered
+            log.error("reply on %s refused: it is not within the query's key %s", key, self.key)
+            self.finalize()
+            return
         self._answer(Reply(True, key, payload))
 
     def reply_err(self, payload: bytes) -> None:

@@ -187,6 +187,18 @@ def test_reply_err_arrives_as_an_error_with_its_payload(new_bus: NewBus) -> None
     assert a.get("e/plan", b"") == [Reply(False, None, b'{"code": "no_route"}')]
 
 
+def test_a_reply_outside_the_querys_key_is_refused_and_the_get_ends_empty(
+        new_bus: NewBus) -> None:
+    """Zenoh refuses a reply on a key that does not intersect the query's (the querier
+    gets nothing for it); the in-memory bus does the same, so such a bug shows in process."""
+    a, b = new_bus(), new_bus()
+    b.queryable("r/ask/*", lambda q: q.reply("r/elsewhere", b"lost"))
+    b.queryable("r/fine/*", lambda q: q.reply(q.key, b"kept"))
+    settle(a, b)
+    assert a.get("r/ask/t1", b"", timeout_s=WAIT_S) == []
+    assert a.get("r/fine/t1", b"", timeout_s=WAIT_S) == [Reply(True, "r/fine/t1", b"kept")]
+
+
 def test_a_query_answered_later_from_another_thread_arrives(new_bus: NewBus) -> None:
     a, b = new_bus(), new_bus()
     held: list[Query] = []
