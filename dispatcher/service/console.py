@@ -20,8 +20,6 @@ parts (see there); what it needs of them is declared below for mypy.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
-from contextlib import contextmanager
 from typing import TYPE_CHECKING
 
 from dispatcher.errors import Conflict, to_error
@@ -43,7 +41,6 @@ from dispatcher.service.peers import Peers
 from dispatcher.service.planning import Headers
 from dispatcher.service.records import LIVE, Leg, TaskRecord, TruckRecord
 from dispatcher.service.terrain import TerrainVersions
-from dispatcher.store import Fence
 from dispatcher.transport import Bus
 
 __all__ = ["Console"]
@@ -73,9 +70,6 @@ class Console:
         def status_of(self, task_id: str) -> TaskStatus | None: ...
         def _fail(self, rec: TaskRecord, error: Error) -> None: ...
         def _owns_truck(self, truck_id: str) -> bool: ...
-        @contextmanager
-        def _writing(self, task_id: str) -> Iterator[None]: ...
-        def _fence(self, rec: TaskRecord) -> Fence | None: ...
 
     # -- cancel ---------------------------------------------------------------------------
     def cancel(self, task_id: str, reason: str | None) -> TaskStatus | Error | None:
