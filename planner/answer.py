@@ -12,6 +12,12 @@ One entry in front of :func:`planner.plan` for callers that keep fields
   (``optimal_cost``, so ``gap_pct`` says what the paper's ``improved`` costs
   against the best).
 
+Then, with ``options.mode == "roads"`` on a terrain with roads, the route goes
+over the road graph instead (:func:`planner.road_graph.plan_on_roads`, method
+``"roads"``; the legs to the road network searched exactly), and with
+``options.drivable`` the grid path becomes the polyline a truck steers
+(:func:`drive`).
+
 Fields are looked up in the :class:`~planner.fields.FieldSet` of the terrain
 object planned on, so a route is never read from a field of another terrain
 version. The same errors as :func:`planner.plan`, in the same order.
@@ -31,16 +37,21 @@ version. The same errors as :func:`planner.plan`, in the same order.
 
 from __future__ import annotations
 
+import time
 from dataclasses import replace
 
+import networkx as nx
+
+from planner.drivable import drivable_path, polyline_metrics
 from planner.errors import GoalBlocked, StartBlocked
 from planner.fields import FieldSet, fields_of, route_from_field
 from planner.landmarks import plan_with_landmarks
+from planner.road_graph import plan_on_roads, road_graph
 from planner.search import PlanOptions, PlanResult, Point, plan, resolve_point
 from planner.terrain import Terrain
 from planner.vehicle import VehicleProfile
 
-__all__ = ["answer"]
+__all__ = ["answer", "drive", "road_graph_of"]
 
 
 def answer(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile | None = None,
@@ -52,6 +63,46 @@ def answer(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile 
     """
     profile = profile or VehicleProfile()
     options = options or PlanOptions()
+    if options.mode == "roads" and terrain.roads is not None and terrain.roads.roads:
+        result = plan_on_roads(terrain, road_graph_of(terrain, profile), start, goal, profile,
+                               options=options)
+    else:
+        result = _grid_answer(terrain, start, goal, profile, options, fields)
+    return drive(terrain, result, profile) if options.drivable else result
+
+
+def drive(terrain: Terrain, result: PlanResult, profile: VehicleProfile) -> PlanResult:
+    """``result`` with its grid path turned into the polyline a truck steers.
+
+    The points become :func:`planner.drivable.drivable_path`'s polyline, and
+    length, cost, ETA and grade are measured on it (the same physics as the
+    simulation's); ``search_cost`` keeps the grid path's cost, so ``gap_pct``
+    still says what the search lost against the grid optimum. ``plan_ms``
+    includes the post-processing.
+    """
+    t0 = time.perf_counter()
+    d = drivable_path(terrain, result.path, profile)
+    length, cost, eta, grade = polyline_metrics(d.points, d.speed_cap_mps, profile)
+    limits = d.speed_cap_mps if terrain.speed_cap is not None else None
+    return replace(result, points=d.points, length_m=length, cost=cost, eta_s=eta,
+                   max_grade_pct=grade, drivable=True, search_cost=result.cost,
+                   speed_limits=limits, min_turn_radius_m=d.min_turn_radius_m,
+                   tight_turns=d.tight_turns,
+                   plan_ms=result.plan_ms + (time.perf_counter() - t0) * 1e3)
+
+
+def road_graph_of(terrain: Terrain, profile: VehicleProfile) -> nx.DiGraph:
+    """The road graph of ``terrain``'s road layer with ``profile``'s travel times, kept with it."""
+    assert terrain.roads is not None
+    key = ("road_graph", profile)
+    graph = terrain._derived.get(key)
+    if graph is None:
+        graph = terrain._derived[key] = road_graph(terrain, terrain.roads, [profile])
+    return graph
+
+
+def _grid_answer(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile,
+                 options: PlanOptions, fields: FieldSet | None) -> PlanResult:
     fields = fields_of(terrain) if fields is None else fields
     if fields.terrain_version != terrain.version:
         raise ValueError(f"fields of terrain {fields.terrain_version} used on terrain "

@@ -12,7 +12,10 @@ A field depends on the terrain version, the profile's grade limit and
 rolling resistance, and the connectivity: not on the truck's mass or power,
 so a loaded and an empty truck with the same grade limit and rolling
 resistance share one field (:func:`field_key`); the ETA of a route read out
-of it is computed for the truck asked about.
+of it is computed for the truck asked about. On a terrain with speed caps
+(``Terrain.speed_cap``) the cost ``O * max(1 + |i| / f, v0 / cap)`` depends on
+the level speed ``v0`` too, so there the key holds ``v0`` and a loaded and an
+empty truck (different ``v0``) need a field each (:attr:`DistanceField.capped`).
 
 Memory: 8 bytes a cell (float64) of the padded grid, ``(rows + 2) x (cols + 2)``:
 32 MB for 2000 x 2000 cells.
@@ -38,7 +41,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
@@ -48,7 +51,14 @@ from numpy.typing import NDArray
 from planner import field_kernels
 from planner.errors import GoalBlocked, InvalidOptions, StartBlocked, Unreachable
 from planner.graph import move_graph
-from planner.search import PlanResult, Point, path_metrics, resolve_point, route_arrays
+from planner.search import (
+    PlanResult,
+    Point,
+    path_metrics,
+    resolve_point,
+    route_arrays,
+    step_limits,
+)
 from planner.terrain import Cell, Terrain
 from planner.vehicle import VehicleProfile
 
@@ -61,21 +71,50 @@ __all__ = [
     "build_fields",
     "field_bytes",
     "field_key",
+    "field_kinds",
     "fields_of",
     "route_from_field",
 ]
 
 log = logging.getLogger(__name__)
 
-FieldKey = tuple[Cell, float, float, int]
-"""``(source cell, grade limit, rolling resistance, connectivity)``: what a field depends on
-beside the terrain version."""
+FieldKey = tuple[Cell, float, float, int] | tuple[Cell, float, float, int, float]
+"""``(source cell, grade limit, rolling resistance, connectivity)``, plus the level speed
+``v0`` (m/s) on a terrain with speed caps: what a field depends on beside the terrain
+version."""
 
 
-def field_key(source: Cell, profile: VehicleProfile, connectivity: int = 8) -> FieldKey:
-    """The key of the field of ``source`` that serves ``profile``."""
-    return ((int(source[0]), int(source[1])), float(profile.grade_limit),
-            float(profile.rolling_resistance), int(connectivity))
+def _cost_key(profile: VehicleProfile, capped: bool) -> tuple[float, ...]:
+    """What of ``profile`` a field's costs depend on (``capped``: on a terrain with caps)."""
+    key = (float(profile.grade_limit), float(profile.rolling_resistance))
+    return (*key, float(profile.v0_mps)) if capped else key
+
+
+def field_key(source: Cell, profile: VehicleProfile, connectivity: int = 8, *,
+              capped: bool = False) -> FieldKey:
+    """The key of the field of ``source`` that serves ``profile``.
+
+    ``capped``: for a terrain with speed caps, where the key also holds ``v0``
+    (default False: the key of a terrain without caps).
+    """
+    cell = (int(source[0]), int(source[1]))
+    grade, f = float(profile.grade_limit), float(profile.rolling_resistance)
+    if capped:
+        return cell, grade, f, int(connectivity), float(profile.v0_mps)
+    return cell, grade, f, int(connectivity)
+
+
+def field_kinds(profiles: Iterable[VehicleProfile], terrain: Terrain) -> list[VehicleProfile]:
+    """The first of ``profiles`` of each distinct field cost on ``terrain``, in order.
+
+    One per (grade limit, rolling resistance); on a terrain with speed caps one
+    per level speed too, so a loaded and an empty truck are two kinds there.
+    """
+    capped = terrain.speed_cap is not None
+    kinds: dict[tuple[float, ...], VehicleProfile] = {}
+    for p in profiles:
+        kinds.setdefault(_cost_key(p, capped), p)
+    return list(kinds.values())
 
 
 def field_bytes(terrain: Terrain) -> int:
@@ -90,7 +129,9 @@ class DistanceField:
     ``cost`` is over the padded flat grid of the profile's move graph
     (``inf``: not reachable from ``source``), read-only; ``name`` is the
     location's name where the source is one; ``build_ms`` and ``expanded``
-    say what building it took.
+    say what building it took. ``capped``: built on a terrain with speed caps,
+    so the costs are for ``profile.v0_mps`` as well (the field serves only
+    profiles of that level speed).
     """
 
     source: Cell
@@ -101,20 +142,28 @@ class DistanceField:
     build_ms: float
     expanded: int
     name: str | None = None
+    capped: bool = False
 
     @property
     def key(self) -> FieldKey:
-        return field_key(self.source, self.profile, self.connectivity)
+        return field_key(self.source, self.profile, self.connectivity, capped=self.capped)
 
     @property
     def nbytes(self) -> int:
         return int(self.cost.nbytes)
 
     def serves(self, profile: VehicleProfile, connectivity: int) -> bool:
-        """Whether the field's costs are ``profile``'s (same grade limit, rolling resistance)."""
-        return (self.profile.grade_limit == profile.grade_limit
-                and self.profile.rolling_resistance == profile.rolling_resistance
+        """Whether the field's costs are ``profile``'s (same grade limit, rolling resistance,
+        and where :attr:`capped` the same level speed)."""
+        return (_cost_key(self.profile, self.capped) == _cost_key(profile, self.capped)
                 and self.connectivity == connectivity)
+
+    def cost_basis(self) -> str:
+        """What the costs are for, in words (for error messages)."""
+        basis = (f"grade limit {self.profile.grade_limit:g} and rolling resistance "
+                 f"{self.profile.rolling_resistance:g}")
+        return basis + (f" and level speed {self.profile.v0_mps:g} m/s (speed caps)"
+                        if self.capped else "")
 
     def cost_from(self, terrain: Terrain, cell: Cell) -> float:
         """The optimal cost between ``cell`` and the source (``inf`` if unreachable)."""
@@ -128,7 +177,8 @@ class DistanceField:
                 "rolling_resistance": self.profile.rolling_resistance,
                 "connectivity": self.connectivity, "terrain_version": self.terrain_version,
                 "mb": round(self.nbytes / 1e6, 3), "build_ms": round(self.build_ms, 3),
-                "expanded": self.expanded}
+                "expanded": self.expanded,
+                **({"v0_mps": self.profile.v0_mps} if self.capped else {})}
 
 
 def build_field(terrain: Terrain, source: Point, profile: VehicleProfile | None = None, *,
@@ -148,12 +198,13 @@ def build_field(terrain: Terrain, source: Point, profile: VehicleProfile | None 
     graph = move_graph(terrain, profile.grade_limit, connectivity)
     cost, expanded = field_kernels.field_kernel(
         graph.z, graph.moves, graph.offsets, graph.step_xy, graph.width, graph.cell_x,
-        graph.cell_y, graph.index(*cell), 1.0 / profile.rolling_resistance,
-        graph.connectivity == 8)
+        graph.cell_y, graph.index(*cell), 1.0 / profile.rolling_resistance, graph.inv_cap,
+        profile.v0_mps, graph.connectivity == 8)
     cost.setflags(write=False)
     return DistanceField(cell, profile, connectivity, terrain.version, cost,
                          (time.perf_counter() - t0) * 1e3, int(expanded),
-                         source if isinstance(source, str) else None)
+                         source if isinstance(source, str) else None,
+                         capped=graph.inv_cap is not None)
 
 
 def route_from_field(f: DistanceField, terrain: Terrain, point: Point,
@@ -163,15 +214,16 @@ def route_from_field(f: DistanceField, terrain: Terrain, point: Point,
     to ``point``), read out of ``f`` with no search.
 
     ``profile`` (default the field's) is the truck the ETA is for; it must share
-    the field's grade limit and rolling resistance. The cost is the same both
-    ways (symmetric), the ETA is not (uphill and downhill speeds differ).
-    ``nodes_expanded`` is 0 and ``optimal_cost`` the cost.
+    the field's grade limit and rolling resistance (and, on a terrain with speed
+    caps, its level speed). The cost is the same both ways (symmetric), the ETA
+    is not (uphill and downhill speeds differ). ``nodes_expanded`` is 0 and
+    ``optimal_cost`` the cost.
 
     Raises
     ------
     InvalidOptions
         ``f`` was built on another terrain version, or for another grade limit
-        or rolling resistance than ``profile``'s.
+        or rolling resistance (or capped level speed) than ``profile``'s.
     UnknownLocation, OutOfBounds, StartBlocked, GoalBlocked, Unreachable
         For ``point`` (the start, or with ``reverse`` the goal), as :func:`planner.plan` does.
     """
@@ -181,10 +233,8 @@ def route_from_field(f: DistanceField, terrain: Terrain, point: Point,
         raise InvalidOptions(f"the field of {f.source} was built on terrain "
                              f"{f.terrain_version}, not {terrain.version}", field="field")
     if not f.serves(profile, f.connectivity):
-        raise InvalidOptions(f"the field of {f.source} is for grade limit "
-                             f"{f.profile.grade_limit:g} and rolling resistance "
-                             f"{f.profile.rolling_resistance:g}, not {profile.name}'s",
-                             field="profile")
+        raise InvalidOptions(f"the field of {f.source} is for {f.cost_basis()}, not "
+                             f"{profile.name}'s", field="profile")
     role = "goal" if reverse else "start"
     cell = resolve_point(terrain, point, field=role)
     if terrain.blocked[cell[1], cell[0]]:
@@ -192,8 +242,9 @@ def route_from_field(f: DistanceField, terrain: Terrain, point: Point,
         raise blocked(f"{role} cell {cell} is blocked", field=role)
     graph = move_graph(terrain, f.profile.grade_limit, f.connectivity)
     path = field_kernels.field_path_kernel(graph.z, graph.moves, graph.offsets, graph.step_xy,
-                                           1.0 / f.profile.rolling_resistance, f.cost,
-                                           graph.index(*cell), graph.index(*f.source))
+                                           1.0 / f.profile.rolling_resistance, graph.inv_cap,
+                                           f.profile.v0_mps, f.cost, graph.index(*cell),
+                                           graph.index(*f.source))
     if path.size == 0:
         raise Unreachable(f"no route between {cell} and {f.source} with {f.connectivity} moves"
                           f" and grades up to {f.profile.grade_limit * 100:g} %", field=role)
@@ -207,7 +258,7 @@ def route_from_field(f: DistanceField, terrain: Terrain, point: Point,
         max_grade_pct=max_grade, nodes_expanded=0,
         plan_ms=(time.perf_counter() - t0) * 1e3, algorithm="exact", optimal=True, alpha=0.0,
         heuristic="field", terrain_version=terrain.version, profile=profile.name,
-        method="field", optimal_cost=cost)
+        method="field", optimal_cost=cost, speed_limits=step_limits(terrain, cells))
 
 
 class FieldSet:
@@ -215,26 +266,36 @@ class FieldSet:
 
     Safe to read from any thread while another adds (one lock around the map);
     a field once added is never changed or removed while the set lives.
+    Whether the version has speed caps (so which form of key :meth:`get` looks
+    up) is learnt from the first field added: every field of one version
+    agrees.
     """
 
     def __init__(self, terrain_version: str) -> None:
         self.terrain_version = terrain_version
         self._lock = threading.Lock()
         self._fields: dict[FieldKey, DistanceField] = {}
+        self._capped = False
 
     def add(self, f: DistanceField) -> None:
-        """Keep ``f``; raises ``ValueError`` for a field of another terrain version."""
+        """Keep ``f``; raises ``ValueError`` for a field of another terrain version (or
+        one that disagrees with the fields already kept about speed caps)."""
         if f.terrain_version != self.terrain_version:
             raise ValueError(f"field of terrain {f.terrain_version} added to the fields of "
                              f"{self.terrain_version}")
         with self._lock:
+            if self._fields and f.capped != self._capped:
+                raise ValueError(f"field of {f.source} (capped={f.capped}) added to fields of "
+                                 f"terrain {self.terrain_version} with capped={self._capped}")
+            self._capped = f.capped
             self._fields[f.key] = f
 
     def get(self, cell: Cell, profile: VehicleProfile,
             connectivity: int = 8) -> DistanceField | None:
         """The field of ``cell`` that serves ``profile``, if built."""
         with self._lock:
-            return self._fields.get(field_key(cell, profile, connectivity))
+            return self._fields.get(field_key(cell, profile, connectivity,
+                                              capped=self._capped))
 
     def serving(self, profile: VehicleProfile, connectivity: int = 8) -> list[DistanceField]:
         """Every field that serves ``profile`` (the landmarks of a landmark search)."""
@@ -286,7 +347,8 @@ def build_fields(terrain: Terrain, sources: Sequence[Point], profiles: Sequence[
                  into: FieldSet | None = None, progress: Progress | None = None,
                  stop: threading.Event | None = None,
                  keep: Callable[[DistanceField], DistanceField] | None = None) -> BuildReport:
-    """Build the field of every source for every distinct :func:`field_key` of ``profiles``.
+    """Build the field of every source for every distinct :func:`field_key` of ``profiles``
+    (one per :func:`field_kinds`: with speed caps, loaded and empty trucks are two).
 
     Fields go into ``into`` (default :func:`fields_of` the terrain) as each is
     done, so a reader may use the first before the last is built. Sources are
@@ -307,14 +369,12 @@ def build_fields(terrain: Terrain, sources: Sequence[Point], profiles: Sequence[
         raise ValueError(f"fields of terrain {into.terrain_version} cannot take terrain "
                          f"{terrain.version}'s")
     cells = [(s, resolve_point(terrain, s, field="source")) for s in sources]
-    distinct: dict[tuple[float, float], VehicleProfile] = {}
-    for p in profiles:
-        distinct.setdefault((p.grade_limit, p.rolling_resistance), p)
+    kinds = field_kinds(profiles, terrain)
     report = BuildReport()
     budget = None if max_bytes is None else max_bytes - into.nbytes
     todo: list[tuple[Point, VehicleProfile]] = []
     for source, cell in cells:
-        for p in distinct.values():
+        for p in kinds:
             if into.get(cell, p, connectivity) is not None:
                 continue
             if terrain.blocked[cell[1], cell[0]]:

@@ -12,7 +12,12 @@ flat read-only arrays over the terrain padded by one blocked cell all round
 - ``component``: connected-component label per cell (-1 where blocked), so an
   unreachable goal is refused without searching;
 - ``near_obstacle``: 1 where a blocked cell lies within 4 cells (Chebyshev
-  distance), the dynamic-alpha mask of the paper's eq. 7.
+  distance), the dynamic-alpha mask of the paper's eq. 7;
+- ``inv_cap``: ``1 / speed_cap`` in s/m (0 where a cell has no cap, and in the
+  padding), or None when the terrain has no speed caps at all; the kernels
+  floor a move's cost factor at ``v0 * max(inv_cap[u], inv_cap[v])``
+  (:mod:`planner.kernels`). It depends on the terrain only, so every graph of
+  one terrain holds equal arrays (8 bytes a cell each).
 
 Notes
 -----
@@ -36,7 +41,8 @@ from scipy import ndimage
 from planner.errors import InvalidOptions
 from planner.terrain import Terrain
 
-__all__ = ["DIRECTIONS", "OBSTACLE_RADIUS", "MoveGraph", "adopt_move_graph", "move_graph"]
+__all__ = ["DIRECTIONS", "OBSTACLE_RADIUS", "MoveGraph", "adopt_move_graph", "move_graph",
+           "padded_inv_cap"]
 
 DIRECTIONS: tuple[tuple[int, int], ...] = (
     (-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1))
@@ -70,6 +76,7 @@ class MoveGraph:
     near_obstacle: NDArray[np.uint8]
     offsets: NDArray[np.int64]
     step_xy: NDArray[np.float64]
+    inv_cap: NDArray[np.float64] | None = None
 
     @property
     def width(self) -> int:
@@ -92,7 +99,8 @@ class MoveGraph:
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.z, self.moves, self.component, self.near_obstacle))
+        arrays = (self.z, self.moves, self.component, self.near_obstacle, self.inv_cap)
+        return sum(a.nbytes for a in arrays if a is not None)
 
     @classmethod
     def build(cls, terrain: Terrain, grade_limit: float, connectivity: int = 8) -> MoveGraph:
@@ -133,7 +141,17 @@ class MoveGraph:
                    cell_x=terrain.cell_x, cell_y=terrain.cell_y, grade_limit=float(grade_limit),
                    connectivity=connectivity, z=_ro(zp.ravel()), moves=_ro(moves_flat),
                    component=_ro(component), near_obstacle=_ro(near_p.ravel()),
-                   offsets=_ro(offsets), step_xy=_ro(step_xy))
+                   offsets=_ro(offsets), step_xy=_ro(step_xy),
+                   inv_cap=padded_inv_cap(terrain))
+
+
+def padded_inv_cap(terrain: Terrain) -> NDArray[np.float64] | None:
+    """``1 / terrain.speed_cap`` (s/m, float64, 0 where no cap) on the padded flat grid of a
+    :class:`MoveGraph` (padding 0), read-only; None for a terrain without speed caps."""
+    if terrain.speed_cap is None:
+        return None
+    inv = 1.0 / terrain.speed_cap.astype(np.float64)  # inf -> 0: no cap
+    return _ro(np.pad(inv, 1, constant_values=0.0).ravel())
 
 
 @njit(cache=True, nogil=True)
@@ -180,10 +198,15 @@ def adopt_move_graph(terrain: Terrain, graph: MoveGraph) -> None:
 
     Later :func:`move_graph` calls for its grade limit and connectivity return
     it instead of building one. Raises ``ValueError`` if it belongs to another
-    terrain version or shape.
+    terrain version or shape, or has speed caps (``inv_cap``) where the terrain
+    has none or the other way round (e.g. a shared-memory copy that left them out).
     """
     if graph.terrain_version != terrain.version or (graph.rows, graph.cols) != terrain.shape:
         raise ValueError(f"move graph of terrain {graph.terrain_version} "
                          f"({graph.rows}x{graph.cols}) does not belong to terrain "
                          f"{terrain.version} ({terrain.rows}x{terrain.cols})")
+    if (graph.inv_cap is None) != (terrain.speed_cap is None):
+        have = "has no" if graph.inv_cap is None else "has"
+        raise ValueError(f"move graph of terrain {terrain.version} {have} speed caps, "
+                         f"the terrain {'has' if terrain.speed_cap is not None else 'has no'}")
     terrain._derived[("move_graph", graph.grade_limit, graph.connectivity)] = graph

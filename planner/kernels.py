@@ -22,10 +22,24 @@ set-up cost grows with the rows it reaches, not with the grid: allocating and
 filling the arrays of a 4 M-cell grid took 13 ms a query for A*, 26 ms for the
 two-sided search, before the page faults of first touching them.
 
-Edge cost (eq. 6): ``sqrt(L² + dz²) * (1 + |dz| / L / f)`` with ``L`` the
-horizontal step length. The heuristic is chosen by the types of the ``alpha``
-and ``near`` arguments, so that each one compiles to its own loop (a runtime
-switch cost a third of the speed):
+Edge cost (eq. 6, with speed limits): ``O * max(1 + |dz| / L / f, v0 * max(inv_cap[u],
+inv_cap[v]))`` for a move ``u -> v``, with ``O = sqrt(L² + dz²)`` its 3-D length, ``L`` the
+horizontal step length, ``v0`` the truck's level speed and ``inv_cap`` the
+:class:`~planner.graph.MoveGraph`'s inverse speed caps (``1 / cap``, 0 where none). That is
+``v0`` times the travel time at ``min(v0 / (1 + |i| / f), cap_move)``, ``cap_move`` the
+lower cap of the two cells. ``inv_cap`` None (a terrain without caps) drops the second
+term: the branch is pruned when numba compiles that signature, so the cost is eq. 6's
+``O * (1 + |dz| / L / f)``, bit for bit, at the old speed; ``v0`` is then unused.
+
+Caps only make moves dearer, never cheaper, so every heuristic below keeps its
+admissibility and consistency (each was a lower bound on the uncapped cost).
+They do not know the caps, so on a capped site they are weaker and a search
+may expand more (measured: 5 % more for ``exact`` with half the cells of a
+1000 x 1000 pit capped at 8 m/s).
+
+The heuristic is chosen by the types of the ``alpha`` and ``near`` arguments,
+so that each one compiles to its own loop (a runtime switch cost a third of
+the speed):
 
 - ``alpha`` a float, ``near`` None: eq. 7, ``(1 - a) * E + a * M`` with ``E``,
   ``M`` the 3-D Euclidean and Manhattan distances (metres) to the target and
@@ -35,7 +49,7 @@ switch cost a third of the speed):
 - both None: ``max(d_xy, |dz| / i_max) + |dz| / f`` with ``d_xy`` the octile
   (8 moves) or Manhattan (4 moves) horizontal distance: admissible and
   consistent, since every move costs at least its horizontal length plus
-  ``|dz| / f`` and climbs at most ``i_max`` per metre.
+  ``|dz| / f`` and climbs at most ``i_max`` per metre (with or without caps).
 
 Why the two kernels spell out their heap and relaxation steps instead of
 calling :func:`_pop` and :func:`_relax`: numba inlines such a helper with an
@@ -150,6 +164,15 @@ def _sift_up(hn, hk, state, i):  # pragma: no cover - jit
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _capped(factor, inv_cap_u, inv_cap_v, v0):  # pragma: no cover - jit
+    """A move's cost factor ``factor`` (eq. 6's ``1 + |i| / f``) floored at ``v0 / cap_move``,
+    given the inverse caps of its two cells (scalars: no array, so no reference counting
+    when inlined; module docstring)."""
+    floor = v0 * (inv_cap_u if inv_cap_u > inv_cap_v else inv_cap_v)
+    return floor if floor > factor else factor
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _pop(hn, hk, state, size):  # pragma: no cover - jit
     """Remove the heap's minimum, mark it CLOSED; return it. ``size`` is before removal.
 
@@ -219,11 +242,12 @@ def _node_heuristic(i, t, width, z, cx, cy, alpha, near, inv_f, inv_imax,
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _relax(u, reverse, z, moves, offsets, step_xy, inv_step, inv_f, state, g, parent, hn, hk,
-           size, target, width, cx, cy, diag, alpha, near, inv_imax,
+def _relax(u, reverse, z, moves, offsets, step_xy, inv_step, inv_f, inv_cap, v0, state, g,
+           parent, hn, hk, size, target, width, cx, cy, diag, alpha, near, inv_imax,
            conn8):  # pragma: no cover - jit
     """Relax every legal move out of ``u`` (``reverse``: every legal move into ``u``).
 
+    Edge cost as in the module docstring (``inv_cap`` None: no speed caps).
     Returns the new heap size. For the other kernel modules, like :func:`_pop`.
     """
     m = moves[u]
@@ -245,7 +269,10 @@ def _relax(u, reverse, z, moves, offsets, step_xy, inv_step, inv_f, state, g, pa
             continue
         L = step_xy[k]
         dz = z[v] - zu
-        ng = gu + math.sqrt(L * L + dz * dz) * (1.0 + abs(dz) * inv_step[k] * inv_f)
+        c = 1.0 + abs(dz) * inv_step[k] * inv_f
+        if inv_cap is not None:  # pruned at compile time for None
+            c = _capped(c, inv_cap[u], inv_cap[v], v0)
+        ng = gu + math.sqrt(L * L + dz * dz) * c
         if s == UNSEEN or ng < g[v]:
             g[v] = ng
             parent[v] = u
@@ -287,10 +314,13 @@ def _reset(state, lo, hi, width):  # pragma: no cover - jit
 
 
 @njit(cache=True, nogil=True)
-def astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f, inv_imax,
-                 alpha, near, conn8, max_expansions, time_budget, state, g, parent, hn,
-                 hk):  # pragma: no cover - jit
+def astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f, inv_cap, v0,
+                 inv_imax, alpha, near, conn8, max_expansions, time_budget, state, g, parent,
+                 hn, hk):  # pragma: no cover - jit
     """Unidirectional A* from ``start`` to ``goal`` (padded flat indices).
+
+    The edge cost is the module docstring's: ``inv_cap`` the graph's inverse speed
+    caps or None (no caps), ``v0`` the level speed in m/s (read only with caps).
 
     ``state``, ``g``, ``parent``, ``hn`` (heap nodes) and ``hk`` (heap keys) are
     1-D search arrays of at least ``z.size`` cells, ``state`` all ``UNSEEN``
@@ -369,7 +399,10 @@ def astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f, 
                 continue
             L = step_xy[k]
             dz = z[v] - zu
-            ng = gu + math.sqrt(L * L + dz * dz) * (1.0 + abs(dz) * inv_step[k] * inv_f)
+            c = 1.0 + abs(dz) * inv_step[k] * inv_f
+            if inv_cap is not None:  # speed caps (as _relax)
+                c = _capped(c, inv_cap[u], inv_cap[v], v0)
+            ng = gu + math.sqrt(L * L + dz * dz) * c
             if s == UNSEEN or ng < g[v]:
                 g[v] = ng
                 parent[v] = u
@@ -400,10 +433,13 @@ def astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f, 
 
 @njit(cache=True, nogil=True)
 def bidirectional_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f,
-                         inv_imax, alpha, near, conn8, virtual_targets, smaller_open,
-                         max_expansions, time_budget, state, g, parent, hn,
+                         inv_cap, v0, inv_imax, alpha, near, conn8, virtual_targets,
+                         smaller_open, max_expansions, time_budget, state, g, parent, hn,
                          hk):  # pragma: no cover - jit
     """Two A* searches, forward from ``start`` and backward from ``goal``.
+
+    Edge cost, ``inv_cap`` and ``v0`` as in :func:`astar_kernel` (a capped move
+    costs the same both ways, so the backward side needs no reversed caps).
 
     The sides take turns, one expansion each (the paper's synchronous
     expansion), or with ``smaller_open`` the side with the smaller open list
@@ -516,7 +552,10 @@ def bidirectional_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal,
                 continue
             L = step_xy[k]
             dz = z[v] - zu
-            ng = gu + math.sqrt(L * L + dz * dz) * (1.0 + abs(dz) * inv_step[k] * inv_f)
+            c = 1.0 + abs(dz) * inv_step[k] * inv_f
+            if inv_cap is not None:  # speed caps (as _relax)
+                c = _capped(c, inv_cap[u], inv_cap[v], v0)
+            ng = gu + math.sqrt(L * L + dz * dz) * c
             if s == UNSEEN or ng < g[side, v]:
                 g[side, v] = ng
                 parent[side, v] = u

@@ -1,9 +1,10 @@
 """Compiled kernels of landmark A* (ALT): A* whose heuristic adds distance-field triangle bounds.
 
 Over the same flat arrays of a :class:`~planner.graph.MoveGraph`, the same
-eq. 6 edge cost as :mod:`planner.kernels`, with an indexed binary heap of its
-own that breaks ties of ``f`` towards the larger ``g`` (see
-:func:`landmark_astar_kernel`). Nothing here raises.
+edge cost as :mod:`planner.kernels` (eq. 6, floored by the speed caps where
+``inv_cap`` is an array), with an indexed binary heap of its own that breaks
+ties of ``f`` towards the larger ``g`` (see :func:`landmark_astar_kernel`).
+Nothing here raises.
 
 The heuristic of a node ``v`` towards ``goal`` is the largest of
 
@@ -15,7 +16,11 @@ The heuristic of a node ``v`` towards ``goal`` is the largest of
 
 Each is consistent (the triangle bound because ``d_L`` is an exact shortest-path
 distance, so ``|d_L(u) - d_L(v)| <= c(u, v)``), so their maximum is, and A*
-returns the optimum. The landmark distances
+returns the optimum. Speed caps keep both valid: they only raise edge costs
+(the elevation bound stays below them), and the fields are built with the
+very costs searched (same caps and level speed:
+:meth:`~planner.fields.DistanceField.serves`); a field of other costs would
+void the triangle bound. The landmark distances
 ``lm`` are a homogeneous tuple of 1-D float64 arrays over the padded flat grid
 (one per active landmark; no copy of the fields) or, equally accepted, a 2-D
 ``(active, cells)`` array; ``lm_goal[j]`` is ``lm[j][goal]``. The tuple is
@@ -40,6 +45,7 @@ from planner.kernels import (
     OUT_OF_TIME,
     TIME_CHECK_MASK,
     UNSEEN,
+    _capped,
     _now,
     _trace,
 )
@@ -148,9 +154,13 @@ def heuristic_kernel(z, width, cx, cy, goal, inv_f, inv_imax, conn8, lm,
 
 @njit(cache=True, nogil=True)
 def landmark_astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal, inv_f,
-                          inv_imax, conn8, lm, lm_goal, tie_rel, max_expansions,
+                          inv_cap, v0, inv_imax, conn8, lm, lm_goal, tie_rel, max_expansions,
                           time_budget):  # pragma: no cover - jit
     """A* from ``start`` to ``goal`` (padded flat indices) with the landmark heuristic.
+
+    ``inv_cap`` (the graph's inverse speed caps, or None) and ``v0`` (level speed)
+    set the edge cost as in :func:`planner.kernels.astar_kernel`; the fields in
+    ``lm`` must hold costs of the same caps and ``v0``.
 
     Returns ``(status, cost, nodes_expanded, path)`` like
     :func:`planner.kernels.astar_kernel`, with the same budget rules:
@@ -227,7 +237,10 @@ def landmark_astar_kernel(z, moves, offsets, step_xy, width, cx, cy, start, goal
                 continue
             L = step_xy[k]
             dz = z[v] - zu
-            ng = gu + math.sqrt(L * L + dz * dz) * (1.0 + abs(dz) * inv_step[k] * inv_f)
+            c = 1.0 + abs(dz) * inv_step[k] * inv_f
+            if inv_cap is not None:  # pruned at compile time for None
+                c = _capped(c, inv_cap[u], inv_cap[v], v0)
+            ng = gu + math.sqrt(L * L + dz * dz) * c
             if s == UNSEEN:
                 h = _lm_heuristic(v, ru + drow[k], cu + dcol[k], rt, ct, zt, z, cx, cy, diag,
                                   inv_f, inv_imax, conn8, lm, lm_goal)

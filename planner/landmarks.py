@@ -11,6 +11,11 @@ is the proven optimum (the same cost as ``plan(..., PlanOptions(algorithm=
 "exact"))``, possibly other cells among equally cheap routes), found with no
 more expansions than the elevation bound alone needs, up to ties.
 
+On a terrain with speed caps the bounds stay valid: the fields hold the
+capped costs of the very profile searched (a capped field serves one level
+speed only, :meth:`~planner.fields.DistanceField.serves`, so loaded and empty
+trucks need their own), and the elevation bound is below any capped cost.
+
 Landmarks serve best *behind* an endpoint (the endpoint lies on or near an
 optimal route from the landmark to the other endpoint). The site's named
 places are natural landmarks (their fields are kept for routes to and from
@@ -58,6 +63,7 @@ from planner.search import (
     path_metrics,
     resolve_point,
     route_arrays,
+    step_limits,
 )
 from planner.terrain import Cell, Terrain
 from planner.vehicle import VehicleProfile
@@ -80,6 +86,11 @@ def _check_fields(fields: Sequence[DistanceField], terrain: Terrain, profile: Ve
                 f"{f.profile.grade_limit * 100:g} % and rolling resistance "
                 f"{f.profile.rolling_resistance:g}, not {profile.grade_limit * 100:g} % and "
                 f"{profile.rolling_resistance:g}", field="fields")
+        if not f.serves(profile, f.connectivity):  # only a capped field's level speed is left
+            raise InvalidOptions(
+                f"the field of {f.source} was built on a terrain with speed caps for level "
+                f"speed {f.profile.v0_mps:g} m/s, not {profile.v0_mps:g} m/s ({profile.name})",
+                field="fields")
         if f.connectivity != connectivity:
             raise InvalidOptions(f"the field of {f.source} was built with {f.connectivity} "
                                  f"moves, not {connectivity}", field="fields")
@@ -129,7 +140,9 @@ def plan_with_landmarks(terrain: Terrain, start: Point, goal: Point,
         As for :func:`planner.plan` (default profile ``VehicleProfile()``).
     fields
         Distance fields of this terrain version, of ``profile``'s grade limit
-        and rolling resistance, built with ``connectivity`` moves (e.g. those of
+        and rolling resistance (on a terrain with speed caps also its level
+        speed: :meth:`~planner.fields.DistanceField.serves`), built with
+        ``connectivity`` moves (e.g. those of
         the site's named places plus :func:`build_landmarks`). Each holds 8 bytes
         a cell of the padded grid; the search reads them in place, no copy.
     connectivity
@@ -149,8 +162,8 @@ def plan_with_landmarks(terrain: Terrain, start: Point, goal: Point,
     Raises
     ------
     InvalidOptions
-        A field of another terrain version, grade limit, rolling resistance or
-        connectivity; ``active`` or a budget out of range.
+        A field of another terrain version, grade limit, rolling resistance,
+        capped level speed or connectivity; ``active`` or a budget out of range.
     UnknownLocation, OutOfBounds, StartBlocked, GoalBlocked, Unreachable, BudgetExceeded
         As :func:`planner.plan` raises them.
     """
@@ -181,9 +194,9 @@ def plan_with_landmarks(terrain: Terrain, start: Point, goal: Point,
         lm, lm_goal = _lm_args(*_active(fields, s, g, active))
         status, cost, expanded, path = landmark_kernels.landmark_astar_kernel(
             graph.z, graph.moves, graph.offsets, graph.step_xy, graph.width, graph.cell_x,
-            graph.cell_y, s, g, 1.0 / profile.rolling_resistance, 1.0 / graph.grade_limit,
-            graph.connectivity == 8, lm, lm_goal, 0.0, options.max_expansions or _NO_LIMIT,
-            options.max_time_s or 0.0)
+            graph.cell_y, s, g, 1.0 / profile.rolling_resistance, graph.inv_cap,
+            profile.v0_mps, 1.0 / graph.grade_limit, graph.connectivity == 8, lm, lm_goal, 0.0,
+            options.max_expansions or _NO_LIMIT, options.max_time_s or 0.0)
     check_status(status, expanded, s_cell, g_cell, max_expansions, max_time_s)
     cells, world = route_arrays(terrain, graph, path)
     length, _, eta, max_grade = path_metrics(terrain, cells, profile)
@@ -193,7 +206,7 @@ def plan_with_landmarks(terrain: Terrain, start: Point, goal: Point,
         nodes_expanded=int(expanded), plan_ms=(time.perf_counter() - t0) * 1e3,
         algorithm="exact", optimal=True, alpha=0.0, heuristic="landmarks",
         terrain_version=terrain.version, profile=profile.name, method="landmarks",
-        optimal_cost=float(cost))
+        optimal_cost=float(cost), speed_limits=step_limits(terrain, cells))
 
 
 def landmark_heuristic(terrain: Terrain, goal: Point, fields: Sequence[DistanceField],

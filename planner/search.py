@@ -24,6 +24,12 @@ Algorithms (``PlanOptions.algorithm``):
 
 ``PlanResult.optimal`` is true only when the algorithm and heuristic prove the
 optimum: ``exact``, or ``astar`` with a fixed ``alpha = 0`` (either heuristic).
+
+On a terrain with speed caps (``Terrain.speed_cap``) every search minimises
+the capped cost ``O * max(1 + |i| / f, v0 / cap_move)`` (:mod:`planner.kernels`),
+still ``v0`` times the travel time; the heuristics stay admissible (caps only
+raise costs), so the optimality claims above hold, at the price of more
+expansions where caps make routes much slower than the slope alone.
 """
 
 from __future__ import annotations
@@ -32,7 +38,7 @@ import math
 import time
 from dataclasses import dataclass, field, fields
 from functools import cached_property
-from typing import Literal, cast
+from typing import TYPE_CHECKING, Literal, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -49,13 +55,17 @@ from planner.graph import MoveGraph, move_graph
 from planner.terrain import Cell, Terrain
 from planner.vehicle import VehicleProfile
 
-__all__ = ["ALGORITHMS", "HEURISTICS", "PlanOptions", "PlanResult", "Point", "path_metrics", "plan",
-           "route_arrays"]
+if TYPE_CHECKING:
+    from planner.drivable import TightTurn
+
+__all__ = ["ALGORITHMS", "HEURISTICS", "MODES", "PlanOptions", "PlanResult", "Point",
+           "path_metrics", "plan", "route_arrays", "step_limits"]
 
 Algorithm = Literal["astar", "bidirectional", "improved", "exact"]
 ALGORITHMS: tuple[str, ...] = ("astar", "bidirectional", "improved", "exact")
 HEURISTICS: tuple[str, ...] = ("eq7", "elevation")
 BALANCES: tuple[str, ...] = ("alternate", "smaller_open")
+MODES: tuple[str, ...] = ("grid", "roads")
 Point = Cell | str
 """A cell ``(col, row)`` or the name of a terrain location."""
 
@@ -87,6 +97,15 @@ class PlanOptions:
     max_expansions, max_time_s
         Search budget; past it :class:`~planner.errors.BudgetExceeded`. The
         clock is read every 4096 expansions.
+    mode
+        ``"grid"`` (a search over the cells) or ``"roads"`` (the road graph's
+        fastest way between road nodes, the legs to it searched:
+        :mod:`planner.road_graph`; a terrain without roads plans ``grid``).
+        Read by :func:`planner.answer.answer`; :func:`plan` always searches the grid.
+    drivable
+        Turn the grid path into the polyline a truck steers
+        (:func:`planner.drivable.drive`). Read by :func:`planner.answer.answer`;
+        :func:`plan` returns the grid path.
     """
 
     algorithm: Algorithm = "improved"
@@ -96,6 +115,8 @@ class PlanOptions:
     balance: Literal["alternate", "smaller_open"] = "alternate"
     max_expansions: int | None = None
     max_time_s: float | None = None
+    mode: Literal["grid", "roads"] = "grid"
+    drivable: bool = False
 
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
@@ -115,6 +136,9 @@ class PlanOptions:
         if self.connectivity not in (4, 8):
             raise InvalidOptions(f"connectivity must be 4 or 8, got {self.connectivity!r}",
                                  field="connectivity")
+        if self.mode not in MODES:
+            raise InvalidOptions(f"unknown mode {self.mode!r}; choose one of "
+                                 f"{', '.join(MODES)}", field="mode")
         if self.balance not in BALANCES:
             raise InvalidOptions(f"unknown balance {self.balance!r}; choose one of "
                                  f"{', '.join(BALANCES)}", field="balance")
@@ -157,14 +181,25 @@ class PlanResult:
     ``(x, y, z)`` centres (``(n, 3)`` float64); :attr:`cells` and
     :attr:`waypoints` are the same as tuples, made on first use (about 0.3 µs a
     cell: a caller that needs speed reads the arrays). ``cost`` is eq. 6
-    summed (metres weighted by the slope factor), ``length_m`` the 3-D length,
-    ``eta_s`` the travel time of the profile, ``max_grade_pct`` the steepest |slope| on the route.
+    summed (metres weighted by the slope factor, or on a capped terrain by the
+    larger of it and ``v0 / cap``; so ``cost = v0 * eta_s`` either way),
+    ``length_m`` the 3-D length, ``eta_s`` the travel time of the profile,
+    ``max_grade_pct`` the steepest |slope| on the route.
     ``optimal`` is true only when the search proves the cost minimal.
     ``method`` says how it was answered: ``"search"`` (a search from start to
     goal), ``"field"`` (read out of a distance field, :mod:`planner.fields`)
     or ``"landmarks"`` (A* with distance fields as landmarks).
     ``optimal_cost`` is the proven optimum of the same query where one is
     known (a field covers an endpoint), else None; :attr:`gap_pct` compares.
+
+    A ``drivable`` result (:func:`planner.drivable.drive`) keeps the grid
+    ``path`` the search found, while ``points`` is the polyline a truck steers
+    and ``length_m``, ``cost``, ``eta_s``, ``max_grade_pct`` are the polyline's;
+    ``search_cost`` is then the grid path's cost (what :attr:`gap_pct` compares
+    with the grid optimum), ``speed_limits`` the limit of each step between
+    points (m/s, ``inf``: none; None: no limits at all), ``min_turn_radius_m``
+    its tightest turn and ``tight_turns`` each turn tighter than the truck's
+    turning radius.
     """
 
     path: NDArray[np.int64] = field(repr=False)
@@ -183,6 +218,11 @@ class PlanResult:
     profile: str = field(default="loaded")
     method: str = "search"
     optimal_cost: float | None = None
+    drivable: bool = False
+    search_cost: float | None = None
+    speed_limits: NDArray[np.float64] | None = field(default=None, repr=False)
+    min_turn_radius_m: float | None = None
+    tight_turns: tuple[TightTurn, ...] = ()
 
     def __eq__(self, other: object) -> bool:
         """Equal values (the arrays compared element by element), like a dataclass's ``==``."""
@@ -216,7 +256,8 @@ class PlanResult:
             return None
         if self.optimal_cost <= 0.0:
             return 0.0
-        return max(0.0, (self.cost - self.optimal_cost) / self.optimal_cost * 100.0)
+        cost = self.cost if self.search_cost is None else self.search_cost
+        return max(0.0, (cost - self.optimal_cost) / self.optimal_cost * 100.0)
 
     def as_dict(self) -> dict[str, object]:
         return {"cells": self.path.tolist(), "waypoints": self.points.tolist(),
@@ -226,7 +267,19 @@ class PlanResult:
                 "algorithm": self.algorithm, "optimal": self.optimal, "alpha": self.alpha,
                 "heuristic": self.heuristic, "terrain_version": self.terrain_version,
                 "profile": self.profile, "method": self.method,
-                "optimal_cost": self.optimal_cost, "gap_pct": self.gap_pct}
+                "optimal_cost": self.optimal_cost, "gap_pct": self.gap_pct,
+                "drivable": self.drivable, "search_cost": self.search_cost,
+                "speed_limits_mps": self.speed_limits_mps,
+                "min_turn_radius_m": self.min_turn_radius_m,
+                "tight_turns": [{"x": t.x, "y": t.y, "radius_m": t.radius_m}
+                                for t in self.tight_turns]}
+
+    @property
+    def speed_limits_mps(self) -> tuple[float | None, ...] | None:
+        """:attr:`speed_limits` as the wire has them: None for a step without a limit."""
+        if self.speed_limits is None:
+            return None
+        return tuple(v if v != math.inf else None for v in self.speed_limits.tolist())
 
 
 def resolve_point(terrain: Terrain, point: Point, *, field: str) -> Cell:
@@ -248,12 +301,28 @@ def route_arrays(terrain: Terrain, graph: MoveGraph,
     return cells, world
 
 
+def step_limits(terrain: Terrain, cells: NDArray[np.int64]) -> NDArray[np.float64] | None:
+    """The speed limit of each step of a route of ``(col, row)`` rows: the lower of its two
+    cells' caps (m/s, ``inf``: none), read-only; None on a terrain without caps."""
+    if terrain.speed_cap is None:
+        return None
+    cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
+    at = terrain.speed_cap[cells[:, 1], cells[:, 0]].astype(np.float64)
+    out = np.minimum(at[:-1], at[1:])
+    out.setflags(write=False)
+    return out
+
+
 def path_metrics(terrain: Terrain, cells: NDArray[np.int64],
                  profile: VehicleProfile) -> tuple[float, float, float, float]:
     """``(length_m, cost, eta_s, max_grade_pct)`` of a route given as ``(col, row)`` rows.
 
     Computed from the cells alone with the vehicle model, independently of
     the search: eq. 6 for the cost, the sum of step length / v_i for the ETA.
+    On a terrain with speed caps a step's cap is the lower of its two cells',
+    its speed ``profile.speed_mps(grade, cap)`` and its cost
+    ``O * max(1 + |i| / f, v0 * (1 / cap))`` (the kernels' floor, same rounding),
+    so ``cost == v0 * eta_s`` up to rounding, as without caps.
     """
     cells = np.asarray(cells, dtype=np.int64).reshape(-1, 2)
     if len(cells) < 2:
@@ -266,7 +335,12 @@ def path_metrics(terrain: Terrain, cells: NDArray[np.int64],
     step = np.sqrt(horiz * horiz + dz * dz)
     grade = dz / horiz
     factor = 1.0 + np.abs(grade) / profile.rolling_resistance
-    eta = float(np.sum(step / profile.speed_mps(grade)))
+    cap = step_limits(terrain, cells)
+    if cap is None:
+        eta = float(np.sum(step / profile.speed_mps(grade)))
+    else:
+        eta = float(np.sum(step / profile.speed_mps(grade, cap)))
+        factor = np.maximum(factor, profile.v0_mps * (1.0 / cap))  # inf: no cap, 0
     return float(step.sum()), float(np.sum(step * factor)), eta, float(np.abs(grade).max() * 100)
 
 
@@ -333,7 +407,7 @@ def plan(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile | 
         plan_ms=(time.perf_counter() - t0) * 1e3, algorithm=options.algorithm,
         optimal=options.proves_optimum, alpha=options.effective_alpha,
         heuristic=options.effective_heuristic, terrain_version=terrain.version,
-        profile=profile.name)
+        profile=profile.name, speed_limits=step_limits(terrain, cells))
 
 
 def check_status(status: int, expanded: int, s_cell: Cell, g_cell: Cell,
@@ -370,8 +444,8 @@ def _run(graph: MoveGraph, s: int, g: int, profile: VehicleProfile,
     else:
         weight, near = float(cast(float, alpha)), None
     common = (graph.z, graph.moves, graph.offsets, graph.step_xy, graph.width, graph.cell_x,
-              graph.cell_y, s, g, 1.0 / profile.rolling_resistance, 1.0 / graph.grade_limit,
-              weight, near, graph.connectivity == 8)
+              graph.cell_y, s, g, 1.0 / profile.rolling_resistance, graph.inv_cap,
+              profile.v0_mps, 1.0 / graph.grade_limit, weight, near, graph.connectivity == 8)
     budget = options.max_expansions or _NO_LIMIT
     if options.algorithm in ("astar", "exact"):
         ws = kernels.workspace(graph.z.size, 1)

@@ -30,11 +30,17 @@ of benches: the number of turns is tuned so that ``ramp_grade * ramp length``
 is a multiple of ``bench_height_m``. The foot radius ``r_a`` is large enough
 that the ramp's inner edge, where the spiral is tightest, stays under 85 % of
 the grade limit.
+
+:func:`pit_roads` lays a haul-road layer (:mod:`planner.roads`) on a pit: the
+ramp, rim roads, bench access roads and free zones about the locations, every
+road along a drivable grid route; :func:`builtin_roads` is the built-in
+sites' (their terrains stay road-free).
 """
 
 from __future__ import annotations
 
 import functools
+import itertools
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -42,11 +48,16 @@ from types import MappingProxyType
 from typing import Any
 
 import numpy as np
+import shapely
 from numpy.typing import NDArray
 from scipy import ndimage
 
-from planner.errors import TerrainError
+from planner.errors import PlannerError, TerrainError
+from planner.graph import move_graph
+from planner.roads import FreeZone, Road, RoadLayer, apply_roads, cells_under
+from planner.search import PlanOptions, plan
 from planner.terrain import Cell, Terrain
+from planner.vehicle import VehicleProfile
 
 __all__ = [
     "SITES",
@@ -55,7 +66,9 @@ __all__ = [
     "OpenPit",
     "build_open_pit",
     "builtin_pit",
+    "builtin_roads",
     "builtin_terrain",
+    "pit_roads",
 ]
 
 ZONE_RAMP = -2
@@ -77,6 +90,8 @@ _RIM_SLOPE_SHARE = 0.25  # rim undulations stay under this share of the grade li
 _RIM_AMPLITUDE_M = 3.0
 _CHUNK_CELLS = 1 << 20
 _MIN_FACE_CELLS = 2.0 * math.sqrt(2.0)  # benches higher than two diagonal steps at the limit
+
+XY = tuple[float, float]
 
 
 @dataclass(frozen=True, eq=False)
@@ -950,3 +965,328 @@ def builtin_terrain(name: str) -> Terrain:
     True
     """
     return builtin_pit(name).terrain
+
+
+# -- the pit's road layer ---------------------------------------------------------------------
+
+_RAMP_SPEED_KPH = 30.0
+_RIM_SPEED_KPH = 45.0
+_BENCH_SPEED_KPH = 30.0
+_ZONE_SPEED_KPH = 20.0
+_RIM_ROAD_WIDTH_M = 22.0
+_ACCESS_ROAD_WIDTH_M = 20.0
+_RIM_LOCATIONS = ("crusher", "dump-1", "park")
+_PIT_LOCATIONS = ("shovel-2", "shovel-3", "shovel-1")
+_ZONES: Mapping[str, tuple[str, float]] = MappingProxyType({
+    # location -> (zone name, radius in metres)
+    "shovel-1": ("shovel-1-floor", 0.0),  # 0: the floor around it, as far as it reaches
+    "shovel-2": ("shovel-2-loading", 50.0),
+    "shovel-3": ("shovel-3-loading", 50.0),
+    "crusher": ("crusher-pad", 40.0),
+    "dump-1": ("dump-1-tip", 60.0),
+    "park": ("park-yard", 50.0),
+})
+
+
+def _drivable_segment(terrain: Terrain, grade_limit: float, p0: NDArray[np.float64],
+                      p1: NDArray[np.float64]) -> bool:
+    """Whether the cells under a segment are free and each step between them is legal."""
+    cells = cells_under(terrain, p0, p1)
+    c, r = cells[:, 0], cells[:, 1]
+    if c.min() < 0 or r.min() < 0 or c.max() >= terrain.cols or r.max() >= terrain.rows:
+        return False
+    if terrain.blocked[r, c].any():
+        return False
+    if len(cells) < 2:
+        return True
+    z = terrain.z[r, c]
+    run = np.hypot(np.diff(c) * terrain.cell_x, np.diff(r) * terrain.cell_y)
+    return bool(np.all(np.abs(np.diff(z)) <= grade_limit * run + 1e-9))
+
+
+def _simplify(terrain: Terrain, grade_limit: float, xy: NDArray[np.float64],
+              tolerance: float) -> NDArray[np.float64]:
+    """``xy`` simplified with shapely, then refined until every segment is drivable.
+
+    A segment whose cells (see :func:`planner.roads.cells_under`) include a blocked one or a step
+    steeper than ``grade_limit`` is split at the original point farthest from
+    it (Douglas-Peucker), down to the original points; so a polyline through
+    legal moves stays one.
+    """
+    simple = np.asarray(shapely.LineString(xy).simplify(tolerance).coords)
+    keep: list[int] = []
+    j = 0
+    for q in simple:
+        while not (xy[j, 0] == q[0] and xy[j, 1] == q[1]):
+            j += 1
+        keep.append(j)
+    out: list[int] = [keep[0]]
+    for a, b in itertools.pairwise(keep):
+        stack = [(a, b)]
+        while stack:
+            i, k = stack.pop()
+            if k - i <= 1 or _drivable_segment(terrain, grade_limit, xy[i], xy[k]):
+                out.append(k)
+                continue
+            seg = shapely.LineString([xy[i], xy[k]])
+            far = i + 1 + int(np.argmax(shapely.distance(seg, shapely.points(xy[i + 1:k]))))
+            stack.append((far, k))
+            stack.append((i, far))
+    return xy[out]
+
+
+def _ramp_polyline(pit: OpenPit) -> NDArray[np.float64]:
+    """World ``(x, y)`` along the ramp's middle: its flat foot, the spiral, its flat head.
+
+    The foot and the head (landing) lie on the arcs where the spiral starts and
+    ends; how far they reach is read off the ramp mask.
+    """
+    t = pit.terrain
+    step = 0.25 * min(t.cell_x, t.cell_y)
+    spiral = pit.ramp_centreline(step)[:, :2]
+    rr, cc = np.nonzero(pit.ramp)
+    x = t.origin[0] + cc * t.cell_x - pit.centre[0]
+    y = t.origin[1] + rr * t.cell_y - pit.centre[1]
+    u_end = pit.ramp_turns * _TWO_PI
+    u = np.mod(pit.ramp_direction * (np.arctan2(y, x) - pit.ramp_theta0), _TWO_PI)
+    beyond = np.sort(u[u > u_end])
+    head, foot = 0.0, 0.0
+    if beyond.size:
+        # the landing runs on from u_end, the foot back from 2 pi; the largest gap parts them
+        gaps = np.diff(np.concatenate([[u_end], beyond, [_TWO_PI]]))
+        g = int(np.argmax(gaps))
+        head = float(beyond[g - 1] - u_end) if g > 0 else 0.0
+        foot = float(_TWO_PI - beyond[g]) if g < beyond.size else 0.0
+
+    def arc(radius: float, u0: float, u1: float) -> NDArray[np.float64]:
+        m = max(2, math.ceil(abs(u1 - u0) * radius / step) + 1)
+        a = pit.ramp_theta0 + pit.ramp_direction * np.linspace(u0, u1, m)
+        return np.stack([pit.centre[0] + radius * np.cos(a),
+                         pit.centre[1] + radius * np.sin(a)], axis=1)
+
+    r_a, r_b = pit.ramp_radii_m
+    # stop a cell short of the last ramp cell: beyond the head lies the pit
+    foot -= min(t.cell_x, t.cell_y) / r_a
+    head -= min(t.cell_x, t.cell_y) / r_b
+    parts = [spiral]
+    if foot > 0:
+        parts.insert(0, arc(r_a, -foot, 0.0)[:-1])
+    if head > 0:
+        parts.append(arc(r_b, u_end, u_end + head)[1:])
+    return np.concatenate(parts)
+
+
+def _star_zone(pit: OpenPit, cell: Cell, radius: float, corners: int) -> tuple[XY, ...]:
+    """A polygon about a location: ``corners`` rays, each cut where the location's zone ends."""
+    t = pit.terrain
+    c, r = cell
+    code = int(pit.zone[r, c])
+    x0, y0, _ = t.world(c, r)
+    step = 0.5 * min(t.cell_x, t.cell_y)
+    reach = np.arange(step, radius + 1e-9, step)
+    out: list[XY] = []
+    for k in range(corners):
+        a = _TWO_PI * k / corners
+        xs = x0 + reach * math.cos(a)
+        ys = y0 + reach * math.sin(a)
+        cc = np.floor((xs - t.origin[0]) / t.cell_x + 0.5).astype(np.int64)
+        rr = np.floor((ys - t.origin[1]) / t.cell_y + 0.5).astype(np.int64)
+        inside = (cc >= 0) & (rr >= 0) & (cc < t.cols) & (rr < t.rows)
+        ok = inside.copy()
+        ok[inside] = pit.zone[rr[inside], cc[inside]] == code
+        bad = np.flatnonzero(~ok)
+        last = (bad[0] if bad.size else reach.size) - 1
+        d = max(float(reach[last]) if last >= 0 else 0.0, step)
+        out.append((x0 + d * math.cos(a), y0 + d * math.sin(a)))
+    return tuple(out)
+
+
+def _cell_of(t: Terrain, xy: NDArray[np.float64]) -> Cell:
+    c = int(np.clip(math.floor((xy[0] - t.origin[0]) / t.cell_x + 0.5), 0, t.cols - 1))
+    r = int(np.clip(math.floor((xy[1] - t.origin[1]) / t.cell_y + 0.5), 0, t.rows - 1))
+    return c, r
+
+
+def pit_roads(pit: OpenPit, profile: VehicleProfile | None = None) -> RoadLayer:
+    """A haul-road layer for a synthetic pit: ramp, rim roads, bench access, free zones.
+
+    Parameters
+    ----------
+    pit
+        The pit (:func:`build_open_pit`); its terrain is not changed.
+    profile
+        The truck whose grade limit the roads respect; default
+        :class:`~planner.vehicle.VehicleProfile()`.
+
+    Returns
+    -------
+    RoadLayer
+        Off-road ground forbidden; roads and zones named as below.
+
+    Raises
+    ------
+    TerrainError
+        If, with the layer applied (:func:`planner.roads.apply_roads`), two
+        locations have no route between them for ``profile`` or its
+        ``empty()``; the message names the pair.
+
+    Notes
+    -----
+    - ``ramp``: the spiral ramp from its flat foot to its flat head (its
+      centreline simplified to a metre or a quarter cell, whichever is less),
+      the ramp's width, two lanes if at least 20 m wide, 30 km/h.
+    - ``crusher-road``, ``dump-1-road``, ``park-road``: rim roads, 22 m, two
+      lanes, 45 km/h, from the ramp head (or where the way there joins an
+      earlier road) to the location, kept half a road's width back from the
+      pit's crest where the rim allows.
+    - ``shovel-2-access``, ``shovel-3-access``, ``shovel-1-access``: 30 km/h,
+      20 m wide (or the ramp's width if less; two lanes from 20 m), from where
+      the way from the nearest ramp point (the ramp foot for the floor)
+      leaves the ramp (or an earlier road) to the shovel.
+    - Every road but the ramp follows the exact grid route
+      (:func:`planner.search.plan`, ``algorithm="exact"``) on the road-free
+      terrain, simplified with shapely to about a cell; a simplified segment
+      whose cells (sampled every eighth of a cell) would hold a step steeper
+      than the grade limit is split until none does, so no road crosses a
+      bench face. Each road's first point is a junction, on the centreline of
+      the ramp or of an earlier road: where the route last comes within that
+      road's width less a cell of it with a drivable step across (so not
+      where a road on the next bench merely runs close). Its last point is
+      the location.
+    - Free zones, 20 km/h: a 16-corner star about each location, each ray cut
+      where the location's own ground (floor, bench or rim) ends: loading
+      areas about ``shovel-2`` and ``shovel-3`` (50 m), the crusher pad
+      (40 m), the dump (60 m), the park (50 m), and about ``shovel-1`` the
+      pit floor as far as it reaches (24 corners).
+    """
+    t0 = pit.terrain
+    profile = profile or VehicleProfile()
+    limit = profile.grade_limit
+    cell = min(t0.cell_x, t0.cell_y)
+    exact = PlanOptions(algorithm="exact")
+    n = pit.n_benches
+
+    ramp_xy = _ramp_polyline(pit)
+    ramp_w = pit.ramp_width_m
+    roads: list[Road] = [Road("ramp", tuple(map(tuple, _simplify(
+        t0, limit, ramp_xy, min(1.0, 0.25 * cell)).tolist())), width_m=ramp_w,
+        lanes=2 if ramp_w >= 20.0 else 1, speed_limit_kph=_RAMP_SPEED_KPH)]
+
+    # rim roads keep off the crest: rim cells within half a road of the pit are blocked
+    inner = (pit.zone != n) & (pit.zone != ZONE_RAMP)
+    crest = ndimage.distance_transform_edt(~inner, sampling=(t0.cell_y, t0.cell_x))
+    guard = (pit.zone == n) & (crest <= 0.5 * _RIM_ROAD_WIDTH_M - 0.5 * cell)
+    keep_free = np.zeros(t0.shape, dtype=bool)
+    for c, r in t0.locations.values():
+        keep_free[r, c] = True
+    guarded = t0.replace(blocked=t0.blocked | (guard & ~keep_free))
+
+    def route(start: Cell, goal: str, guarded_first: bool) -> NDArray[np.float64]:
+        for terrain in ((guarded, t0) if guarded_first else (t0,)):
+            try:
+                return plan(terrain, start, goal, profile, exact).points[:, :2]
+            except PlannerError:
+                continue
+        raise TerrainError(f"no route for the {goal!r} road from cell {start}")
+
+    def add_road(name: str, goal: str, start_xy: NDArray[np.float64], width: float,
+                 speed: float, guarded_first: bool) -> None:
+        xy = route(start_cell(start_xy), goal, guarded_first)
+        pts = shapely.points(xy)
+        lines = [shapely.LineString(other.points) for other in roads]
+        # how far each route point lies inside each earlier road's core (its edge less a cell)
+        depth = np.stack([max(0.5 * other.width_m - cell, 0.5 * cell)
+                          - shapely.distance(line, pts) for other, line in zip(roads, lines,
+                                                                               strict=True)])
+        # the junction: the last route point with a drivable step from an earlier road's
+        # centreline (near is not enough: the road may run on the bench above)
+        joint: NDArray[np.float64] | None = None
+        first = 0
+        for i in np.flatnonzero(depth.max(axis=0) >= 0.0)[::-1]:
+            for k in np.flatnonzero(depth[:, i] >= 0.0):
+                line = lines[int(k)]
+                p = np.asarray(line.interpolate(line.project(pts[i])).coords[0][:2])
+                if _drivable_segment(t0, limit, p, xy[i]):
+                    joint, first = p, int(i)
+                    break
+            if joint is not None:
+                break
+        xy = xy[first:]
+        if len(xy) < 2:
+            return  # the location is on the network already
+        if joint is not None and float(np.hypot(*(joint - xy[0]))) > 0.25 * cell:
+            xy = np.concatenate([joint[None, :], xy])
+        roads.append(Road(name, tuple(map(tuple, _simplify(t0, limit, xy, cell).tolist())),
+                          width_m=width, lanes=2 if width >= 20.0 else 1,
+                          speed_limit_kph=speed))
+
+    def start_cell(xy: NDArray[np.float64]) -> Cell:
+        """The ramp cell at ``xy``, or the free ramp cell nearest to it."""
+        c, r = _cell_of(t0, xy)
+        if pit.ramp[r, c] and not t0.blocked[r, c]:
+            return c, r
+        rr, cc = np.nonzero(pit.ramp & ~t0.blocked)
+        x = t0.origin[0] + cc * t0.cell_x
+        y = t0.origin[1] + rr * t0.cell_y
+        i = int(np.argmin(np.hypot(x - xy[0], y - xy[1])))
+        return int(cc[i]), int(rr[i])
+
+    head, foot = ramp_xy[-1], ramp_xy[0]
+    for loc in _RIM_LOCATIONS:
+        add_road(f"{loc}-road", loc, head, _RIM_ROAD_WIDTH_M, _RIM_SPEED_KPH, True)
+    access_w = max(min(_ACCESS_ROAD_WIDTH_M, ramp_w), 2.0 * cell)
+    for loc in _PIT_LOCATIONS:
+        c, r = t0.locations[loc]
+        x, y, _ = t0.world(c, r)
+        if int(pit.zone[r, c]) == 0:
+            start = foot
+        else:
+            start = ramp_xy[int(np.argmin(np.hypot(ramp_xy[:, 0] - x, ramp_xy[:, 1] - y)))]
+        add_road(f"{loc}-access", loc, start, access_w, _BENCH_SPEED_KPH, False)
+
+    zones = []
+    for loc, (zname, radius) in _ZONES.items():
+        if loc not in t0.locations:
+            continue
+        if radius > 0:
+            poly = _star_zone(pit, t0.locations[loc], radius, 16)
+        else:
+            poly = _star_zone(pit, t0.locations[loc], 2.0 * pit.floor_radius_m, 24)
+        zones.append(FreeZone(zname, poly, speed_limit_kph=_ZONE_SPEED_KPH))
+    layer = RoadLayer(roads=tuple(roads), zones=tuple(zones), off_road="forbid")
+    _check_connected(apply_roads(t0, layer), (profile, profile.empty()))
+    return layer
+
+
+def _check_connected(terrain: Terrain, profiles: tuple[VehicleProfile, ...]) -> None:
+    """Raise :class:`TerrainError` naming the first pair of locations with no route between."""
+    names = sorted(terrain.locations)
+    for prof in profiles:
+        graph = move_graph(terrain, prof.grade_limit)
+        label = {k: int(graph.component[graph.index(*terrain.locations[k])]) for k in names}
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                if label[a] < 0 or label[a] != label[b]:
+                    raise TerrainError(f"the pit's road layer leaves no route from {a!r} to "
+                                       f"{b!r} for the {prof.name} truck")
+
+
+@functools.cache
+def _builtin_roads(name: str) -> RoadLayer:
+    return pit_roads(builtin_pit(name))
+
+
+def builtin_roads(name: str) -> RoadLayer:
+    """The road layer of built-in site ``name`` (:func:`pit_roads`; built once, then cached).
+
+    >>> layer = builtin_roads("demo")
+    >>> [r.name for r in layer.roads][:3], layer.off_road, layer is builtin_roads("demo")
+    (['ramp', 'crusher-road', 'dump-1-road'], 'forbid', True)
+
+    Raises
+    ------
+    TerrainError
+        If ``name`` is not in :data:`SITES`.
+    """
+    builtin_pit(name)  # TerrainError for an unknown name
+    return _builtin_roads(name)

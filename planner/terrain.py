@@ -7,7 +7,9 @@ Conventions used everywhere in the planner:
   ``x = origin_x + col * cell_x``, ``y = origin_y + row * cell_y`` (metres);
   loaders of north-up rasters (ASC, GeoTIFF) flip rows so that y grows with row;
 - ``z`` is the elevation in metres (float64, read-only), ``blocked`` marks cells
-  no truck may enter (rock, equipment, no-go zones, nodata).
+  no truck may enter (rock, equipment, no-go zones, nodata);
+- ``speed_cap`` (optional) is a speed limit per cell in m/s (``inf``: none), from a
+  road layer (:mod:`planner.roads`); a move is capped by the lower of its two cells.
 """
 
 from __future__ import annotations
@@ -19,12 +21,15 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 from types import MappingProxyType
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from planner.errors import OutOfBounds, TerrainError, UnknownLocation
+
+if TYPE_CHECKING:
+    from planner.roads import RoadLayer
 
 __all__ = ["Cell", "Terrain"]
 
@@ -59,6 +64,16 @@ class Terrain:
         Named cells, ``name -> (col, row)``.
     name
         A label for people (file name, site name); not part of the version.
+    speed_cap
+        Speed limit per cell in m/s, same shape, positive (``inf`` where none), or
+        None for no limits at all (a site without roads). Part of the version.
+    off_limits
+        Cells that stay blocked whatever an edit says (off-road ground where a site
+        forbids it, :func:`planner.roads.apply_roads`); they must be blocked. None:
+        none. Part of the version.
+    roads
+        The road layer these caps and off-limits cells come from (None: no
+        roads), for the road graph and for drawing. Part of the version.
     known_version
         Trusted precomputed :attr:`version`, for a process that attaches the
         arrays of a terrain another process already hashed (shared memory).
@@ -82,6 +97,9 @@ class Terrain:
     origin: tuple[float, float] = (0.0, 0.0)
     locations: Mapping[str, Cell] = field(default_factory=dict)
     name: str = ""
+    speed_cap: NDArray[np.float32] | None = None
+    off_limits: NDArray[np.bool_] | None = None
+    roads: RoadLayer | None = None
     known_version: str | None = field(default=None, repr=False, compare=False)
     _derived: dict[Any, Any] = field(default_factory=dict, repr=False, compare=False)
 
@@ -109,6 +127,22 @@ class Terrain:
                 raise TerrainError(f"location {k!r} at cell {(c, r)} lies outside the "
                                    f"{cols} x {rows} grid")
             locs[str(k)] = (c, r)
+        if self.speed_cap is not None:
+            cap = np.asarray(self.speed_cap, dtype=np.float32)
+            if cap.shape != z.shape:
+                raise TerrainError(f"speed cap shape {cap.shape} differs from elevation "
+                                   f"shape {z.shape}")
+            if np.isnan(cap).any() or (cap <= 0).any():
+                raise TerrainError("speed caps must be positive m/s (inf where none)")
+            object.__setattr__(self, "speed_cap", _readonly(cap))
+        if self.off_limits is not None:
+            off = np.asarray(self.off_limits, dtype=bool)
+            if off.shape != z.shape:
+                raise TerrainError(f"off-limits mask shape {off.shape} differs from elevation "
+                                   f"shape {z.shape}")
+            if (off & ~blocked).any():
+                raise TerrainError("off-limits cells must be blocked")
+            object.__setattr__(self, "off_limits", _readonly(off))
         object.__setattr__(self, "z", _readonly(z))
         object.__setattr__(self, "blocked", _readonly(blocked))
         object.__setattr__(self, "cell_x", float(self.cell_x))
@@ -152,6 +186,15 @@ class Terrain:
         h.update(np.packbits(self.blocked).tobytes())
         h.update(np.asarray([self.cell_x, self.cell_y, *self.origin]).tobytes())
         h.update(json.dumps(sorted(self.locations.items())).encode())
+        if self.speed_cap is not None:
+            h.update(b"speed_cap")
+            h.update(self.speed_cap.tobytes())
+        if self.off_limits is not None:
+            h.update(b"off_limits")
+            h.update(np.packbits(self.off_limits).tobytes())
+        if self.roads is not None:
+            h.update(b"roads")
+            h.update(self.roads.fingerprint())
         return h.hexdigest()
 
     # -- coordinates --------------------------------------------------------
@@ -213,6 +256,8 @@ class Terrain:
         """A new terrain with some fields changed (a new version; derived caches not shared)."""
         fields: dict[str, Any] = {"z": self.z, "blocked": self.blocked, "cell_x": self.cell_x,
                                   "cell_y": self.cell_y, "origin": self.origin,
-                                  "locations": dict(self.locations), "name": self.name}
+                                  "locations": dict(self.locations), "name": self.name,
+                                  "speed_cap": self.speed_cap, "off_limits": self.off_limits,
+                                  "roads": self.roads}
         fields.update(changes)
         return Terrain(**fields)

@@ -48,6 +48,9 @@ class VehicleProfile:
         steeper moves are impassable.
     loaded
         Whether the payload is aboard (mass ``empty + payload``) or not.
+    turning_radius_m
+        The tightest turn the truck can steer (centre of the path), metres; a
+        drivable route (:mod:`planner.drivable`) turns no tighter, or says where.
 
     Notes
     -----
@@ -74,10 +77,11 @@ class VehicleProfile:
     top_speed_mps: float = 60.0 / 3.6
     grade_limit: float = 0.15
     loaded: bool = True
+    turning_radius_m: float = 15.0
 
     def __post_init__(self) -> None:
         positive = ("empty_mass_kg", "power_w", "efficiency", "rolling_resistance",
-                    "top_speed_mps", "grade_limit")
+                    "top_speed_mps", "grade_limit", "turning_radius_m")
         for k in positive:
             v = getattr(self, k)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
@@ -103,10 +107,22 @@ class VehicleProfile:
         v = self.efficiency * self.power_w / (self.mass_kg * G * self.rolling_resistance)
         return min(v, self.top_speed_mps)
 
-    def speed_mps(self, grade: ArrayLike) -> NDArray[np.float64] | float:
-        """Speed on a slope ``grade`` (fraction, signed), eq. 5; no grade-limit check."""
+    def speed_mps(self, grade: ArrayLike,
+                  cap_mps: ArrayLike | None = None) -> NDArray[np.float64] | float:
+        """Speed on a slope ``grade`` (fraction, signed), eq. 5, capped by ``cap_mps``.
+
+        ``cap_mps`` is a road's speed limit in m/s (``inf``: none), a number or an
+        array broadcast with ``grade``: the one speed rule of planner ETAs and
+        the simulation. No grade-limit check.
+
+        >>> p = VehicleProfile()
+        >>> round(p.speed_mps(0.0), 2), round(p.speed_mps(0.0, 12.5), 2)
+        (13.68, 12.5)
+        """
         g = np.abs(np.asarray(grade, dtype=np.float64))
         v = self.v0_mps / (1.0 + g / self.rolling_resistance)
+        if cap_mps is not None:
+            v = np.minimum(v, np.asarray(cap_mps, dtype=np.float64))
         return float(v) if v.ndim == 0 else v
 
     def empty(self) -> VehicleProfile:
@@ -123,7 +139,8 @@ class VehicleProfile:
                 "payload_kg": self.payload_kg, "power_w": self.power_w,
                 "efficiency": self.efficiency, "rolling_resistance": self.rolling_resistance,
                 "top_speed_mps": self.top_speed_mps, "grade_limit": self.grade_limit,
-                "loaded": self.loaded, "mass_kg": self.mass_kg, "v0_mps": self.v0_mps}
+                "loaded": self.loaded, "turning_radius_m": self.turning_radius_m,
+                "mass_kg": self.mass_kg, "v0_mps": self.v0_mps}
 
 
 def step_factor(grade: ArrayLike, rolling_resistance: float) -> NDArray[np.float64]:

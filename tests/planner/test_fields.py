@@ -27,7 +27,7 @@ from planner.fields import (
 )
 from planner.search import path_metrics
 
-SITE = builtin_site("demo")
+SITE = builtin_site("demo", roads=False)  # no speed caps: loaded and empty share fields
 
 
 def random_terrain(seed: int, shape: tuple[int, int] = (24, 31)) -> Terrain:
