@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib import colormaps
+from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.cm import ScalarMappable
 from matplotlib.colors import ListedColormap, Normalize
@@ -23,13 +24,52 @@ from planner.hillshade import hillshade
 from planner.search import PlanResult
 from planner.terrain import Terrain
 
-__all__ = ["plot_route", "relief"]
+__all__ = ["draw_roads", "plot_route", "relief"]
 
 logger = logging.getLogger(__name__)
 
 _ROUTE_COLOURS = ("#d62728", "#1f77b4", "#ff7f0e", "#9467bd", "#17becf", "#e377c2",
                   "#8c564b", "#bcbd22")
 _BLOCKED_RGBA = (0.15, 0.1, 0.1, 0.9)
+_OFF_LIMITS_RGBA = (0.25, 0.25, 0.28, 0.55)
+_ROAD_COLOUR = "#fff3b0"
+_ZONE_COLOUR = "#00bcd4"
+
+
+def draw_roads(ax: Axes, terrain: Terrain, *, labels: bool = True) -> None:
+    """Draw the terrain's road layer on ``ax`` (world metres): roads, free zones, and names.
+
+    Each road's centreline in pale yellow (solid two-lane, dashed one-lane, an
+    arrow on a one-way road), each free zone's outline in cyan. Nothing for a
+    terrain without roads.
+    """
+    layer = terrain.roads
+    if layer is None:
+        return
+    for zone in layer.zones:
+        xy = np.asarray((*zone.polygon, zone.polygon[0]), dtype=np.float64)
+        ax.plot(xy[:, 0], xy[:, 1], color=_ZONE_COLOUR, linewidth=1.2, zorder=3)
+        if labels:
+            ax.annotate(zone.name, tuple(xy[:-1].mean(axis=0)), fontsize=6, color=_ZONE_COLOUR,
+                        ha="center", zorder=3)
+    for road in layer.roads:
+        xy = np.asarray(road.points, dtype=np.float64)
+        ax.plot(xy[:, 0], xy[:, 1], color=_ROAD_COLOUR, linewidth=1.0 + 0.6 * road.lanes,
+                linestyle="-" if road.lanes == 2 else "--", zorder=3, alpha=0.9)
+        if road.one_way and len(xy) >= 2:
+            ax.annotate("", xy=tuple(xy[-1]), xytext=tuple(xy[-2]), zorder=3,
+                        arrowprops={"arrowstyle": "->", "color": _ROAD_COLOUR})
+
+
+def _blocked_overlay(terrain: Terrain) -> np.ndarray | None:
+    """RGBA over the grid: obstacles near black, off-limits ground (off the roads) grey."""
+    if not terrain.blocked.any():
+        return None
+    overlay = np.zeros((*terrain.shape, 4))
+    overlay[terrain.blocked] = _BLOCKED_RGBA
+    if terrain.off_limits is not None:
+        overlay[terrain.off_limits] = _OFF_LIMITS_RGBA
+    return overlay
 
 
 def relief(terrain: Terrain) -> tuple[np.ndarray, Normalize, ListedColormap]:
@@ -89,8 +129,11 @@ def plot_route(terrain: Terrain, results: PlanResult | Sequence[PlanResult],
     -----
     The background is the elevation tinted with a terrain colour map (green
     low, white high) and multiplied by :func:`planner.hillshade.hillshade`;
-    blocked cells are near black; named locations are black triangles with their names. Axes are
-    world metres with north up.
+    blocked cells are near black, ground off the roads where the site forbids it
+    grey, roads pale yellow and free zones cyan (:func:`draw_roads`); named
+    locations are black triangles with their names. Axes are world metres with
+    north up. A drivable route is drawn as its polyline, a grid route through
+    its cells' centres.
     """
     routes = [results] if isinstance(results, PlanResult) else list(results)
     if labels is not None and len(labels) != len(routes):
@@ -104,10 +147,10 @@ def plot_route(terrain: Terrain, results: PlanResult | Sequence[PlanResult],
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     ax.imshow(rgb, origin="lower", extent=extent, interpolation="nearest")
-    if terrain.blocked.any():
-        overlay = np.zeros((*terrain.shape, 4))
-        overlay[terrain.blocked] = _BLOCKED_RGBA
+    overlay = _blocked_overlay(terrain)
+    if overlay is not None:
         ax.imshow(overlay, origin="lower", extent=extent, interpolation="nearest")
+    draw_roads(ax, terrain)
     fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=ax, label="elevation (m)",
                  shrink=0.8)
 

@@ -26,9 +26,27 @@ errors, so a typo never passes silently; each table is a pydantic model below
     [locations]                    # name = [col, row], merged over the terrain's own
     stockpile = [120, 40]
 
+    [roads]                        # haul roads and free zones (planner.roads); none: open ground
+    off_road = "forbid"            # forbid | slow: ground off the roads and zones
+    off_road_speed_kph = 10.0      #   its speed limit under "slow"
+    builtin = true                 # the synthetic pit's own layer (planner.synthetic.pit_roads;
+                                   #   only with [terrain] builtin or [terrain.synthetic])
+    [[roads.road]]                 # more roads: a centre polyline in world metres
+    name = "haul-1"                #   names unique across roads and zones, the built-in's too
+    points = [[400.0, 60.0], [520.0, 60.0]]
+    width_m = 20.0                 #   defaults: 20 m, 2 lanes, 45 km/h, both ways
+    lanes = 2
+    speed_limit_kph = 45.0
+    one_way = false
+    [[roads.zone]]                 # more free zones: a simple polygon in world metres
+    name = "stockpile-pad"
+    polygon = [[380.0, 20.0], [440.0, 20.0], [440.0, 70.0], [380.0, 70.0]]
+    speed_limit_kph = 20.0         #   unset: no cap beyond the slope's
+
     [truck]                        # the site's default truck: VehicleProfile fields
     payload_kg = 220000.0          # (empty_mass_kg, payload_kg, power_w, efficiency,
-    grade_limit = 0.15             #  rolling_resistance, top_speed_mps, grade_limit)
+    grade_limit = 0.15             #  rolling_resistance, top_speed_mps, grade_limit,
+    turning_radius_m = 15.0        #  turning_radius_m)
 
     [profiles.small]               # more profiles: VehicleProfile fields over [truck],
     payload_kg = 90000.0           # plus `loaded` (default true)
@@ -55,8 +73,17 @@ errors, so a typo never passes silently; each table is a pydantic model below
     max_time_s = 2.0
     field_memory_mb = 512.0        # distance fields of the named places (0: none; 8 B a cell)
     landmarks = 4                  # more fields, as landmarks for exact routes between any cells
+    mode = "grid"                  # grid | roads: search the cells, or the road graph
+    # drivable = true              # answer with the polyline a truck steers (planner.drivable);
+                                   #   default: true where the site has [roads], else false
 
     [shift]                        # kept raw for the shift simulation (fleet_sim)
+
+Roads: the site's terrain is the terrain with the road layer applied
+(:func:`planner.roads.apply_roads`: off-road ground blocked under ``forbid``,
+speed caps set), and a ``[locations]`` entry off every road and zone is an
+error there. A site without ``[roads]`` has no road layer: the terrain as
+loaded, open everywhere.
 
 Profiles: ``loaded`` is ``[profiles.loaded]`` if given, else ``[truck]``
 laden; ``empty`` is ``[profiles.empty]`` if given, else ``loaded`` without its
@@ -69,16 +96,18 @@ are :class:`~planner.vehicle.VehicleProfile`'s.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import reprlib
 import tomllib
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from types import MappingProxyType
 from typing import Annotated, Any, Literal, Self
 
+import shapely
 from pydantic import (
     AfterValidator,
     BaseModel,
@@ -93,10 +122,18 @@ from pydantic import (
 
 from dispatcher.errors import BadRequest
 from dispatcher.protocol import check_id
-from planner.errors import PlannerError
+from planner.errors import InvalidOptions, PlannerError
 from planner.loaders import load_terrain
+from planner.roads import FreeZone, Road, RoadLayer, apply_roads
 from planner.search import Algorithm, PlanOptions
-from planner.synthetic import SITES, build_open_pit, builtin_terrain
+from planner.synthetic import (
+    SITES,
+    OpenPit,
+    build_open_pit,
+    builtin_roads,
+    builtin_terrain,
+    pit_roads,
+)
 from planner.terrain import Terrain
 from planner.vehicle import VehicleProfile
 
@@ -163,6 +200,12 @@ class PlannerDefaults:
     landmarks: int = 4
     """Distance fields kept beside the named places' as landmarks for exact routes between
     other cells (per distinct grade limit and rolling resistance), within the memory cap."""
+    mode: str = "grid"
+    """``grid`` or ``roads`` (:attr:`planner.search.PlanOptions.mode`)."""
+    drivable: bool | None = None
+    """Answer with the polyline a truck steers (:attr:`planner.search.PlanOptions.drivable`);
+    None: a :class:`Site` makes it True where it has roads, False where it has none (so a
+    site without roads answers grid routes, as before roads existed)."""
 
     def expansion_budget(self, shape: tuple[int, int]) -> int:
         """The expansion budget of a request that names none, on a terrain of ``shape``.
@@ -182,7 +225,8 @@ class PlannerDefaults:
     def options(self, *, algorithm: str | None = None,
                 alpha: float | Literal["dynamic"] | None = None,
                 heuristic: str | None = None, max_expansions: int | None = None,
-                max_time_s: float | None = None) -> PlanOptions:
+                max_time_s: float | None = None, mode: str | None = None,
+                drivable: bool | None = None) -> PlanOptions:
         """:class:`PlanOptions` from these defaults, with any argument that is not None.
 
         The default ``alpha`` belongs to the default algorithm: a request that
@@ -202,7 +246,9 @@ class PlannerDefaults:
             alpha=alpha,
             heuristic=(heuristic if heuristic is not None else self.heuristic),  # type: ignore[arg-type]
             max_expansions=max_expansions if max_expansions is not None else self.max_expansions,
-            max_time_s=max_time_s if max_time_s is not None else self.max_time_s)
+            max_time_s=max_time_s if max_time_s is not None else self.max_time_s,
+            mode=(mode if mode is not None else self.mode),  # type: ignore[arg-type]
+            drivable=bool(drivable if drivable is not None else self.drivable))
 
 
 @dataclass(frozen=True, eq=False)
@@ -214,8 +260,9 @@ class Site:
     name
         Site id (the ``{site}`` chunk of key expressions).
     terrain
-        The initial terrain snapshot; updates make new ones (the service holds
-        the current one).
+        The initial terrain snapshot, with the road layer applied; updates make
+        new ones (the service holds the current one). A terrain that carries no
+        road layer gets ``roads`` applied here.
     profiles
         ``name -> VehicleProfile``; must hold ``loaded`` and ``empty``. Each
         profile is stored renamed to its key.
@@ -225,13 +272,19 @@ class Site:
         Defaults for requests that leave options out.
     shift
         Raw ``[shift]`` table for the shift simulation; read-only.
+    roads
+        The haul roads and free zones (:class:`~planner.roads.RoadLayer`);
+        empty (the default): no road network, the terrain open as loaded. A
+        terrain that already carries a layer must carry this one; with the
+        default, ``roads`` becomes the terrain's.
 
     Raises
     ------
     SiteError
         For a missing ``loaded``/``empty`` profile, a bad id, a duplicate
         truck, a truck starting at an unknown location or using an unknown
-        profile.
+        profile, a road layer that differs from the terrain's or leaves a
+        location off the roads where off-road ground is forbidden.
 
     Notes
     -----
@@ -248,9 +301,26 @@ class Site:
     fleet: tuple[TruckSpec, ...] = ()
     planner: PlannerDefaults = field(default_factory=PlannerDefaults)
     shift: Mapping[str, Any] = field(default_factory=dict)
+    roads: RoadLayer = field(default_factory=RoadLayer)
 
     def __post_init__(self) -> None:
         _check_id(self.name, "site name")
+        if not isinstance(self.roads, RoadLayer):
+            raise SiteError(f"roads must be a planner.roads.RoadLayer, got {self.roads!r}")
+        carried = self.terrain.roads
+        if carried is None and not self.roads.empty:
+            try:
+                object.__setattr__(self, "terrain", apply_roads(self.terrain, self.roads))
+            except PlannerError as exc:
+                raise SiteError(f"site {self.name!r}: {exc.message}") from exc
+        elif carried is not None and self.roads.empty:
+            object.__setattr__(self, "roads", carried)
+        elif carried is not None and carried != self.roads:
+            raise SiteError(f"site {self.name!r}: the terrain carries another road layer than "
+                            f"the site's roads")
+        if self.planner.drivable is None:
+            object.__setattr__(self, "planner",
+                               replace(self.planner, drivable=not self.roads.empty))
         profiles: dict[str, VehicleProfile] = {}
         for key, prof in dict(self.profiles).items():
             _check_id(key, "profile name")
@@ -327,11 +397,21 @@ def _check_id(value: object, what: str) -> None:
 
 
 # -- the built-in site -------------------------------------------------------------------
-def builtin_site(name: str = "demo") -> Site:
+def builtin_site(name: str = "demo", *, roads: bool = True) -> Site:
     """The built-in site ``name``: ``demo`` is the synthetic pit with trucks truck-1..truck-12.
 
     Its profiles are :class:`VehicleProfile` defaults (``loaded``) and their
-    ``empty()``; every truck starts at ``park`` with 220 t.
+    ``empty()``; every truck starts at ``park`` with 220 t. Its roads are the
+    pit's own layer (:func:`planner.synthetic.builtin_roads`: the ramp, rim and
+    bench roads, free zones about the locations, off-road ground forbidden),
+    applied to the terrain; the terrain is the same object on every call.
+
+    Parameters
+    ----------
+    roads
+        False: the site as it was before roads, the whole pit open ground
+        (:func:`planner.synthetic.builtin_terrain` itself), for tests and for
+        comparisons with the road network.
 
     Raises
     ------
@@ -344,8 +424,16 @@ def builtin_site(name: str = "demo") -> Site:
     loaded = VehicleProfile().laden()
     fleet = tuple(TruckSpec(f"truck-{i}", _DEMO_START, _DEMO_PAYLOAD_T)
                   for i in range(1, _DEMO_FLEET + 1))
-    return Site(name=name, terrain=builtin_terrain(name),
-                profiles={"loaded": loaded, "empty": loaded.empty()}, fleet=fleet)
+    terrain = _builtin_terrain_with_roads(name) if roads else builtin_terrain(name)
+    return Site(name=name, terrain=terrain,
+                profiles={"loaded": loaded, "empty": loaded.empty()}, fleet=fleet,
+                roads=builtin_roads(name) if roads else RoadLayer())
+
+
+@functools.cache
+def _builtin_terrain_with_roads(name: str) -> Terrain:
+    """The built-in terrain ``name`` with its road layer applied (built once)."""
+    return apply_roads(builtin_terrain(name), builtin_roads(name))
 
 
 # -- site files: one model per table --------------------------------------------------------
@@ -409,6 +497,7 @@ class _Truck(_Table):
     rolling_resistance: _Positive | None = None
     top_speed_mps: _Positive | None = None
     grade_limit: Annotated[float, Field(gt=0, lt=1)] | None = None
+    turning_radius_m: _Positive | None = None
 
 
 class _Profile(_Truck):
@@ -487,10 +576,75 @@ class _Planner(_Table):
     max_time_s: _Positive | None = None
     field_memory_mb: Annotated[float, Field(ge=0, le=1_000_000, allow_inf_nan=False)] | None = None
     landmarks: Annotated[int, Field(ge=0, le=64)] | None = None
+    mode: Literal["grid", "roads"] | None = None
+    drivable: bool | None = None
 
     @model_validator(mode="after")
     def _plannable(self) -> Self:
         PlannerDefaults(**self.model_dump(exclude_unset=True))  # InvalidOptions is a ValueError
+        return self
+
+
+_XY = Annotated[list[float], Field(min_length=2, max_length=2)]
+"""A world point ``[x, y]`` in metres."""
+
+
+class _RoadEntry(_Table):
+    """A ``[[roads.road]]`` entry: :class:`~planner.roads.Road` fields; defaults are its own."""
+
+    name: Annotated[str, _valid_id("road name")]
+    points: Annotated[list[_XY], Field(min_length=2)]
+    width_m: _Positive = 20.0
+    lanes: Literal[1, 2] = 2
+    speed_limit_kph: _Positive = 45.0
+    one_way: bool = False
+
+    def road(self) -> Road:
+        return Road(self.name, tuple((x, y) for x, y in self.points), width_m=self.width_m,
+                    lanes=self.lanes, speed_limit_kph=self.speed_limit_kph,
+                    one_way=self.one_way)
+
+
+class _ZoneEntry(_Table):
+    """A ``[[roads.zone]]`` entry: a :class:`~planner.roads.FreeZone`, a simple polygon."""
+
+    name: Annotated[str, _valid_id("zone name")]
+    polygon: Annotated[list[_XY], Field(min_length=3)]
+    speed_limit_kph: _Positive | None = None
+
+    @model_validator(mode="after")
+    def _simple(self) -> Self:
+        if not shapely.Polygon(self.polygon).is_valid:
+            raise InvalidOptions("the polygon crosses itself or has no area; list its corners "
+                                 "in order around it", field="polygon")
+        return self
+
+    def zone(self) -> FreeZone:
+        return FreeZone(self.name, tuple((x, y) for x, y in self.polygon),
+                        speed_limit_kph=self.speed_limit_kph)
+
+
+class _Roads(_Table):
+    """``[roads]``: the off-road rule, the built-in layer or not, and more roads and zones."""
+
+    off_road: Literal["forbid", "slow"] = "forbid"
+    off_road_speed_kph: _Positive = 10.0
+    builtin: bool = False
+    road: list[_RoadEntry] = []
+    zone: list[_ZoneEntry] = []
+
+    @model_validator(mode="after")
+    def _unique_names(self) -> Self:
+        seen: dict[str, str] = {}
+        groups: tuple[tuple[str, Sequence[_RoadEntry | _ZoneEntry]], ...] = (
+            ("road", self.road), ("zone", self.zone))
+        for key, items in groups:
+            for i, item in enumerate(items):
+                where = f"{key}[{i}]"
+                if item.name in seen:
+                    raise InvalidOptions(f"name {item.name!r} is taken by roads.{seen[item.name]}",
+                                         field=f"{where}.name")
+                seen[item.name] = where
         return self
 
 
@@ -508,6 +662,7 @@ class _SiteFile(_Table):
                      _either("[[fleet]] entries or a [fleet] table")] = []
     planner: _Planner = _Planner()
     shift: dict[str, Any] = {}
+    roads: _Roads | None = None
 
     @field_validator("profiles")
     @classmethod
@@ -618,6 +773,7 @@ def _site(path: Path, spec: _SiteFile) -> Site:
     """The site of a validated file: its terrain loaded, locations and profiles checked on it."""
     name, src = spec.name or path.stem, spec.terrain
     form = "builtin" if src.builtin else "file" if src.file else "synthetic"
+    pit = None
     try:
         if src.builtin:
             terrain = builtin_terrain(src.builtin)
@@ -625,9 +781,11 @@ def _site(path: Path, spec: _SiteFile) -> Site:
             terrain = load_terrain(path.parent / src.file, cell_size=src.cell_size)
         else:
             kwargs = src.synthetic.model_dump(exclude_unset=True) if src.synthetic else {}
-            terrain = build_open_pit(**kwargs, name=name).terrain
+            pit = build_open_pit(**kwargs, name=name)
+            terrain = pit.terrain
     except PlannerError as exc:
         raise _error(path, f"terrain.{form}", exc.message) from exc
+    base = terrain
     cells = {k: (c, r) for k, (c, r) in spec.locations.items()}
     for k, (c, r) in cells.items():
         if not terrain.in_bounds(c, r):
@@ -635,6 +793,16 @@ def _site(path: Path, spec: _SiteFile) -> Site:
                          f" 0..{terrain.cols - 1}, rows 0..{terrain.rows - 1}")
     if any(terrain.locations.get(k) != cell for k, cell in cells.items()):
         terrain = terrain.replace(locations={**terrain.locations, **cells})
+    layer = _road_layer(path, spec.roads, src, pit)
+    if layer.empty:
+        pass  # no road network: the terrain as loaded
+    elif src.builtin and terrain is base and layer == builtin_roads(src.builtin):
+        terrain = _builtin_terrain_with_roads(src.builtin)  # the built-in site's own object
+    else:
+        try:
+            terrain = apply_roads(terrain, layer)
+        except PlannerError as exc:
+            raise _error(path, "roads", exc.message) from exc
 
     truck = spec.truck.model_dump(exclude_unset=True)
     profiles = {n: VehicleProfile(**{"loaded": n != "empty", **truck,
@@ -664,6 +832,41 @@ def _site(path: Path, spec: _SiteFile) -> Site:
     try:
         return Site(name=name, terrain=terrain, profiles=profiles, fleet=fleet,
                     planner=PlannerDefaults(**spec.planner.model_dump(exclude_unset=True)),
-                    shift=spec.shift)
+                    shift=spec.shift, roads=layer)
     except SiteError as exc:
         raise _error(path, "", str(exc)) from None
+
+
+def _road_layer(path: Path, spec: _Roads | None, src: _TerrainSource,
+                pit: OpenPit | None) -> RoadLayer:
+    """The road layer of a ``[roads]`` table: the built-in one if asked, plus those listed."""
+    if spec is None:
+        return RoadLayer()
+    roads: tuple[Road, ...] = ()
+    zones: tuple[FreeZone, ...] = ()
+    if spec.builtin:
+        try:
+            if src.builtin:
+                own = builtin_roads(src.builtin)
+            elif pit is not None:
+                own = pit_roads(pit)
+            else:
+                raise _error(path, "roads.builtin", "the built-in road layer is the synthetic "
+                             "pit's; it needs [terrain] builtin or [terrain.synthetic], not a "
+                             "terrain file")
+        except PlannerError as exc:
+            raise _error(path, "roads.builtin", exc.message) from exc
+        roads, zones = own.roads, own.zones
+        groups: tuple[tuple[str, Sequence[_RoadEntry | _ZoneEntry]], ...] = (
+            ("road", spec.road), ("zone", spec.zone))
+        for key, items in groups:
+            for i, item in enumerate(items):
+                if item.name in own.names:
+                    raise _error(path, f"roads.{key}[{i}].name", f"name {item.name!r} is taken "
+                                 f"by the built-in road layer")
+    try:
+        return RoadLayer(roads=roads + tuple(r.road() for r in spec.road),
+                         zones=zones + tuple(z.zone() for z in spec.zone),
+                         off_road=spec.off_road, off_road_speed_kph=spec.off_road_speed_kph)
+    except PlannerError as exc:  # pragma: no cover - the models check all of it
+        raise _error(path, "roads", exc.message) from exc

@@ -6,7 +6,8 @@ new :class:`~planner.terrain.Terrain` (a new version) and the mask of cells
 whose elevation or blocked flag differs from before. The old terrain is not
 touched (terrains are immutable).
 
-Ops: ``block`` and ``unblock`` set the obstacle flag; ``set_z`` sets the
+Ops: ``block`` and ``unblock`` set the obstacle flag (``unblock`` never opens
+the terrain's ``off_limits`` cells: off-road ground where the site forbids it); ``set_z`` sets the
 elevation to ``z_m``; ``add_z`` adds ``z_m`` to it. Named locations are
 always kept, also on cells that get blocked (a route to one is then refused
 with ``goal_blocked``), and cell sizes and origin never change.
@@ -108,6 +109,8 @@ def apply_update(terrain: Terrain, update: TerrainUpdate) -> TerrainEdit:
     for i, op in enumerate(update.ops):
         mask = region_mask(terrain.shape, op.region, op_index=i)
         _apply(op, i, z, blocked, mask)
+    if terrain.off_limits is not None:  # off-road ground a site forbids stays blocked
+        blocked |= terrain.off_limits
     changed = (z != terrain.z) | (blocked != terrain.blocked)
     changed.setflags(write=False)
     if not changed.any():

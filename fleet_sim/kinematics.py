@@ -3,7 +3,8 @@
 One physics model for planner and sim: a step from waypoint ``k`` to ``k + 1``
 has 3-D length ``O = sqrt(h² + dz²)`` (``h`` the horizontal distance), grade
 ``i = dz / h`` (METHOD.md eq. 3) and is driven at the constant speed
-``v_i = profile.speed_mps(i)`` (eq. 4-5) of the truck's load state. Its duration
+``v_i = profile.speed_mps(i, cap)`` (eq. 4-5, capped by the step's speed limit
+where the route gives one: ``Route.speed_limits_mps``) of the truck's load state. Its duration
 is ``O / v_i``; the sum over a planner route is the route's ``eta_s``
 (:func:`planner.search.path_metrics` computes the same sum from the cells).
 
@@ -122,7 +123,8 @@ class LegTimes:
 
 
 def leg_times(waypoints: Sequence[Sequence[float]] | NDArray[np.float64],
-              profile: VehicleProfile) -> LegTimes:
+              profile: VehicleProfile,
+              speed_limits_mps: Sequence[float | None] | None = None) -> LegTimes:
     """Step lengths, grades, speeds and durations of driving ``waypoints`` with ``profile``.
 
     Parameters
@@ -131,11 +133,15 @@ def leg_times(waypoints: Sequence[Sequence[float]] | NDArray[np.float64],
         World ``(x, y, z)`` points in metres, at least one.
     profile
         The truck in its load state (``VehicleProfile().laden()`` / ``.empty()``).
+    speed_limits_mps
+        The speed limit of each step (``n - 1`` values, None or ``inf``: none), as a
+        route carries them; None: no limits.
 
     Raises
     ------
     ValueError
-        For no waypoints, a shape other than ``(n, 3)`` or non-finite values.
+        For no waypoints, a shape other than ``(n, 3)``, non-finite values, or
+        speed limits that are not one positive number (or None) per step.
 
     Notes
     -----
@@ -158,7 +164,13 @@ def leg_times(waypoints: Sequence[Sequence[float]] | NDArray[np.float64],
     step = np.sqrt(horiz * horiz + d[:, 2] * d[:, 2])
     flat = horiz < _FLAT_EPS_M
     grade = np.where(flat, 0.0, d[:, 2] / np.where(flat, 1.0, horiz))
-    speed = np.asarray(profile.speed_mps(grade), dtype=np.float64).reshape(-1)
+    cap = None
+    if speed_limits_mps is not None:
+        cap = np.array([np.inf if v is None else v for v in speed_limits_mps], dtype=np.float64)
+        if cap.shape != grade.shape or not (cap > 0).all():
+            raise ValueError(f"speed limits are one positive number per step ({len(grade)}), "
+                             f"got {len(cap)}")
+    speed = np.asarray(profile.speed_mps(grade, cap), dtype=np.float64).reshape(-1)
     step_s = step / speed
     cum_s = np.concatenate([[0.0], np.cumsum(step_s)])
     cum_m = np.concatenate([[0.0], np.cumsum(step)])

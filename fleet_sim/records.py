@@ -25,7 +25,9 @@ class TripRecord:
     one ``revision`` names): ``algorithm``, ``method`` (``search``, ``field``,
     ``landmarks``), ``plan_ms`` (the plan's time, the same for every leg a
     cached plan answers), ``cost``, and ``optimal_cost`` and ``gap_pct`` where
-    the dispatcher knows the optimum (else None).
+    the dispatcher knows the optimum (else None). ``search_cost``: for a drivable
+    route, its grid path's cost, which ``optimal_cost`` and ``gap_pct`` compare
+    (None: ``cost`` is the grid path's).
     """
 
     truck_id: str
@@ -46,6 +48,7 @@ class TripRecord:
     cost: float = 0.0
     optimal_cost: float | None = None
     gap_pct: float | None = None
+    search_cost: float | None = None
 
 
 @dataclass(frozen=True)

@@ -56,6 +56,8 @@ __all__ = ["Fleet", "TaskDesk", "Truck", "ignore_route"]
 log = logging.getLogger(__name__)
 
 Waypoints = tuple[tuple[float, float, float], ...]
+Limits = tuple[float | None, ...] | None
+"""A route's speed limit per step in m/s (None: none; the whole: no limits)."""
 
 
 def ignore_route(route: Route, truck_id: str, why: str) -> None:
@@ -118,7 +120,7 @@ class Fleet:
         self.foreign: list[DumpRecord] = []  # loads of tasks this mine control did not issue
         self.cancelled: list[tuple[str, str, float]] = []  # (truck, task, sim time) stopped
         self._paths: dict[tuple[Any, Any, bool], list[Any]] = {}
-        self._legs: dict[tuple[Waypoints, Place, VehicleProfile], LegTimes] = {}
+        self._legs: dict[tuple[Waypoints, Place, VehicleProfile, Limits], LegTimes] = {}
         self._stamp_at, self._stamp = 0.0, start_time
 
     def add(self, spec: TruckSpec, desk: TaskDesk) -> Truck:
@@ -144,25 +146,29 @@ class Fleet:
             self._stamp_at, self._stamp = now, self.start_time + timedelta(seconds=now)
         return Header(sender=sender, seq=seq, stamp=self._stamp)
 
-    def leg_times(self, waypoints: Waypoints, pos: Place, profile: VehicleProfile) -> LegTimes:
+    def leg_times(self, waypoints: Waypoints, pos: Place, profile: VehicleProfile,
+                  limits: Limits = None) -> LegTimes:
         """:func:`~fleet_sim.kinematics.leg_times` of driving from ``pos`` along ``waypoints``.
 
-        A connector step from ``pos`` to the first waypoint is prepended when
-        they differ (by more than 1 nm on an axis). Results are memoised by the
+        ``limits`` are the route's speed limits per step (None: none). A connector
+        step from ``pos`` to the first waypoint is prepended when they differ (by
+        more than 1 nm on an axis), at the first step's limit. Results are memoised by the
         waypoints (their values: a route from the bus is a new object each time,
         and a shift drives the same few routes again and again), start point and
         profile, at most 256 of them.
         """
-        key = (waypoints, pos, profile)
+        key = (waypoints, pos, profile, limits)
         hit = self._legs.get(key)
         if hit is not None:
             return hit
         first = waypoints[0]
         if any(abs(float(a) - b) > 1e-9 for a, b in zip(first, pos, strict=True)):
             pts: Sequence[Sequence[float]] = (pos, *waypoints)  # drive to the route's start
+            if limits is not None:
+                limits = (limits[0] if limits else None, *limits)
         else:
             pts = waypoints
-        lt = leg_times(pts, profile)
+        lt = leg_times(pts, profile, limits)
         if len(self._legs) >= 256:  # bounded: a long shift with re-plans sees many routes
             self._legs.clear()
         self._legs[key] = lt
@@ -415,7 +421,8 @@ class Truck:
         self.set_status("hauling" if loaded else "to_origin")
         length = 0.0
         while True:
-            lt = fleet.leg_times(route.waypoints, self.pos, self.spec.profile(loaded))
+            lt = fleet.leg_times(route.waypoints, self.pos, self.spec.profile(loaded),
+                                 route.speed_limits_mps)
             self.route, self.drive, self.drive_t0 = route, lt, env.now
             try:
                 yield env.timeout(lt.total_s)
@@ -439,7 +446,8 @@ class Truck:
                           route.leg or "", loaded, depart, env.now, first_eta, env.now - depart,
                           length, replans, algorithm=route.algorithm, method=route.method,
                           plan_ms=route.plan_ms, cost=route.cost,
-                          optimal_cost=route.optimal_cost, gap_pct=route.gap_pct)
+                          optimal_cost=route.optimal_cost, gap_pct=route.gap_pct,
+                          search_cost=route.search_cost)
         fleet.trips.append(trip)
         self.seq += 1
         fleet.link.publish_trip(TripReport(

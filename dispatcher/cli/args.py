@@ -32,7 +32,7 @@ from dispatcher.settings import ServiceSettings
 from dispatcher.site import Site, load_site
 from planner.errors import InvalidOptions
 from planner.loaders import load_terrain
-from planner.search import ALGORITHMS, HEURISTICS, PlanOptions
+from planner.search import ALGORITHMS, HEURISTICS, MODES, PlanOptions
 from planner.synthetic import SITES
 from planner.terrain import Terrain
 from planner.vehicle import VehicleProfile
@@ -175,6 +175,17 @@ def add_search_args(p: argparse.ArgumentParser, algorithm: str | None) -> None:
     g.add_argument("--max-time", type=float, metavar="S",
                    help="search budget, seconds (default: the site's [planner] max_time_s, "
                         "2 for built-in sites; none with --terrain)")
+    g.add_argument("--mode", choices=MODES,
+                   help="grid: a search over the terrain's cells; roads: the road graph's "
+                        "fastest way between the road nodes nearest the ends, the legs to "
+                        "them searched (default: the site's [planner] mode, grid)")
+    shape = g.add_mutually_exclusive_group()
+    shape.add_argument("--drivable", dest="drivable", action="store_true", default=None,
+                       help="answer with the polyline a truck steers: any-angle straights, "
+                            "curves no tighter than the turning radius (default: the site's "
+                            "[planner] drivable: on where the site has roads, as the demo)")
+    shape.add_argument("--grid-path", dest="drivable", action="store_false",
+                       help="answer with the grid cells' centres")
 
 
 def plan_options(args: argparse.Namespace, site: Site | None, *,
@@ -208,12 +219,15 @@ def plan_options(args: argparse.Namespace, site: Site | None, *,
         return PlanOptions(algorithm=cast(Any, algo or "improved"), alpha=cast(Any, args.alpha),
                            heuristic=cast(Any, args.heuristic or "eq7"),
                            connectivity=args.connectivity,
-                           max_expansions=args.max_expansions, max_time_s=args.max_time)
+                           max_expansions=args.max_expansions, max_time_s=args.max_time,
+                           mode=args.mode or "grid",
+                           drivable=bool(args.drivable))
     budget = args.max_expansions
     if budget is None:
         budget = site.planner.expansion_budget(site.terrain.shape)
     options = site.planner.options(algorithm=algo, alpha=args.alpha, heuristic=args.heuristic,
-                                   max_expansions=budget, max_time_s=args.max_time)
+                                   max_expansions=budget, max_time_s=args.max_time,
+                                   mode=args.mode, drivable=args.drivable)
     return replace(options, connectivity=args.connectivity)
 
 
@@ -243,6 +257,8 @@ _PROFILE_OVERRIDES: tuple[tuple[str, str, str, Callable[[float], float], str, fl
     ("--grade-limit", "PCT", "grade_limit", _grade_fraction,
      "steepest drivable grade in PER CENT, 12 = 12 %% (a site file's [truck] grade_limit is "
      "the fraction, 0.12; below 1 is refused here)", 100.0),
+    ("--turning-radius", "M", "turning_radius_m", lambda v: v,
+     "tightest turn the truck steers, metres (drivable routes turn no tighter)", 1.0),
 )
 
 

@@ -165,16 +165,35 @@ def _summary(result: PlanResult, profile: VehicleProfile, terrain: Terrain, star
         ("expanded", f"{result.nodes_expanded} nodes"),
         ("plan time", f"{result.plan_ms:.1f} ms"),
         ("answered by", result.method),
-        ("optimal", "yes" if result.optimal else "no"),
+        ("optimal", ("yes" if result.optimal else "no")
+         + (" (its grid path; the polyline is smoothed from it)" if result.drivable else "")),
     ]
+    if result.drivable:
+        rows.insert(2, ("drivable", f"{len(result.points)} points, grid path cost "
+                                    f"{result.search_cost or 0.0:.1f}"))
+        rows.append(("turns", _turns(result, profile)))
     if result.optimal_cost is not None:
-        rows.append(("optimum", f"{result.optimal_cost:.1f} (this route "
+        what = "its grid path" if result.drivable else "this route"
+        rows.append(("optimum", f"{result.optimal_cost:.1f} ({what} "
                                 f"{result.gap_pct or 0.0:.2f} % over it)"))
     if plot is not None:
         rows.append(("plot", str(plot)))
     heading = (f"{start} -> {goal} on {terrain.name or 'terrain'} (version "
                f"{result.terrain_version}), {profile.name} truck")
     return [heading, *(f"  {key:<10} {value}" for key, value in rows)]
+
+
+def _turns(result: PlanResult, profile: VehicleProfile) -> str:
+    """The tightest turn of a drivable route, and where it turns tighter than the truck can."""
+    if result.min_turn_radius_m is None:
+        return "none (straight)"
+    text = f"tightest {result.min_turn_radius_m:.1f} m (truck {profile.turning_radius_m:g} m)"
+    if result.tight_turns:
+        places = ", ".join(f"({t.x:.0f}, {t.y:.0f}) {t.radius_m:.1f} m"
+                           for t in result.tight_turns[:4])
+        more = f" and {len(result.tight_turns) - 4} more" if len(result.tight_turns) > 4 else ""
+        text += f"; {len(result.tight_turns)} tighter than the truck: {places}{more}"
+    return text
 
 
 def _build_fields(terrain: Terrain, profile: VehicleProfile,

@@ -39,6 +39,9 @@ KEEP_PICTURES = 8
 def render_terrain_png(terrain: Terrain, *, max_px: int = 1000) -> bytes:
     """The terrain as a PNG: elevation tint times hillshade, blocked cells dark, north up.
 
+    Ground off the roads (where the site forbids it) is greyed and the roads and
+    free zones are drawn on top (:func:`dispatcher.plot.draw_roads`).
+
     Parameters
     ----------
     terrain
@@ -62,12 +65,16 @@ def render_terrain_png(terrain: Terrain, *, max_px: int = 1000) -> bytes:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from dispatcher.plot import relief
+    from dispatcher.plot import draw_roads, relief
 
-    rgb = relief(terrain)[0]
+    base = relief(terrain)[0]
+    rgb = base.copy()
     blocked = np.asarray(terrain.blocked)
     if blocked.any():
         rgb[blocked] = rgb[blocked] * 0.25 + np.array([0.15, 0.1, 0.1]) * 0.75
+    if terrain.off_limits is not None:  # ground off the roads: greyed, not dark
+        off = np.asarray(terrain.off_limits)
+        rgb[off] = base[off] * 0.45 + 0.25 * 0.55
     xmin, xmax, ymin, ymax = terrain.extent
     w_m, h_m = xmax - xmin, ymax - ymin
     scale = max_px / max(w_m, h_m)
@@ -79,6 +86,7 @@ def render_terrain_png(terrain: Terrain, *, max_px: int = 1000) -> bytes:
     ax.set_axis_off()
     ax.imshow(rgb, origin="lower", extent=terrain.extent, interpolation="bilinear",
               aspect="auto")
+    draw_roads(ax, terrain, labels=False)
     ax.set_xlim(xmin, xmax)
     ax.set_ylim(ymin, ymax)
     buf = io.BytesIO()

@@ -3,7 +3,8 @@
 A :class:`FieldKeeper` follows the pool's terrain: on each new version it
 starts a background thread that builds the field of every named location of
 that terrain for every distinct (grade limit, rolling resistance) of the
-site's profiles (:func:`planner.fields.build_fields`), into the
+site's profiles, and level speed where the terrain has speed caps
+(:func:`planner.fields.build_fields`), into the
 :class:`~planner.fields.FieldSet` kept with that terrain object. The pool's
 planning threads read the same set (:func:`planner.answer.answer`): until a
 location's field is built for the current version, a route it would answer
@@ -26,7 +27,7 @@ import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from planner.fields import DistanceField, build_fields, field_bytes, fields_of
+from planner.fields import DistanceField, build_fields, field_bytes, field_kinds, fields_of
 from planner.landmarks import pick_landmarks
 from planner.terrain import Terrain
 from planner.vehicle import VehicleProfile
@@ -101,17 +102,15 @@ class FieldKeeper:
 
     def _count(self, terrain: Terrain) -> tuple[int, int]:
         """``(fields to build, fields the memory cap leaves out)`` for ``terrain``."""
-        kinds = len(self._kinds())
+        kinds = len(self._kinds(terrain))
         wanted = kinds * (len(terrain.locations) + self.policy.landmarks)
         fit = self.policy.max_bytes // field_bytes(terrain)
         return min(wanted, fit), max(0, wanted - fit)
 
-    def _kinds(self) -> list[VehicleProfile]:
-        """One profile of each distinct (grade limit, rolling resistance)."""
-        kinds: dict[tuple[float, float], VehicleProfile] = {}
-        for p in self.policy.profiles:
-            kinds.setdefault((p.grade_limit, p.rolling_resistance), p)
-        return list(kinds.values())
+    def _kinds(self, terrain: Terrain) -> list[VehicleProfile]:
+        """One profile of each distinct field cost on ``terrain`` (:func:`field_kinds`: with
+        speed caps, per level speed too)."""
+        return field_kinds(self.policy.profiles, terrain)
 
     def _build(self, terrain: Terrain, stop: threading.Event, done: threading.Event) -> None:
         def progress(n: int, total: int, f: DistanceField) -> None:
@@ -124,7 +123,7 @@ class FieldKeeper:
             reports = [build_fields(terrain, places, p.profiles, connectivity=p.connectivity,
                                     threads=p.threads, max_bytes=p.max_bytes,
                                     progress=progress, stop=stop, keep=self._keep)]
-            for kind in self._kinds() if p.landmarks else ():
+            for kind in self._kinds(terrain) if p.landmarks else ():
                 if stop.is_set():
                     break
                 cells = pick_landmarks(terrain, kind, p.landmarks,

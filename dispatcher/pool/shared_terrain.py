@@ -1,7 +1,9 @@
 """One terrain version in shared memory, mapped read-only by the planning workers.
 
 The parent (the planner pool) makes one :class:`SharedTerrain` per terrain
-version: the elevation, the blocked mask and the arrays of the
+version: the elevation, the blocked mask, the speed caps if the terrain has
+any (with the move graphs' padded inverse caps, one copy for all graphs) and
+the arrays of the
 :class:`~planner.graph.MoveGraph` of every ``(grade limit, connectivity)`` in
 use, copied at 64-byte aligned offsets into ONE POSIX shared-memory block
 ``/dev/shm/pitdispatch_<pid>_<version>_<n>``. Workers receive the small
@@ -57,7 +59,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from planner.fields import DistanceField
-from planner.graph import MoveGraph, adopt_move_graph
+from planner.graph import MoveGraph, adopt_move_graph, padded_inv_cap
+from planner.roads import RoadLayer
 from planner.terrain import Cell, Terrain
 from planner.vehicle import VehicleProfile
 
@@ -82,7 +85,10 @@ PREFIX = "pitdispatch"
 SHM_DIR = "/dev/shm"
 ALIGN = 64
 GRAPH_ARRAYS: tuple[str, ...] = ("z", "moves", "component", "near_obstacle", "offsets", "step_xy")
-"""The array fields of :class:`~planner.graph.MoveGraph`, in block order."""
+"""The array fields of :class:`~planner.graph.MoveGraph`, in block order (``inv_cap``, the
+same for every graph of a terrain, is kept once among the terrain's arrays)."""
+TERRAIN_ARRAYS: tuple[str, ...] = ("z", "blocked", "speed_cap", "inv_cap")
+"""The terrain's arrays in block order; the last two only for a terrain with speed caps."""
 
 _serial = itertools.count()
 _NAME = re.compile(rf"^{PREFIX}_(\d+)_")
@@ -119,8 +125,12 @@ class GraphSpec:
 class TerrainSpec:
     """Everything a worker needs to map one terrain version (small, picklable).
 
-    ``arrays`` hold ``z`` and ``blocked``; each of ``graphs`` its own arrays.
-    ``locations`` are ``(name, (col, row))`` pairs.
+    ``arrays`` hold ``z`` and ``blocked``, and for a terrain with speed caps
+    ``speed_cap`` and ``inv_cap`` (the padded inverse caps every graph adopts,
+    if there is a graph); each of ``graphs`` its own arrays.
+    ``locations`` are ``(name, (col, row))`` pairs; ``roads`` the terrain's road
+    layer (pickled: a few kB). The terrain's ``off_limits`` mask is not carried:
+    its cells are blocked anyway, and workers never edit a terrain.
     """
 
     shm_name: str
@@ -134,6 +144,7 @@ class TerrainSpec:
     name: str
     arrays: tuple[ArraySpec, ...]
     graphs: tuple[GraphSpec, ...]
+    roads: RoadLayer | None = None
 
     @property
     def path(self) -> str:
@@ -213,6 +224,11 @@ class SharedTerrain(_Block):
         keys = list(dict.fromkeys((float(g), int(c)) for g, c in graphs))
         built = [MoveGraph.build(terrain, g, c) for g, c in keys]
         arrays: list[tuple[str, NDArray[Any]]] = [("z", terrain.z), ("blocked", terrain.blocked)]
+        inv_cap = padded_inv_cap(terrain) if built else None
+        if terrain.speed_cap is not None:
+            arrays.append(("speed_cap", terrain.speed_cap))
+        if inv_cap is not None:
+            arrays.append(("inv_cap", inv_cap))
         for i, graph in enumerate(built):
             arrays += [(f"graph{i}.{k}", getattr(graph, k)) for k in GRAPH_ARRAYS]
         specs: list[ArraySpec] = []
@@ -240,7 +256,8 @@ class SharedTerrain(_Block):
             shm_name=shm.name, version=terrain.version, size=max(size, 1), shape=terrain.shape,
             cell_x=terrain.cell_x, cell_y=terrain.cell_y, origin=terrain.origin,
             locations=tuple(sorted(terrain.locations.items())), name=terrain.name,
-            arrays=(by_key["z"], by_key["blocked"]), graphs=graph_specs)
+            arrays=tuple(by_key[k] for k in TERRAIN_ARRAYS if k in by_key), graphs=graph_specs,
+            roads=terrain.roads)
         log.info("terrain %s in shared memory %s: %.1f MB, %d move graphs",
                  terrain.version, name, size / 1e6, len(built))
         return cls(shm, spec)
@@ -269,6 +286,7 @@ class FieldSpec:
     connectivity: int
     build_ms: float
     expanded: int
+    capped: bool = False
 
     @property
     def path(self) -> str:
@@ -298,7 +316,7 @@ class SharedField(_Block):
         shm.close()
         return cls(shm, FieldSpec(shm.name, f.terrain_version, max(a.nbytes, 1), cost,
                                   f.source, f.name, f.profile, f.connectivity, f.build_ms,
-                                  f.expanded))
+                                  f.expanded, f.capped))
 
 
 def attach_field(spec: FieldSpec) -> tuple[mmap.mmap, DistanceField]:
@@ -316,7 +334,8 @@ def attach_field(spec: FieldSpec) -> tuple[mmap.mmap, DistanceField]:
     finally:
         os.close(fd)
     f = DistanceField(spec.source, spec.profile, spec.connectivity, spec.version,
-                      _view(mm, spec.cost), spec.build_ms, spec.expanded, spec.name)
+                      _view(mm, spec.cost), spec.build_ms, spec.expanded, spec.name,
+                      capped=spec.capped)
     return mm, f
 
 
@@ -394,15 +413,18 @@ def _wrap(mm: mmap.mmap, spec: TerrainSpec) -> tuple[dict[str, NDArray[Any]], Te
              for s in (*spec.arrays, *(a for g in spec.graphs for a in g.arrays))}
     terrain = Terrain(views["z"], views["blocked"], cell_x=spec.cell_x, cell_y=spec.cell_y,
                       origin=spec.origin, locations=dict(spec.locations), name=spec.name,
+                      speed_cap=views.get("speed_cap"), roads=spec.roads,
                       known_version=spec.version)
     if not (np.shares_memory(terrain.z, views["z"])
-            and np.shares_memory(terrain.blocked, views["blocked"])):
+            and np.shares_memory(terrain.blocked, views["blocked"])
+            and (terrain.speed_cap is None
+                 or np.shares_memory(terrain.speed_cap, views["speed_cap"]))):
         raise RuntimeError("Terrain copied the shared arrays; the planner's copy rule changed")
     for i, g in enumerate(spec.graphs):
         adopt_move_graph(terrain, MoveGraph(
             terrain_version=spec.version, rows=g.rows, cols=g.cols, cell_x=g.cell_x,
             cell_y=g.cell_y, grade_limit=g.grade_limit, connectivity=g.connectivity,
-            **{k: views[f"graph{i}.{k}"] for k in GRAPH_ARRAYS}))
+            inv_cap=views.get("inv_cap"), **{k: views[f"graph{i}.{k}"] for k in GRAPH_ARRAYS}))
     return views, terrain
 
 

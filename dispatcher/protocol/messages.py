@@ -53,6 +53,7 @@ __all__ = [
     "TaskStatus",
     "TerrainOp",
     "TerrainUpdate",
+    "TightTurn",
     "TripReport",
     "TruckState",
     "TruckStatus",
@@ -172,13 +173,32 @@ class RouteRequest(Message):
     heuristic: Literal["eq7", "elevation"] | None = None
     max_expansions: int | None = Field(default=None, gt=0, le=MAX_EXPANSIONS)
     timeout_s: float | None = Field(default=None, gt=0, le=3600, allow_inf_nan=False)
+    mode: Literal["grid", "roads"] | None = None
+    """``grid``: a search over the terrain's cells; ``roads``: over the site's road graph
+    (the legs to the nearest road nodes searched); None: the site's ``[planner] mode``."""
 
 
 Leg = Literal["to_origin", "haul"]
 
 
+class TightTurn(BaseModel):
+    """A place on a drivable route where no curve of the truck's turning radius fits."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    x: Finite
+    y: Finite
+    radius_m: NonNegative
+    """The radius the route turns with there (below the truck's ``turning_radius_m``)."""
+
+
 class Route(Message):
-    """A planned route. ``revision`` grows when the same ``route_id`` is re-planned."""
+    """A planned route. ``revision`` grows when the same ``route_id`` is re-planned.
+
+    A ``drivable`` route's waypoints are a polyline a truck can steer (any-angle
+    straights and curves no tighter than its turning radius, resampled every few
+    metres, z from the terrain: :mod:`planner.drivable`), and its length, cost,
+    ETA and grade are the polyline's; otherwise they are the grid cells' centres.
+    """
 
     header: Header
     route_id: Id
@@ -208,12 +228,37 @@ class Route(Message):
     """The proven optimal ``cost`` of the same route, where a distance field covers
     an endpoint (None: not known)."""
     gap_pct: NonNegative | None = None
-    """``(cost - optimal_cost) / optimal_cost`` in %, where ``optimal_cost`` is known."""
+    """``(cost - optimal_cost) / optimal_cost`` in %, where ``optimal_cost`` is known (for a
+    drivable route, of the grid path the search found, against the grid optimum)."""
+    drivable: Literal[True] | None = None
+    """Set when ``waypoints`` is a drivable polyline (see the class docstring)."""
+    search_cost: NonNegative | None = None
+    """For a drivable route: the cost of the grid path the search found, which
+    ``optimal_cost`` and ``gap_pct`` compare (``cost`` is the polyline's, and may be
+    below the grid optimum: a polyline cuts the grid's corners)."""
+    speed_limits_mps: tuple[SpeedMps | None, ...] | None = None
+    """The speed limit of each step between waypoints (one fewer than the waypoints; None:
+    no limit on that step); absent: no limits on the route. Trucks drive
+    ``min(slope speed, limit)``, which the ETA counts."""
+    min_turn_radius_m: NonNegative | None = None
+    """The tightest turn of a drivable route (circumradius of three consecutive waypoints
+    at least 1 m apart, away from its first and last 30 m); absent: no turn."""
+    tight_turns: tuple[TightTurn, ...] | None = None
+    """Where a drivable route turns tighter than the truck's turning radius (a hairpin
+    no curve fits), said rather than hidden."""
     cache_hit: bool = False
     cancelled: Literal[True] | None = None
     """Set on the last revision of a leg whose task was cancelled: the truck stops where it
     is and drops the task. Its one waypoint is the truck's last reported position (the
     leg's start if it never reported); length, cost and ETA are 0."""
+
+    @model_validator(mode="after")
+    def _limits_per_step(self) -> Route:
+        if self.speed_limits_mps is not None and (
+                len(self.speed_limits_mps) != len(self.waypoints) - 1):
+            raise ValueError(f"speed_limits_mps has {len(self.speed_limits_mps)} values for "
+                             f"{len(self.waypoints) - 1} steps")
+        return self
 
     @property
     def points(self) -> NDArray[np.float64]:

@@ -16,6 +16,7 @@ terrain version (hex digits), which JSON needs no escaping for.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from datetime import UTC, datetime
 from typing import Any, Protocol
 
@@ -24,7 +25,7 @@ import pydantic_core
 from numpy.typing import NDArray
 from pydantic import ConfigDict, ValidationError, create_model
 
-from dispatcher.protocol.messages import Route, decode
+from dispatcher.protocol.messages import MAX_SPEED_MPS, Route, decode
 
 __all__ = ["PlannedRoute", "RouteReader", "planned_part", "route_json", "stamp_json"]
 
@@ -58,6 +59,27 @@ class PlannedRoute(Protocol):
     def optimal_cost(self) -> float | None: ...
     @property
     def gap_pct(self) -> float | None: ...
+    @property
+    def drivable(self) -> bool | None: ...
+    @property
+    def search_cost(self) -> float | None: ...
+    @property
+    def speed_limits_mps(self) -> Sequence[float | None] | None: ...
+    @property
+    def min_turn_radius_m(self) -> float | None: ...
+    @property
+    def tight_turns(self) -> Sequence[Turn] | None: ...
+
+
+class Turn(Protocol):
+    """A tight turn (the planner's or the protocol's ``TightTurn``)."""
+
+    @property
+    def x(self) -> float: ...
+    @property
+    def y(self) -> float: ...
+    @property
+    def radius_m(self) -> float: ...
 
 
 def planned_part(result: PlannedRoute) -> bytes:
@@ -81,8 +103,20 @@ def planned_part(result: PlannedRoute) -> bytes:
     if result.optimal_cost is not None:
         values["optimal_cost"] = float(result.optimal_cost)
         values["gap_pct"] = float(result.gap_pct or 0.0)
+    if result.drivable:
+        values["drivable"] = True
+        if result.search_cost is not None:
+            values["search_cost"] = float(result.search_cost)
+    limits = result.speed_limits_mps
+    if limits is not None:
+        values["speed_limits_mps"] = list(limits)
+    if result.min_turn_radius_m is not None:
+        values["min_turn_radius_m"] = float(result.min_turn_radius_m)
+    if result.tight_turns:
+        values["tight_turns"] = [{"x": float(t.x), "y": float(t.y), "radius_m": float(t.radius_m)}
+                                 for t in result.tight_turns]
     for name in ("length_m", "cost", "eta_s", "max_grade_pct", "plan_ms", "optimal_cost",
-                 "gap_pct"):
+                 "gap_pct", "search_cost", "min_turn_radius_m"):
         v = values.get(name, 0.0)
         if not (0.0 <= v < float("inf")):
             raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
@@ -90,6 +124,11 @@ def planned_part(result: PlannedRoute) -> bytes:
     points = body[body.index(b',"waypoints":'):body.index(b',"length_m":')]
     if b"null" in points:  # a non-finite coordinate (the only values there are numbers)
         raise ValueError("a waypoint coordinate is not finite")
+    if limits is not None:
+        if len(limits) != len(result.points) - 1:
+            raise ValueError(f"{len(limits)} speed limits for {len(result.points) - 1} steps")
+        if not all(v is None or 0.0 < v <= MAX_SPEED_MPS for v in limits):
+            raise ValueError("a speed limit is not a positive number of m/s")
     return body[1:-1]
 
 
@@ -114,7 +153,8 @@ def route_json(*, sender: str, seq: int, stamp: datetime, route_id: str, revisio
     >>> r = NS(algorithm="astar", profile="loaded", optimal=True,
     ...        points=np.array([[0.0, 0.0, 1.0]]),
     ...        length_m=0.0, cost=0.0, eta_s=0.0, max_grade_pct=0.0, nodes_expanded=1,
-    ...        plan_ms=0.1, method="search", optimal_cost=None, gap_pct=None)
+    ...        plan_ms=0.1, method="search", optimal_cost=None, gap_pct=None, drivable=None,
+    ...        speed_limits_mps=None, min_turn_radius_m=None, tight_turns=())
     >>> body = route_json(sender="d1", seq=7, stamp=datetime(2026, 1, 2, tzinfo=UTC),
     ...                   route_id="rq-r1", revision=1, request_id="r1",
     ...                   terrain_version="ab12", planned=planned_part(r), cache_hit=True)

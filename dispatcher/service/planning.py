@@ -79,7 +79,8 @@ class Planning:
         self._admitting = threading.Lock()  # admission and submission as one step
 
     def options(self, algorithm: str | None = None, alpha: Any = None,
-                heuristic: str | None = None, max_expansions: int | None = None) -> PlanOptions:
+                heuristic: str | None = None, max_expansions: int | None = None,
+                mode: str | None = None) -> PlanOptions:
         """The site's planner defaults, overridden by a request, clamped to server limits.
 
         Memoised by the request's values (PlanOptions is immutable; a few
@@ -90,7 +91,7 @@ class Planning:
         dispatcher.errors.BadRequest
             A value the planner refuses, with its field.
         """
-        memo_key = (algorithm, alpha, heuristic, max_expansions)
+        memo_key = (algorithm, alpha, heuristic, max_expansions, mode)
         known = self._memo.get(memo_key)
         if known is not None:
             return known
@@ -100,7 +101,7 @@ class Planning:
         try:
             options = self.site.planner.options(
                 algorithm=algorithm, alpha=alpha, heuristic=heuristic, max_expansions=budget,
-                max_time_s=min(self.site.planner.max_time_s, self.plan_timeout_s))
+                max_time_s=min(self.site.planner.max_time_s, self.plan_timeout_s), mode=mode)
         except PlannerError as exc:
             raise BadRequest(exc.message, field=exc.field) from exc
         if len(self._memo) < 1024:  # bounded: budgets are client-chosen numbers

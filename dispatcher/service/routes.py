@@ -76,7 +76,7 @@ class RouteDesk:
             goal = cell_of_point(terrain, req.goal, field="goal")
             profile = self.planning.site.profile(req.profile)
             options = self.planning.options(req.algorithm, req.alpha, req.heuristic,
-                                            req.max_expansions)
+                                            req.max_expansions, req.mode)
             key = RouteCache.key(terrain.version, start, goal, req.profile, options)
             cached = self.cache.lookup(key)
             self.metrics.cache(cached is not None)

@@ -27,7 +27,7 @@ from dispatcher.protocol import (
     decode,
     encode,
 )
-from dispatcher.site import Site
+from dispatcher.site import Site, builtin_site
 from dispatcher.transport import InMemoryBus
 
 KEYS = Keys("mine", "demo")
@@ -105,11 +105,13 @@ def test_terrain_png_covers_the_extent(served: tuple[Dashboard, InMemoryBus],
     assert set(state["terrain"]["locations"]) == set(t.locations)
 
 
-def test_the_map_follows_terrain_updates_to_the_dispatchers_version(dash_site: Site) -> None:
+def test_the_map_follows_terrain_updates_to_the_dispatchers_version() -> None:
     """A real dispatcher and the dashboard on one bus take the same update: the page is told
     the new version, its picture shows the blocked cells dark, and the old one is kept."""
     from dispatcher.server import in_process
 
+    # the demo without roads: on its roads this ground is off-limits, so the block is a no-op
+    dash_site = builtin_site("demo", roads=False)
     rect = (20, 150, 60, 170)  # cells, inclusive: open ground outside the pit
     t = dash_site.terrain
     assert not t.blocked[rect[1]:rect[3] + 1, rect[0]:rect[2] + 1].any()

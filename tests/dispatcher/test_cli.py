@@ -28,14 +28,13 @@ import dispatcher.cli.sim
 import fleet_sim.run
 from dispatcher.cli import build_parser, main
 from dispatcher.settings import ServiceSettings
-from dispatcher.site import load_site
+from dispatcher.site import builtin_site, load_site
 from fleet_sim.model import DispatcherTimeout
 from planner import PlanOptions, PlanResult, Terrain, VehicleProfile, plan
 from planner.errors import InvalidOptions, UnknownLocation
 from planner.hillshade import hillshade
 from planner.loaders import load_terrain, save_npz
 from planner.matrix import travel_matrix
-from planner.synthetic import builtin_terrain
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 ROUTE = ("--from", "shovel-1", "--to", "crusher")
@@ -65,7 +64,8 @@ def assert_error(rc: int, out: str, err: str, code: str) -> None:
 
 @pytest.fixture(scope="module")
 def demo() -> Terrain:
-    return builtin_terrain("demo")
+    """The demo site's terrain (its roads applied), which ``--site demo`` plans on."""
+    return builtin_site("demo").terrain
 
 
 @pytest.fixture(scope="module")
@@ -108,15 +108,15 @@ def test_plan_by_names_prints_a_short_summary(capsys: pytest.CaptureFixture[str]
                 "plan time", "optimal"):
         assert any(line.split()[0:len(key.split())] == key.split() for line in lines[1:]), key
     assert "improved" in out and " m\n" in out
-    assert len(lines) <= 12, "the summary must not print the path"
+    assert len(lines) <= 14, "the summary must not print the path"
 
 
 def test_plan_json_has_every_result_field_and_the_profile_used(
         capsys: pytest.CaptureFixture[str], demo: Terrain) -> None:
     obj = run_json(capsys, "plan", *ROUTE, "--grade-limit", "12", "--rolling-resistance",
                    "0.04", "--payload-t", "200", "--top-speed-kmh", "54")
-    names = {f.name for f in dataclasses.fields(PlanResult)} - {"path", "points"}
-    assert names | {"cells", "waypoints", "gap_pct"} <= set(obj)
+    names = {f.name for f in dataclasses.fields(PlanResult)} - {"path", "points", "speed_limits"}
+    assert names | {"cells", "waypoints", "gap_pct", "speed_limits_mps"} <= set(obj)
     prof = obj["profile"]
     assert prof["grade_limit"] == 0.12
     assert prof["rolling_resistance"] == 0.04
@@ -124,12 +124,17 @@ def test_plan_json_has_every_result_field_and_the_profile_used(
     assert prof["top_speed_mps"] == pytest.approx(15.0)
     assert prof["name"] == "loaded" and prof["loaded"] is True
     assert set(VehicleProfile().as_dict()) <= set(prof)
+    assert prof["turning_radius_m"] == 15.0
     direct = plan(demo, "shovel-1", "crusher",
                   VehicleProfile(grade_limit=0.12, rolling_resistance=0.04, payload_kg=200_000.0,
                                  top_speed_mps=15.0), PlanOptions(algorithm="improved"))
-    assert obj["cost"] == pytest.approx(direct.cost, rel=1e-12)
-    assert obj["eta_s"] == pytest.approx(direct.eta_s, rel=1e-12)
+    # the demo site has roads, so the route is drivable: the grid path and its cost are the
+    # search's, the waypoints, cost and ETA the polyline's
+    assert obj["drivable"] is True and obj["min_turn_radius_m"] is not None
+    assert obj["search_cost"] == pytest.approx(direct.cost, rel=1e-12)
     assert [tuple(c) for c in obj["cells"]] == list(direct.cells)
+    assert obj["length_m"] < direct.length_m
+    assert len(obj["speed_limits_mps"]) == len(obj["waypoints"]) - 1
     assert obj["max_grade_pct"] <= 12.0 + 1e-9
     assert obj["algorithm"] == "improved" and obj["optimal"] is False
     assert obj["terrain_version"] == demo.version
@@ -153,7 +158,10 @@ def test_plan_by_cells(capsys: pytest.CaptureFixture[str], demo: Terrain) -> Non
                    f"{g[0]},{g[1]}", "--algorithm", "exact")
     assert tuple(obj["cells"][0]) == s and tuple(obj["cells"][-1]) == g
     direct = plan(demo, s, g, options=PlanOptions(algorithm="exact"))
-    assert obj["cost"] == pytest.approx(direct.cost, rel=1e-12)
+    # on the demo's roads the published route is the polyline smoothed from the optimal
+    # grid path: the grid optimum is its search cost
+    assert obj["drivable"] is True
+    assert obj["search_cost"] == pytest.approx(direct.cost, rel=1e-12)
     assert obj["optimal"] is True
 
 
@@ -217,7 +225,7 @@ def test_pairs_prints_one_line_per_pair_and_goes_on_after_a_failure(
     assert "nowhere" in lines[1]["error"]["message"]
     assert "error" not in lines[0] and "error" not in lines[2]
     first = plan(demo, "shovel-1", "crusher", options=PlanOptions(algorithm="exact"))
-    assert lines[0]["cost"] == pytest.approx(first.cost, rel=1e-12)
+    assert lines[0]["search_cost"] == pytest.approx(first.cost, rel=1e-12)  # drivable route
     assert tuple(lines[2]["cells"][0]) == demo.locations["shovel-2"]
     assert lines[2]["profile"]["grade_limit"] == VehicleProfile().grade_limit
 

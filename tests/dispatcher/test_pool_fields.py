@@ -17,11 +17,11 @@ from dispatcher.protocol import ErrorCode, TerrainUpdate
 from dispatcher.server import site_fields
 from dispatcher.site import builtin_site
 from dispatcher.terrain_edit import apply_update
-from planner import PlanOptions, Terrain, plan
+from planner import PlanOptions, Terrain, VehicleProfile, plan
 from planner.fields import field_bytes
 from planner.landmarks import pick_landmarks
 
-SITE = builtin_site("demo")
+SITE = builtin_site("demo", roads=False)  # no speed caps: loaded and empty share fields
 LOADED = SITE.profile("loaded")
 EXACT = PlanOptions(algorithm="exact")
 TIMEOUT = 60.0  # generous: a busy machine
@@ -53,7 +53,7 @@ def pool(request: pytest.FixtureRequest) -> Iterator[PlannerPool]:
 
 
 def ask(pool: PlannerPool, terrain: Terrain, start: str, goal: str,
-        options: PlanOptions = EXACT) -> PlanOutcome:
+        options: PlanOptions = EXACT, profile: VehicleProfile = LOADED) -> PlanOutcome:
     got: list[PlanOutcome] = []
     done = threading.Event()
 
@@ -62,7 +62,7 @@ def ask(pool: PlannerPool, terrain: Terrain, start: str, goal: str,
         done.set()
 
     pool.submit(PlanJob(1, terrain.version, terrain.locations[start], terrain.locations[goal],
-                        LOADED, options), callback)
+                        profile, options), callback)
     assert done.wait(TIMEOUT), "no outcome"
     return got[0]
 
@@ -132,3 +132,21 @@ def test_a_cap_below_one_field_keeps_none_and_says_so() -> None:
         assert (status.ready, status.pending, status.skipped) == (0, 0, KEPT)
         got = ask(p, terrain, "park", "crusher")
         assert got.result is not None and got.result.method == "search"
+
+
+def test_on_the_demo_roads_loaded_and_empty_trucks_have_fields_of_their_own() -> None:
+    """Speed limits make a field's cost depend on the truck's level speed: twice the fields."""
+    site = builtin_site("demo")
+    assert site.terrain.speed_cap is not None
+    with ThreadPool(site.terrain.replace(), workers=1, fields=site_fields(site)) as p:
+        assert p.fields is not None and p.fields.wait(TIMEOUT)
+        status = p.fields.status()
+        kinds = {f.profile.v0_mps for f in status.fields}
+        assert kinds == {site.profile("loaded").v0_mps, site.profile("empty").v0_mps}
+        assert status.ready == 2 * KEPT
+        for profile in (site.profile("loaded"), site.profile("empty")):
+            r = ask(p, site.terrain, "park", "crusher", profile=profile)
+            assert r.result is not None and r.result.method == "field"
+            want = plan(site.terrain, "park", "crusher", profile, EXACT)
+            assert r.result.cost == pytest.approx(want.cost, rel=1e-9)
+

@@ -29,7 +29,7 @@ def pydantic_route(r: PlanResult, *, sender: str, seq: int, stamp: datetime, req
                  algorithm=r.algorithm, profile=r.profile, optimal=r.optimal,
                  waypoints=r.waypoints, length_m=r.length_m, cost=r.cost, eta_s=r.eta_s,
                  max_grade_pct=r.max_grade_pct, nodes_expanded=r.nodes_expanded,
-                 plan_ms=r.plan_ms, cache_hit=hit)
+                 plan_ms=r.plan_ms, speed_limits_mps=r.speed_limits_mps, cache_hit=hit)
 
 
 @pytest.mark.parametrize("pair", PAIRS)
@@ -66,7 +66,7 @@ def test_a_task_leg_is_the_pydantic_encoding(leg: str, revision: int) -> None:
                  terrain_version=t.version, algorithm=r.algorithm, profile=r.profile,
                  optimal=r.optimal, waypoints=r.waypoints, length_m=r.length_m, cost=r.cost,
                  eta_s=r.eta_s, max_grade_pct=r.max_grade_pct, nodes_expanded=r.nodes_expanded,
-                 plan_ms=r.plan_ms)
+                 plan_ms=r.plan_ms, speed_limits_mps=r.speed_limits_mps)
     assert body == encode(want)
     assert decode(Route, body) == want
 
@@ -127,3 +127,38 @@ def test_the_reader_on_a_bad_head_of_a_known_route_does_what_pydantic_does() -> 
     # a key repeated from the tail: pydantic keeps the last one, and so does the reader
     odd = good.replace(b'"leg":"haul"', b'"leg":"haul","waypoints":[]')
     assert reader.decode(odd) == decode(Route, odd)
+
+
+def test_a_drivable_route_with_limits_and_tight_turns_is_the_pydantic_encoding() -> None:
+    """The fields of a drivable route (limits per step, tightest turn, tight turns)."""
+    from planner.drivable import TightTurn as PlannerTurn
+
+    t = SITE.terrain
+    r = plan(t, t.locations["shovel-1"], t.locations["crusher"], SITE.profile("loaded"),
+             SITE.planner.options())
+    n = len(r.points)
+    limits = np.full(n - 1, 8.5)
+    limits[::3] = np.inf
+    r = replace(r, drivable=True, search_cost=r.cost * 1.01, speed_limits=limits,
+                min_turn_radius_m=15.25, tight_turns=(PlannerTurn(10.0, 20.5, 9.75),))
+    stamp = datetime(2026, 12, 14, 19, 1, 6, 5, tzinfo=UTC)
+    body = route_json(sender="d1", seq=3, stamp=stamp, route_id="rq-a", revision=1,
+                      request_id="a", terrain_version=t.version, planned=planned_part(r),
+                      cache_hit=False)
+    want = Route(header=Header(sender="d1", seq=3, stamp=stamp), route_id="rq-a", revision=1,
+                 request_id="a", terrain_version=t.version, algorithm=r.algorithm,
+                 profile=r.profile, optimal=r.optimal, waypoints=r.waypoints,
+                 length_m=r.length_m, cost=r.cost, eta_s=r.eta_s, max_grade_pct=r.max_grade_pct,
+                 nodes_expanded=r.nodes_expanded, plan_ms=r.plan_ms, drivable=True,
+                 search_cost=r.cost * 1.01,
+                 speed_limits_mps=tuple(None if v == np.inf else v for v in limits.tolist()),
+                 min_turn_radius_m=15.25,
+                 tight_turns=({"x": 10.0, "y": 20.5, "radius_m": 9.75},))  # type: ignore[arg-type]
+    assert body == encode(want)
+    decoded = decode(Route, body)
+    assert decoded == want
+    assert planned_part(decoded) == planned_part(r)  # a decoded route encodes the same again
+    with pytest.raises(ValueError, match="speed limits"):
+        planned_part(replace(r, speed_limits=limits[:-1]))
+    with pytest.raises(ValidationError, match="speed_limits_mps"):
+        Route.model_validate({**want.model_dump(), "speed_limits_mps": [1.0]})

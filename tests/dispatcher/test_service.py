@@ -3,9 +3,12 @@
 Every test starts a :class:`~dispatcher.service.Dispatcher` on the built-in
 ``demo`` site with a client session and a :class:`Recorder` subscribed to
 ``mine/demo/**`` on the same in-memory network. The oracle for every route is
-:func:`planner.plan` called directly with the inputs the dispatcher uses (the
-site's terrain or its edited copy from :func:`~dispatcher.terrain_edit.apply_update`,
-the site's profile, the site's planner defaults); no golden numbers.
+:func:`planner.answer.answer` called directly, without distance fields, with the
+inputs the dispatcher uses (the site's terrain or its edited copy from
+:func:`~dispatcher.terrain_edit.apply_update`, the site's profile, the site's planner
+defaults); no golden numbers. The demo site has roads, so its routes are drivable
+polylines (their cells are those under the waypoints); tests of service mechanics on
+arbitrary cells use ``OPEN``, the demo without roads.
 
 Synchronisation: waits are conditions on what the recorder has seen, with a
 timeout; loops are bounded. Where a test needs to know that the control
@@ -64,12 +67,15 @@ from dispatcher.site import MIN_EXPANSION_BUDGET, PlannerDefaults, Site, builtin
 from dispatcher.store import SqliteStore, StoreError, TaskStore, open_store
 from dispatcher.terrain_edit import apply_update
 from dispatcher.transport import Closeable, InMemoryBus, key_matches
-from planner import Cell, PlanResult, Terrain, plan
+from planner import Cell, PlanResult, Terrain
+from planner.answer import answer
 from planner.errors import PlannerError
+from planner.fields import FieldSet, field_kinds
 
 TIMEOUT = 30.0  # the longest any single condition is waited for (generous: busy machines)
 KEYS = Keys()
 SITE = builtin_site("demo")
+OPEN = builtin_site("demo", roads=False)  # no roads, all open ground: edits on arbitrary cells
 LOC: dict[str, Cell] = dict(SITE.terrain.locations)
 
 M = TypeVar("M", bound=BaseModel)
@@ -84,10 +90,13 @@ def cell_of(p: Point) -> Cell:
 
 
 def oracle(start: Point, goal: Point, profile: str = "loaded",
-           terrain: Terrain = SITE.terrain, **options: Any) -> PlanResult:
-    """planner.plan with the dispatcher's inputs: the site profile and planner defaults."""
-    return plan(terrain, cell_of(start), cell_of(goal), SITE.profile(profile),
-                SITE.planner.options(**options))
+           terrain: Terrain | None = None, site: Site = SITE, **options: Any) -> PlanResult:
+    """planner.answer.answer with the dispatcher's inputs: ``site``'s terrain (or ``terrain``,
+    an edited copy), profile and planner defaults (on the demo's roads: the drivable
+    polyline of the search's grid path; on ``OPEN``: the grid path)."""
+    terrain = site.terrain if terrain is None else terrain
+    return answer(terrain, cell_of(start), cell_of(goal), site.profile(profile),
+                  site.planner.options(**options), fields=FieldSet(terrain.version))
 
 
 def route_cells(route: Route) -> list[Cell]:
@@ -117,9 +126,10 @@ def edited(update: dict[str, Any], terrain: Terrain = SITE.terrain) -> Terrain:
 
 
 def block_across(route: list[Cell] | tuple[Cell, ...], *, avoid: tuple[tuple[Cell, ...], ...] = (),
-                 half: int = 1) -> tuple[int, int, int, int]:
+                 half: int = 1, site: Site = SITE) -> tuple[int, int, int, int]:
     """A (2 half + 1)^2 block on a middle cell of ``route`` that leaves the route's ends
-    reachable, touches no location and stays 3+ cells away from the ``avoid`` routes."""
+    reachable on ``site``, touches no location and stays 3+ cells away from the ``avoid``
+    routes."""
     n = len(route)
     for i in sorted(range(n // 4, 3 * n // 4), key=lambda i: abs(i - n // 2)):
         c, r = route[i]
@@ -129,7 +139,8 @@ def block_across(route: list[Cell] | tuple[Cell, ...], *, avoid: tuple[tuple[Cel
         if any(chebyshev(other, rect) <= 2 for other in avoid):
             continue
         try:
-            oracle(route[0], route[-1], terrain=edited(block("probe", rect)))
+            oracle(route[0], route[-1], terrain=edited(block("probe", rect), site.terrain),
+                   site=site)
         except PlannerError:  # e.g. the block cuts a ramp: unreachable
             continue
         return rect
@@ -491,7 +502,8 @@ def make_rig() -> Iterator[MakeRig]:
              net: InMemoryBus | None = None, site: Site | None = None, **kwargs: Any) -> Rig:
         # a terrain object of its own (the same version): distance fields another test's
         # dispatcher built on the shared built-in object would answer its exact routes
-        site = site or dataclasses.replace(SITE, terrain=SITE.terrain.replace())
+        site = site or SITE
+        site = dataclasses.replace(site, terrain=site.terrain.replace())
         bus = net.connect() if net is not None else InMemoryBus()
         client = bus.connect()
         rec = Recorder(client)
@@ -516,8 +528,8 @@ def rig(make_rig: MakeRig) -> Rig:
 
 
 def assert_matches(route: Route, expected: PlanResult) -> None:
-    """A published route is the oracle's route: same cells, cost, ETA and terrain version."""
-    assert route_cells(route) == list(expected.cells)
+    """A published route is the oracle's route: same waypoints, cost, ETA and terrain version."""
+    assert [tuple(p) for p in route.waypoints] == list(expected.waypoints)
     assert route.cost == pytest.approx(expected.cost, rel=1e-9)
     assert route.eta_s == pytest.approx(expected.eta_s, rel=1e-9)
     assert route.length_m == pytest.approx(expected.length_m, rel=1e-9)
@@ -563,11 +575,15 @@ def test_request_options_and_profiles_reach_the_planner(rig: Rig) -> None:
     exact = rig.route(route_request("shovel-2", "crusher", "r1", algorithm="exact"))
     default = rig.route(route_request("shovel-2", "crusher", "r2"))
     empty = rig.route(route_request("shovel-2", "crusher", "r3", profile="empty"))
-    assert_matches(exact, oracle("shovel-2", "crusher", algorithm="exact"))
-    assert_matches(default, oracle("shovel-2", "crusher"))
+    want_exact, want_default = (oracle("shovel-2", "crusher", algorithm="exact"),
+                                oracle("shovel-2", "crusher"))
+    assert_matches(exact, want_exact)
+    assert_matches(default, want_default)
     assert_matches(empty, oracle("shovel-2", "crusher", "empty"))
     assert exact.optimal and exact.algorithm == "exact" and default.algorithm == "improved"
-    assert exact.cost <= default.cost * (1 + 1e-12)  # exact is optimal
+    # exact is optimal on the grid: its search's cost (a drivable polyline's cost is not)
+    assert want_exact.drivable and want_default.search_cost is not None
+    assert want_exact.search_cost <= want_default.search_cost * (1 + 1e-12)
     assert not (exact.cache_hit or default.cache_hit or empty.cache_hit)  # distinct keys
     assert empty.profile == "empty" and default.profile == "loaded"
 
@@ -1055,17 +1071,18 @@ def test_cached_routes_crossing_a_block_are_dropped_and_others_kept(rig: Rig) ->
     assert_matches(kept, oracle("crusher", "dump-1", terrain=new))
 
 
-def test_an_update_far_from_every_route_keeps_the_cache(rig: Rig) -> None:
+def test_an_update_far_from_every_route_keeps_the_cache(make_rig: MakeRig) -> None:
+    rig = make_rig(site=OPEN)  # cache mechanics: the demo's corners are off-limits off-road
     first = rig.route(route_request("park", "crusher", "a1"))
     cells = route_cells(first)
-    rows, cols = SITE.terrain.shape
+    rows, cols = OPEN.terrain.shape
     corners = [(0, 0, 2, 2), (cols - 3, 0, cols - 1, 2), (0, rows - 3, 2, rows - 1),
                (cols - 3, rows - 3, cols - 1, rows - 1)]
     rect = max(corners, key=lambda r: chebyshev(cells, r))
     assert chebyshev(cells, rect) > 2
     update = block("far", rect)
-    new = edited(update)
-    assert new.version != SITE.terrain.version  # the corner was open: a new version
+    new = edited(update, OPEN.terrain)
+    assert new.version != OPEN.terrain.version  # the corner was open: a new version
     rig.update_terrain(update)
     rig.wait_terrain(new.version)
     again = rig.route(route_request("park", "crusher", "a2"))
@@ -1089,13 +1106,20 @@ def test_exact_routes_to_named_places_come_from_fields_and_others_carry_the_opti
     rig = make_rig(pool=fields_pool)
     wait_fields(rig)
     status = rig.pool.fields.status() if rig.pool.fields else None
-    kept = len(LOC) + SITE.planner.landmarks  # one profile kind: loaded and empty share
+    # the roads' speed caps make loaded and empty two field kinds (their level speeds differ)
+    kinds = field_kinds(SITE.profiles.values(), SITE.terrain)
+    assert [k.name for k in kinds] == ["loaded", "empty"]
+    kept = (len(LOC) + SITE.planner.landmarks) * len(kinds)
     assert status is not None and status.ready == kept and status.pending == 0
     exact = oracle("park", "crusher", algorithm="exact")
     got = rig.route(route_request("park", "crusher", "e1", algorithm="exact"))
     assert got.method == "field" and got.nodes_expanded == 0 and got.optimal
     assert got.cost == pytest.approx(exact.cost, rel=1e-9)
-    assert got.optimal_cost == pytest.approx(exact.cost, rel=1e-9) and got.gap_pct == 0.0
+    # the optimum is the grid's (a drivable route's cost is its polyline's, search_cost its grid
+    # path's): the field's route is the exact search's grid path
+    assert exact.drivable and exact.search_cost is not None
+    assert got.search_cost == pytest.approx(exact.search_cost, rel=1e-9)
+    assert got.optimal_cost == pytest.approx(exact.search_cost, rel=1e-9) and got.gap_pct == 0.0
     # from a named place to any cell: the same field, read the other way
     cell = route_cells(got)[len(route_cells(got)) // 2]
     back = rig.route(route_request("crusher", {"cell": list(cell)}, "e2", algorithm="exact"))
@@ -1106,9 +1130,11 @@ def test_exact_routes_to_named_places_come_from_fields_and_others_carry_the_opti
     searched = oracle("park", "crusher")
     assert improved.method == "search" and improved.algorithm == "improved"
     assert_matches(improved, searched)
-    assert improved.optimal_cost == pytest.approx(exact.cost, rel=1e-9)
-    assert improved.gap_pct == pytest.approx((searched.cost - exact.cost) / exact.cost * 100,
-                                             rel=1e-6)
+    assert searched.search_cost is not None  # gap_pct: its grid path against the grid optimum
+    assert improved.search_cost == pytest.approx(searched.search_cost, rel=1e-9)
+    assert improved.optimal_cost == pytest.approx(exact.search_cost, rel=1e-9)
+    assert improved.gap_pct == pytest.approx(
+        (searched.search_cost - exact.search_cost) / exact.search_cost * 100, rel=1e-6)
     # neither endpoint named: exact by A* with the fields as landmarks
     a, b = cell, route_cells(improved)[3]
     free = rig.route(route_request({"cell": list(a)}, {"cell": list(b)}, "f1",
@@ -1410,13 +1436,14 @@ def test_an_unnamed_task_refused_at_assignment_fails_instead_of_hanging(
 
 
 def test_a_request_racing_a_terrain_swap_is_retried_not_refused(make_rig: MakeRig) -> None:
-    rig = make_rig(pool=HeldPool)
+    rig = make_rig(pool=HeldPool, site=OPEN)  # a swap race: the demo's corner is off-limits
     pool = rig.held
     pool.pass_through()
     gate = threading.Event()
     pool.set_terrain_gate = gate
     update = block("far", (0, 0, 2, 2))
-    new = edited(update)
+    new = edited(update, OPEN.terrain)
+    assert new.version != OPEN.terrain.version  # the corner was open: a swap happens
     rig.update_terrain(update)
     assert pool.set_terrain_entered.wait(TIMEOUT)  # the pool has switched, the service not yet
     answers = _run_concurrently(rig, [route_request("park", "crusher", "r1")])
@@ -1669,21 +1696,24 @@ def test_dispatchers_on_one_store_apply_terrain_updates_in_the_logs_order(
     """Two updates reach two dispatchers in opposite orders: both end on one version,
     the log's, and each update is applied once."""
     u1, u2 = block("u1", (30, 30, 32, 32)), block("u2", (40, 10, 41, 12))
+    base = OPEN.terrain  # update plumbing: on the demo's roads these cells are off-limits
     with open_store(tmp_path) as one, open_store(tmp_path) as two:
-        a = make_rig(dispatcher_id="d1", store=one)
-        b = make_rig(dispatcher_id="d2", store=two, net=a.bus)
+        a = make_rig(dispatcher_id="d1", store=one, site=OPEN)
+        b = make_rig(dispatcher_id="d2", store=two, net=a.bus, site=OPEN)
         key = KEYS.terrain_updates()
         a.dispatcher.terrain_worker.submit(key, raw(u1))  # as if the bus had reordered them
         b.dispatcher.terrain_worker.submit(key, raw(u2))
         a.dispatcher.terrain_worker.submit(key, raw(u2))
         b.dispatcher.terrain_worker.submit(key, raw(u1))
-        both = edited(u2, edited(u1)).version
-        assert both == edited(u1, edited(u2)).version  # blocks commute: one final version
+        both = edited(u2, edited(u1, base)).version
+        assert both == edited(u1, edited(u2, base)).version  # blocks commute: one version
+        assert len({base.version, edited(u1, base).version, edited(u2, base).version,
+                    both}) == 4  # each update changes the terrain
         a.wait_terrain(both)
         b.wait_terrain(both)
         log_ = one.terrain_updates()
         assert [e.update.update_id for e in log_] in (["u1", "u2"], ["u2", "u1"])
-        assert log_[0].version_before == SITE.terrain.version
+        assert log_[0].version_before == base.version
         assert log_[1].version_before == log_[0].version_after
         assert log_[1].version_after == both
 
@@ -1751,19 +1781,21 @@ def test_a_slow_terrain_update_does_not_hold_the_control_thread(
 def test_two_dispatchers_on_one_store_log_a_terrain_update_once(
         make_rig: MakeRig, tmp_path: Any) -> None:
     update = block("closure", (30, 30, 34, 34))
+    # update plumbing: on the demo's roads these cells are off-limits, the edit a no-op
     with open_store(tmp_path) as one, open_store(tmp_path) as two:
-        a = make_rig(dispatcher_id="d1", store=one)
-        b = make_rig(dispatcher_id="d2", store=two, net=a.bus)
+        a = make_rig(dispatcher_id="d1", store=one, site=OPEN)
+        b = make_rig(dispatcher_id="d2", store=two, net=a.bus, site=OPEN)
         a.update_terrain(update)  # both receive it and both apply it
-        version = edited(update).version
+        version = edited(update, OPEN.terrain).version
+        assert version != OPEN.terrain.version
         a.wait_terrain(version)
         b.wait_terrain(version)
         assert [(e.version_before, e.version_after) for e in one.terrain_updates()] == \
-            [(SITE.terrain.version, version)]
+            [(OPEN.terrain.version, version)]
         a.close()
         b.close()
     with open_store(tmp_path) as store:  # and a restart replays that one edit
-        again = make_rig(store=store)
+        again = make_rig(store=store, site=OPEN)
         assert again.rec.wait_metrics(lambda m: True, "metrics").terrain_version == version
         again.close()
 
@@ -2179,7 +2211,9 @@ def test_the_truck_list_shows_each_trucks_report_task_and_time_left(rig: Rig) ->
         False, None, None, None)
 
 
-def test_each_terrain_update_says_what_it_made_and_the_history_lists_them(rig: Rig) -> None:
+def test_each_terrain_update_says_what_it_made_and_the_history_lists_them(
+        make_rig: MakeRig) -> None:
+    rig = make_rig(site=OPEN)  # update outcomes: the demo's (2, 2) corner is off-limits
     applied_key = KEYS.terrain_applied("d1")
 
     def applied(update_id: str) -> list[dict[str, Any]]:
@@ -2189,12 +2223,12 @@ def test_each_terrain_update_says_what_it_made_and_the_history_lists_them(rig: R
     rig.put_task("t1", "crusher", "shovel-1", truck_id="truck-1")
     rig.rec.wait_status("t1", "assigned")
     haul = route_cells(rig.rec.wait_route("t1.haul"))
-    slide = block("slide", block_across(haul))
+    slide = block("slide", block_across(haul, site=OPEN))
     rig.update_terrain(slide)
     (told,) = rig.rec.wait(lambda: applied("slide"), "the slide's outcome")
-    after = edited(slide)
+    after = edited(slide, OPEN.terrain)
     assert told["outcome"] == "applied" and told["rerouted"] == ["truck-1"]
-    assert (told["version_before"], told["version_after"]) == (SITE.terrain.version,
+    assert (told["version_before"], told["version_after"]) == (OPEN.terrain.version,
                                                                after.version)
     assert told["changed_cells"] == 9
     far = block("far", (2, 2, 3, 3))
@@ -2203,7 +2237,7 @@ def test_each_terrain_update_says_what_it_made_and_the_history_lists_them(rig: R
     assert told_far["outcome"] == "applied" and told_far.get("rerouted", []) == []
     rig.update_terrain(far)  # the same message again
     rig.update_terrain(block("again", (2, 2, 3, 3)))  # another id, but changes nothing
-    off = block("off", (SITE.terrain.cols + 1, 0, SITE.terrain.cols + 5, 3))  # wholly off
+    off = block("off", (OPEN.terrain.cols + 1, 0, OPEN.terrain.cols + 5, 3))  # wholly off
     rig.update_terrain(off)
     outcomes = rig.rec.wait(lambda: (len(applied("far")) == 2 and applied("again")
                                      and applied("off")) and
@@ -2213,9 +2247,9 @@ def test_each_terrain_update_says_what_it_made_and_the_history_lists_them(rig: R
     assert outcomes[2]["error"]["code"] == "out_of_bounds"
     assert outcomes[0]["version_after"] == edited(far, after).version
     (history,) = ask(rig, KEYS.terrain_history())
-    assert history["base_version"] == SITE.terrain.version
+    assert history["base_version"] == OPEN.terrain.version
     assert history["current_version"] == edited(far, after).version
     assert [(e["seq"], e["update"]["update_id"], e["version_before"]) for e in
-            history["entries"]] == [(1, "slide", SITE.terrain.version), (2, "far", after.version)]
+            history["entries"]] == [(1, "slide", OPEN.terrain.version), (2, "far", after.version)]
     assert history["entries"][0]["update"] == TerrainUpdate.model_validate(slide).model_dump(
         mode="json", exclude_none=True)

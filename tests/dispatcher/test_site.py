@@ -22,7 +22,8 @@ from dispatcher.site import (
 from planner import PlanOptions, Terrain, VehicleProfile, plan
 from planner.errors import InvalidOptions, TerrainError
 from planner.loaders import save_npz
-from planner.synthetic import builtin_terrain
+from planner.roads import FreeZone, Road, RoadLayer, apply_roads
+from planner.synthetic import build_open_pit, builtin_roads, builtin_terrain, pit_roads
 
 DEMO_TOML = Path(__file__).resolve().parents[2] / "deploy" / "sites" / "demo.toml"
 
@@ -51,21 +52,32 @@ def small_terrain_file(tmp_path: Path) -> Path:
 # -- the built-in demo site -------------------------------------------------------------
 def test_builtin_demo_site(demo: Site) -> None:
     assert demo.name == "demo"
-    assert demo.terrain is builtin_terrain("demo")
+    assert demo.roads is builtin_roads("demo")
+    assert demo.terrain.roads == demo.roads and demo.terrain is builtin_site("demo").terrain
+    assert demo.terrain.version != builtin_terrain("demo").version  # off-road ground blocked
     assert [t.truck_id for t in demo.fleet] == [f"truck-{i}" for i in range(1, 13)]
     assert {t.start for t in demo.fleet} == {"park"}
     assert {t.payload_t for t in demo.fleet} == {220.0}
     assert {t.profile for t in demo.fleet} == {"default"}
     assert demo.profiles["loaded"] == VehicleProfile()
     assert demo.profiles["empty"] == VehicleProfile().empty()
-    assert demo.planner == PlannerDefaults()
+    assert demo.planner == PlannerDefaults(drivable=True)  # the demo has roads: drivable
     assert dict(demo.shift) == {}
+
+
+def test_builtin_site_without_roads_is_the_open_pit() -> None:
+    site = builtin_site("demo", roads=False)
+    assert site.terrain is builtin_terrain("demo")
+    assert site.roads == RoadLayer() and site.roads.empty and site.terrain.roads is None
+    assert site.fleet == builtin_site("demo").fleet
 
 
 def test_demo_toml_equals_builtin(demo: Site) -> None:
     site = load_site(DEMO_TOML)
     assert site.name == demo.name
     assert site.terrain.version == demo.terrain.version
+    assert site.roads == demo.roads and not site.roads.empty
+    assert site.terrain is demo.terrain  # the built-in site's own terrain object
     assert site.fleet == demo.fleet
     assert dict(site.profiles) == dict(demo.profiles)
     assert site.planner == demo.planner
@@ -73,7 +85,7 @@ def test_demo_toml_equals_builtin(demo: Site) -> None:
 
 
 def test_load_site_by_name_and_unknown_name() -> None:
-    assert load_site("demo").terrain.version == builtin_terrain("demo").version
+    assert load_site("demo").terrain.version == builtin_site("demo").terrain.version
     with pytest.raises(SiteError, match=r"unknown site 'moon'.*demo"):
         load_site("moon")
     with pytest.raises(SiteError, match="unknown built-in site 'moon'"):
@@ -196,7 +208,8 @@ shovels = ["a", "c"]
     assert site.fleet == (TruckSpec("t1", "a", 100.0), TruckSpec("t2", "c", 40.5, "small"))
     assert site.profile_for("t2", loaded=False).name == "small-empty"
     assert site.planner == PlannerDefaults(algorithm="exact", max_expansions=5000,
-                                           max_time_s=0.5, field_memory_mb=64.0, landmarks=2)
+                                           max_time_s=0.5, field_memory_mb=64.0, landmarks=2,
+                                           drivable=False)  # no roads: grid paths
     assert dict(site.shift) == {"hours": 8, "shovels": ["a", "c"]}
     # the site plans
     r = plan(t, "a", "c", site.profile("loaded"), site.planner.options())
@@ -218,7 +231,8 @@ start = "crusher"
     assert site.name == "north-pit"
     assert [t.truck_id for t in site.fleet] == ["haul-10", "haul-11", "haul-12"]
     assert {(t.start, t.payload_t) for t in site.fleet} == {("crusher", 220.0)}
-    assert site.terrain.version == builtin_terrain("demo").version
+    # no [roads]: no road layer, today's terrain itself
+    assert site.terrain is builtin_terrain("demo") and site.roads.empty
 
 
 def test_site_file_synthetic_terrain(tmp_path: Path) -> None:
@@ -249,6 +263,10 @@ top_speed_mps = 12.0
     assert site.profiles["loaded"].payload_kg == 150000.0 and site.profiles["loaded"].loaded
     assert site.profiles["empty"].top_speed_mps == 12.0 and not site.profiles["empty"].loaded
 
+
+ROADS = '[terrain]\nbuiltin = "demo"\n[roads]\n'
+ROAD_A = '[[roads.road]]\nname = "a"\npoints = [[0.0, 0.0], [10.0, 0.0]]\n'
+ZONE_Z = '[[roads.zone]]\nname = "z"\npolygon = [[0.0, 0.0], [9.0, 0.0], [9.0, 9.0]]\n'
 
 BAD_FILES = [
     ("terrain = [", "not valid TOML"),
@@ -305,6 +323,44 @@ BAD_FILES = [
     ('shift = 3\n[terrain]\nbuiltin = "demo"\n', "shift: should be a table, got 3"),
     ('[terrain.synthetic]\nsize = "big"\n',
      "terrain.synthetic.size: should be n or [rows, cols], got 'big'"),
+    (ROADS + "builtin = true\ncolour = 1\n",
+     "roads: unknown key 'colour'; allowed: off_road, off_road_speed_kph, builtin, road, zone"),
+    (ROADS + 'off_road = "ban"\n', "roads.off_road: should be 'forbid' or 'slow', got 'ban'"),
+    (ROADS + "off_road_speed_kph = 0\n",
+     "roads.off_road_speed_kph: should be greater than 0, got 0"),
+    (ROADS + 'builtin = "yes"\n', "roads.builtin: should be a valid boolean, got 'yes'"),
+    (ROADS + ROAD_A + "width_m = -1.0\n",
+     "roads.road[0].width_m: should be greater than 0, got -1.0"),
+    (ROADS + ROAD_A + '[[roads.road]]\nname = "b"\npoints = [[0.0, 5.0], [10.0, 5.0]]\n'
+     '[[roads.road]]\nname = "c"\npoints = [[0.0, 9.0], [10.0, 9.0]]\nlanes = 3\n',
+     "roads.road[2].lanes: should be 1 or 2, got 3"),
+    (ROADS + '[[roads.road]]\nname = "a"\npoints = [[0.0, 0.0]]\n',
+     "roads.road[0].points: should have 2 items, got [[0.0, 0.0]]"),
+    (ROADS + '[[roads.road]]\nname = "a"\npoints = [[0.0, 0.0], [1.0, 2.0, 3.0]]\n',
+     "roads.road[0].points[1]: should have 2 items, got [1.0, 2.0, 3.0]"),
+    (ROADS + "[[roads.road]]\npoints = [[0.0, 0.0], [1.0, 2.0]]\n",
+     "roads.road[0].name: required but missing"),
+    (ROADS + '[[roads.road]]\nname = "a b"\npoints = [[0.0, 0.0], [1.0, 2.0]]\n',
+     "roads.road[0].name: road name 'a b' is not a valid id"),
+    (ROADS + ROAD_A + "speed_kph = 30.0\n", "roads.road[0]: unknown key 'speed_kph'"),
+    (ROADS + ROAD_A + ZONE_Z.replace('"z"', '"a"'),
+     "roads.zone[0].name: name 'a' is taken by roads.road[0]"),
+    (ROADS + '[[roads.zone]]\nname = "z"\npolygon = [[0.0, 0.0], [9.0, 9.0], [9.0, 0.0], '
+     "[0.0, 9.0]]\n", "roads.zone[0].polygon: the polygon crosses itself"),
+    (ROADS + '[[roads.zone]]\nname = "z"\npolygon = [[0.0, 0.0], [9.0, 9.0]]\n',
+     "roads.zone[0].polygon: should have 3 items"),
+    (ROADS + ZONE_Z + "speed_limit_kph = -5.0\n",
+     "roads.zone[0].speed_limit_kph: should be greater than 0, got -5.0"),
+    (ROADS + 'builtin = true\n[[roads.road]]\nname = "ramp"\npoints = [[0.0, 0.0], [1.0, 0.0]]\n',
+     "roads.road[0].name: name 'ramp' is taken by the built-in road layer"),
+    ('[terrain]\nbuiltin = "demo"\n[locations]\nfar = [0, 0]\n[roads]\nbuiltin = true\n',
+     "roads: location(s) far lie off every road and free zone"),
+    (ROADS + ZONE_Z,
+     "roads: location(s) crusher, dump-1, park, shovel-1, shovel-2, shovel-3 lie off"),
+    ('[terrain]\nbuiltin = "demo"\n[truck]\nturning_radius_m = 0.0\n',
+     "truck.turning_radius_m: should be greater than 0, got 0.0"),
+    ('[terrain]\nbuiltin = "demo"\n[profiles.small]\nturning_radius_m = "tight"\n',
+     "profiles.small.turning_radius_m: should be a valid number, got 'tight'"),
 ]
 
 
@@ -386,3 +442,166 @@ def test_the_demo_site_plans_with_its_defaults(demo: Site) -> None:
     r = plan(demo.terrain, demo.fleet[0].start, "shovel-1", demo.profile("empty"), options)
     assert r.cells[0] == demo.terrain.locations["park"]
     assert r.profile == "empty"
+
+
+# -- roads ------------------------------------------------------------------------------------
+def test_site_file_roads_table_merges_the_builtin_layer_and_its_own(tmp_path: Path) -> None:
+    park = builtin_terrain("demo").world(*builtin_terrain("demo").locations["park"])
+    px, py = park[0], park[1]
+    path = write(tmp_path, f"""
+[terrain]
+builtin = "demo"
+
+[locations]
+stockpile = [175, 182]      # 64 m east of park, on the rim
+
+[roads]
+builtin = true
+off_road = "forbid"
+off_road_speed_kph = 10.0
+
+[[roads.road]]
+name = "haul-1"
+points = [[{px}, {py}], [{px + 64.0}, {py}]]
+width_m = 16.0
+lanes = 1
+speed_limit_kph = 25.0
+one_way = true
+
+[[roads.zone]]
+name = "stockpile-pad"
+polygon = [[{px + 50}, {py - 20}], [{px + 90}, {py - 20}], [{px + 90}, {py + 20}],
+           [{px + 50}, {py + 20}]]
+speed_limit_kph = 15.0
+""")
+    site = load_site(path)
+    builtin = builtin_roads("demo")
+    assert site.roads.roads[:-1] == builtin.roads and site.roads.zones[:-1] == builtin.zones
+    assert site.roads.roads[-1] == Road("haul-1", ((px, py), (px + 64.0, py)), width_m=16.0,
+                                        lanes=1, speed_limit_kph=25.0, one_way=True)
+    assert site.roads.zones[-1].name == "stockpile-pad"
+    assert site.roads.zones[-1].speed_limit_kph == 15.0
+    t = site.terrain
+    assert t.roads == site.roads and t.locations["stockpile"] == (175, 182)
+    assert not t.blocked[182, 175] and t.blocked[0, 0]  # off the roads: blocked
+    assert t.speed_cap is not None and t.speed_cap[182, 175] == pytest.approx(15.0 / 3.6)
+    r = plan(t, "park", "stockpile", site.profile("empty"), PlanOptions(algorithm="exact"))
+    assert r.cells[-1] == (175, 182)
+
+
+def test_site_file_own_roads_on_a_terrain_file_and_off_road_slow(tmp_path: Path) -> None:
+    terrain_path = small_terrain_file(tmp_path)  # 8 x 6 cells of 2 m; a at (0, 0), b at (7, 5)
+    path = write(tmp_path, f"""
+[terrain]
+file = "{terrain_path.relative_to(tmp_path).as_posix()}"
+
+[roads]
+off_road = "slow"
+off_road_speed_kph = 12.0
+
+[[roads.road]]
+name = "diagonal"
+points = [[0.0, 0.0], [14.0, 10.0]]
+width_m = 3.0
+""")
+    site = load_site(path)
+    assert site.roads == RoadLayer(roads=(Road("diagonal", ((0.0, 0.0), (14.0, 10.0)),
+                                               width_m=3.0),), off_road="slow",
+                                   off_road_speed_kph=12.0)
+    t = site.terrain
+    assert not t.blocked.any() and t.off_limits is None  # slow: nothing blocked
+    assert t.speed_cap is not None
+    assert t.speed_cap[0, 0] == pytest.approx(45.0 / 3.6)
+    assert t.speed_cap[5, 0] == pytest.approx(12.0 / 3.6)
+
+
+def test_builtin_roads_need_a_synthetic_terrain(tmp_path: Path) -> None:
+    terrain_path = small_terrain_file(tmp_path)
+    path = write(tmp_path, f"""
+[terrain]
+file = "{terrain_path.relative_to(tmp_path).as_posix()}"
+
+[roads]
+builtin = true
+""")
+    with pytest.raises(SiteError) as info:
+        load_site(path)
+    assert str(info.value).startswith(f"site file {path}: roads.builtin: the built-in road "
+                                      f"layer is the synthetic pit's")
+
+
+def test_builtin_roads_on_a_synthetic_terrain(tmp_path: Path) -> None:
+    path = write(tmp_path, """
+[terrain.synthetic]
+size = 80
+cell_size = 4.0
+seed = 3
+
+[roads]
+builtin = true
+""")
+    site = load_site(path)
+    assert site.roads == pit_roads(build_open_pit(80, 4.0, seed=3))
+    assert site.terrain.roads == site.roads and site.terrain.blocked.sum() > 0
+
+
+def test_a_site_without_roads_keeps_its_terrain(tmp_path: Path) -> None:
+    path = write(tmp_path, '[terrain]\nbuiltin = "demo"\n')
+    site = load_site(path)
+    assert site.terrain is builtin_terrain("demo") and site.roads == RoadLayer()
+    # an empty [roads] table lays no roads either
+    site = load_site(write(tmp_path, '[terrain]\nbuiltin = "demo"\n[roads]\n', "empty.toml"))
+    assert site.terrain is builtin_terrain("demo") and site.roads.empty
+
+
+def test_turning_radius_in_truck_and_profiles(tmp_path: Path) -> None:
+    path = write(tmp_path, """
+[terrain]
+builtin = "demo"
+
+[truck]
+turning_radius_m = 12.0
+
+[profiles.small]
+turning_radius_m = 9.0
+
+[profiles.mid]
+payload_kg = 100000.0
+""")
+    site = load_site(path)
+    assert site.profiles["loaded"].turning_radius_m == 12.0
+    assert site.profiles["empty"].turning_radius_m == 12.0
+    assert site.profiles["small"].turning_radius_m == 9.0
+    assert site.profiles["small-empty"].turning_radius_m == 9.0
+    assert site.profiles["mid"].turning_radius_m == 12.0  # from [truck]
+
+
+def test_site_applies_its_roads_to_a_bare_terrain() -> None:
+    t = Terrain(np.zeros((5, 5)), locations={"p": (0, 0), "q": (4, 0)})
+    loaded = VehicleProfile()
+    pair = {"loaded": loaded, "empty": loaded.empty()}
+    layer = RoadLayer(roads=(Road("r", ((0.0, 0.0), (4.0, 0.0)), width_m=1.0),))
+    site = Site("s", t, pair, roads=layer)
+    assert site.terrain.roads == layer and site.terrain.blocked[2:, :].all()
+    assert not site.terrain.blocked[0, :].any()
+    # a terrain that carries its roads: the site adopts them, or must name the same
+    carried = apply_roads(t, layer)
+    assert Site("s", carried, pair).roads == layer
+    assert Site("s", carried, pair, roads=layer).terrain is carried
+    other = RoadLayer(zones=(FreeZone("z", ((-1.0, -1.0), (5.0, -1.0), (5.0, 5.0))),))
+    with pytest.raises(SiteError, match="another road layer"):
+        Site("s", carried, pair, roads=other)
+    with pytest.raises(SiteError, match="lie off every road"):
+        Site("s", t, pair, roads=RoadLayer(roads=(Road("r", ((0.0, 0.0), (1.0, 0.0)),
+                                                       width_m=1.0),)))
+
+
+def test_planner_mode_and_drivable_defaults(tmp_path: Path) -> None:
+    assert (PlannerDefaults().options().mode, PlannerDefaults().options().drivable) == (
+        "grid", False)
+    path = write(tmp_path, '[terrain]\nbuiltin = "demo"\n[planner]\nmode = "roads"\n'
+                           'drivable = true\n')
+    o = load_site(path).planner.options()
+    assert (o.mode, o.drivable) == ("roads", True)
+    o = load_site(path).planner.options(mode="grid", drivable=False)
+    assert (o.mode, o.drivable) == ("grid", False)

@@ -234,3 +234,23 @@ def test_elevations_stay_finite() -> None:
         apply_update(t, update(rect("add_z", 0, 0, 0, 0, z_m=1e308)))
     assert info.value.field == "ops.0.z_m"
     assert to_error(info.value).code == ErrorCode.BAD_REQUEST
+
+
+def test_unblocking_never_opens_ground_off_the_roads_but_reopens_a_closed_road() -> None:
+    """A site that forbids off-road ground: 'unblock' reopens a closure, never the off-road."""
+    from planner.roads import FreeZone, Road, RoadLayer, apply_roads
+
+    base = Terrain(np.zeros((20, 30)), cell_x=4.0, cell_y=4.0, locations={"a": (2, 10),
+                                                                          "b": (27, 10)})
+    layer = RoadLayer(roads=(Road("r", ((8.0, 40.0), (108.0, 40.0)), width_m=8.0),),
+                      zones=(FreeZone("za", ((0.0, 30.0), (12.0, 30.0), (12.0, 50.0),
+                                             (0.0, 50.0))),))
+    t = apply_roads(base, layer)
+    assert t.off_limits is not None and t.blocked[0, 0] and not t.blocked[10, 15]
+    closed = apply_update(t, update(rect("block", 14, 8, 16, 12))).terrain
+    with pytest.raises(Unreachable):
+        plan(closed, "a", "b", options=PlanOptions(algorithm="exact"))
+    reopened = apply_update(closed, update(rect("unblock", 0, 0, 29, 19)))
+    assert np.array_equal(reopened.terrain.blocked, t.blocked)  # the road back, no more
+    assert reopened.terrain.version == t.version
+    assert plan(reopened.terrain, "a", "b", options=PlanOptions(algorithm="exact")).cost > 0

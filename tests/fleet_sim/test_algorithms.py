@@ -85,10 +85,12 @@ def check_run(report: dict[str, Any], out: Path, algorithm: str, payload_t: floa
         assert routes["gap_pct_mean"] is None and routes["gap_pct_max"] is None
     for r in rows:
         known = optional(r["optimal_cost"])
-        if known is not None:  # no route is cheaper than the optimum
-            assert float(r["cost"]) >= known * (1 - 1e-9)
+        if known is not None:  # no grid path is cheaper than the grid optimum
+            # a drivable route's polyline may be (it cuts corners): its grid path is not
+            grid_cost = optional(r["search_cost"]) or float(r["cost"])
+            assert grid_cost >= known * (1 - 1e-9)
             if algorithm == "exact":
-                assert float(r["cost"]) == pytest.approx(known, rel=1e-6)
+                assert grid_cost == pytest.approx(known, rel=1e-6)
     plan_ms = [float(r["plan_ms"]) for r in rows]
     assert routes["plan_ms_mean"] == pytest.approx(sum(plan_ms) / len(plan_ms))
 

@@ -21,7 +21,7 @@ from fleet_sim.link import BusLink, Incoming, RouteIn, StatusIn
 from fleet_sim.model import EPOCH, Simulation
 from fleet_sim.records import SimResult
 from fleet_sim.report import PLOTS, summary_table, write_outputs
-from planner.search import plan as plan_route
+from planner.answer import answer
 
 WAIT_S = 60.0  # generous: a cold numba compile on a busy machine
 
@@ -72,10 +72,10 @@ def test_routes_are_the_planners_own(demo_site: Site) -> None:
                 routes.append(m)
         link.close()
     opts = demo_site.planner.options()
-    expect = {"to_origin": plan_route(demo_site.terrain, "park", "shovel-1",
-                                      demo_site.profile("empty"), opts),
-              "haul": plan_route(demo_site.terrain, "shovel-1", "crusher",
-                                 demo_site.profile("loaded"), opts)}
+    expect = {"to_origin": answer(demo_site.terrain, "park", "shovel-1",
+                                  demo_site.profile("empty"), opts),
+              "haul": answer(demo_site.terrain, "shovel-1", "crusher",
+                             demo_site.profile("loaded"), opts)}
     for m in routes:
         r, want = m.route, expect[m.route.leg or ""]
         assert r.waypoints == want.waypoints and r.eta_s == pytest.approx(want.eta_s)

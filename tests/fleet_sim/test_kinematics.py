@@ -67,6 +67,22 @@ def test_bad_waypoints_refused() -> None:
 def test_planner_route_eta_reproduced(demo_site, start: str, goal: str, loaded: bool) -> None:
     profile = demo_site.profile("loaded" if loaded else "empty")
     r = plan(demo_site.terrain, start, goal, profile, PlanOptions(algorithm="improved"))
-    lt = leg_times(r.waypoints, profile)
+    assert r.speed_limits_mps is not None  # the demo's roads
+    lt = leg_times(r.waypoints, profile, r.speed_limits_mps)
     assert abs(lt.total_s - r.eta_s) <= 0.005 * r.eta_s
     assert lt.length_m == pytest.approx(r.length_m, rel=1e-9)
+
+
+def test_speed_limits_cap_each_step_and_none_means_no_limit() -> None:
+    """Each step at min(slope speed, its limit); the oracle is the step length over that speed."""
+    p = VehicleProfile()
+    pts = [(0.0, 0.0, 0.0), (100.0, 0.0, 0.0), (200.0, 0.0, 8.0), (300.0, 0.0, 8.0)]
+    lt = leg_times(pts, p, [5.0, None, 20.0])
+    v_ramp = p.v0_mps / (1 + 0.08 / p.rolling_resistance)
+    assert lt.speed_mps.tolist() == pytest.approx([5.0, v_ramp, p.v0_mps])
+    assert lt.total_s == pytest.approx(100 / 5.0 + np.hypot(100, 8) / v_ramp + 100 / p.v0_mps)
+    assert leg_times(pts, p, [None, None, None]).total_s == pytest.approx(leg_times(pts, p).total_s)
+    with pytest.raises(ValueError, match="one positive number per step"):
+        leg_times(pts, p, [5.0, 5.0])
+    with pytest.raises(ValueError, match="one positive number per step"):
+        leg_times(pts, p, [5.0, 0.0, 1.0])

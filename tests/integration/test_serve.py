@@ -3,9 +3,12 @@
 Every session listens or connects on 127.0.0.1 with explicit ports and has
 multicast scouting off (``ZenohBus`` forces it; ``client_config`` and the
 service's config set it too). Every wait is on an event or a queue with a
-timeout; every loop is bounded. The oracle for a route is ``planner.plan``
-called here with the same terrain, cells, profile and the site's planner
-defaults.
+timeout; every loop is bounded. The oracle for a route is
+``planner.answer.answer`` called here, without distance fields, with the same
+terrain (the site's, roads applied), cells, profile and the site's planner
+defaults: on the demo's roads a drivable polyline, compared point by point.
+Tests of service mechanics on arbitrary cells serve the demo without roads
+(``OPEN``), where every cell is open ground.
 
 - a shared ``pitdispatch serve --workers 1`` (module scope) answers route
   queries, refuses bad input with the right codes, plans a haul task and
@@ -70,7 +73,9 @@ from dispatcher.settings import ServiceSettings
 from dispatcher.site import Site, builtin_site
 from dispatcher.transport import Reply
 from dispatcher.transport.zenoh_bus import ZenohBus, client_config
-from planner import PlanResult, plan
+from planner import PlanResult
+from planner.answer import answer
+from planner.fields import FieldSet
 from planner.terrain import Terrain
 
 WAIT_S = 10.0  # the longest any single event is waited for
@@ -78,6 +83,7 @@ START_S = 60.0  # a serve process's start, bounded
 STOP_S = 20.0  # SIGTERM to exit, bounded
 GET_S = 10.0  # query timeout
 KEYS = Keys("mine", "demo")
+OPEN = builtin_site("demo", roads=False)  # no roads, all open ground: arbitrary cells
 
 
 # -- helpers -------------------------------------------------------------------------
@@ -187,6 +193,8 @@ def assert_route_matches(route: Route, oracle: PlanResult) -> None:
     assert len(route.waypoints) == len(oracle.waypoints)
     flat = [v for w in route.waypoints for v in w]
     assert flat == pytest.approx([v for w in oracle.waypoints for v in w], rel=1e-12)
+    assert route.drivable == (True if oracle.drivable else None)
+    assert route.speed_limits_mps == oracle.speed_limits_mps
 
 
 @pytest.fixture(scope="module")
@@ -196,8 +204,11 @@ def site() -> Site:
 
 def oracle(site: Site, start: Any, goal: Any, profile: str, terrain: Terrain | None = None
            ) -> PlanResult:
-    return plan(terrain or site.terrain, start, goal, site.profile(profile),
-                site.planner.options())
+    """planner.answer.answer with the dispatcher's inputs and no distance fields: on the
+    demo's roads the drivable polyline of the search's grid path."""
+    t = terrain or site.terrain
+    return answer(t, start, goal, site.profile(profile), site.planner.options(),
+                  fields=FieldSet(t.version))
 
 
 @pytest.fixture(scope="module")
@@ -456,14 +467,16 @@ def clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
             monkeypatch.delenv(name)
 
 
-def open_service(settings_kw: dict[str, Any]) -> tuple[Server, str]:
-    """A router-mode Server on a fresh loopback port (retried if the port was taken)."""
+def open_service(settings_kw: dict[str, Any], site: Site | None = None
+                 ) -> tuple[Server, str]:
+    """A router-mode Server on a fresh loopback port (retried if the port was taken), on
+    ``site`` (default: the settings' site, the built-in demo with its roads)."""
     error: Exception | None = None
     for _ in range(3):
         endpoint = f"tcp/127.0.0.1:{pick_port()}"
         try:
             settings = ServiceSettings(listen=[endpoint], **settings_kw)
-            return Server(settings).start(), endpoint
+            return Server(settings, site).start(), endpoint
         except ConnectionError as exc:
             error = exc
     raise RuntimeError("no in-process Server after 3 ports") from error
@@ -494,11 +507,13 @@ def free_cell_pairs(site: Site, n: int) -> list[tuple[tuple[int, int], tuple[int
     return pairs
 
 
-def test_overload_each_request_answered_once_some_overloaded(site: Site, clean_env: None,
+def test_overload_each_request_answered_once_some_overloaded(clean_env: None,
                                                             tmp_path: Path) -> None:
-    svc, endpoint = open_service({"workers": 0, "queue_bound": 1, "data_dir": tmp_path})
+    # arbitrary cells: the open demo, as on the roads almost every cell is forbidden ground
+    svc, endpoint = open_service({"workers": 0, "queue_bound": 1, "data_dir": tmp_path},
+                                 site=OPEN)
     try:
-        pairs = free_cell_pairs(site, 40)
+        pairs = free_cell_pairs(OPEN, 40)
         with ZenohBus(client_config([endpoint])) as bus:
             route_of(bus.get(KEYS.plan(), request("warm", {"cell": list(pairs[0][0])},
                                                   {"cell": list(pairs[0][0])}),

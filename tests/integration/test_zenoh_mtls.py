@@ -7,10 +7,11 @@ they are, with ``/etc/pitdispatch/certs/`` pointed at the test's directory. Ever
 session is on 127.0.0.1 (``tls/127.0.0.1:<port>``, the router certificate lists
 that address) with multicast scouting off.
 
-Oracles: a route is ``planner.plan`` on the same site; "denied" is shown by an
-observer with a dispatcher certificate that gets the sender's next, allowed
-message but not the denied one sent just before it (one session's messages reach
-the router in order).
+Oracles: a route is ``planner.answer.answer`` on the same site (its terrain with the
+roads applied, its planner defaults: a drivable polyline), without distance fields;
+"denied" is shown by an observer with a dispatcher certificate that gets the sender's
+next, allowed message but not the denied one sent just before it (one session's
+messages reach the router in order).
 """
 
 from __future__ import annotations
@@ -44,7 +45,8 @@ from dispatcher.protocol import (
 )
 from dispatcher.site import builtin_site
 from dispatcher.transport.zenoh_bus import ZenohBus, client_config
-from planner import plan
+from planner.answer import answer
+from planner.fields import FieldSet
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy" / "zenoh"
 CERT_DIR = "/etc/pitdispatch/certs/"
@@ -168,10 +170,13 @@ def test_a_truck_with_its_certificate_gets_the_planners_route(
     replies = session("truck-1").get(KEYS.plan(), request("mtls-1"), timeout_s=GET_S)
     assert len(replies) == 1 and replies[0].ok, replies
     route = decode(Route, replies[0].payload)
-    oracle = plan(site.terrain, "shovel-1", "crusher", site.profile("loaded"),
-                  site.planner.options())
+    oracle = answer(site.terrain, "shovel-1", "crusher", site.profile("loaded"),
+                    site.planner.options(), fields=FieldSet(site.terrain.version))
     assert route.cost == pytest.approx(oracle.cost, rel=1e-12)
     assert len(route.waypoints) == len(oracle.waypoints)
+    assert [v for w in route.waypoints for v in w] == pytest.approx(
+        [v for w in oracle.waypoints for v in w], rel=1e-12)
+    assert route.drivable == (True if oracle.drivable else None)
 
 
 def test_clients_without_a_certificate_of_the_site_ca_are_refused(
