@@ -24,7 +24,7 @@ demo-secure: $(STAMP)
 	$(BIN)/pitdispatch demo --secure
 
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 -q
+	$(BIN)/python -m pytest -n 2 -q --durations=15
 
 lint: $(STAMP)
 	$(BIN)/ruff check planner dispatcher fleet_sim tests bench

@@ -7,6 +7,7 @@ package (see the top of that script).
 
 from __future__ import annotations
 
+import argparse
 import datetime as _dt
 import gc
 import importlib
@@ -18,6 +19,7 @@ import platform
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -123,6 +125,42 @@ def write_results(res: dict[str, Any], out: Path, name: str,
     print(md.read_text())
     log.info("wrote %s and %s", md, js)
     return 0
+
+
+def section_main(argv: Sequence[str] | None, name: str, doc: str | None, *,
+                 run: Callable[[argparse.Namespace, Path], Any],
+                 write_report: Callable[[Any, Path], None],
+                 add_args: Callable[[argparse.ArgumentParser], None],
+                 settle_args: Callable[[argparse.Namespace], None],
+                 reps_help: str = "timed repetitions (default 5)",
+                 seed_help: str = "synthetic pit seed") -> int:
+    """``python -m bench.NAME``: a section of ``bench.planner`` run on its own.
+
+    The common flags (``--quick``, ``--reps``, ``--out``, ``--seed``) and the
+    section's own (``add_args``), then ``run`` in a temporary directory and
+    NAME.json and NAME.md in ``--out`` (``bench/results``, ``quick`` with --quick).
+    """
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
+    ap = argparse.ArgumentParser(description=(doc or "").split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="smoke run: a 500² pit, 2 repetitions")
+    ap.add_argument("--reps", type=int, default=None, help=reps_help)
+    ap.add_argument("--out", type=Path, default=None, help="output directory")
+    ap.add_argument("--seed", type=int, default=0, help=seed_help)
+    add_args(ap)
+    args = ap.parse_args(argv)
+    args.reps = args.reps or (2 if args.quick else 5)
+    results = Path(__file__).resolve().parent / "results"
+    args.out = args.out or (results / "quick" if args.quick else results)
+    settle_args(args)
+    env = environment()
+    print_environment(env)
+    with tempfile.TemporaryDirectory(prefix=f"bench_{name}_") as d:
+        res: dict[str, Any] = {"env": env, name: run(args, Path(d))}
+    res["settings"] = {
+        "command": " ".join([".venv/bin/python", "-m", f"bench.{name}",
+                             *(sys.argv[1:] if argv is None else argv)]),
+        "loadavg_at_end": [round(v, 2) for v in os.getloadavg()]}
+    return write_results(res, args.out, name, write_report)
 
 
 def median(values: Iterable[float]) -> float:

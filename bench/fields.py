@@ -35,7 +35,6 @@ import logging
 import os
 import random
 import sys
-import tempfile
 import textwrap
 import time
 from collections.abc import Sequence
@@ -355,27 +354,13 @@ def settle_args(a: argparse.Namespace) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", datefmt="%H:%M:%S")
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="smoke run: a 500² pit, 2 repetitions")
-    ap.add_argument("--reps", type=int, default=None, help="timed repetitions (default 5)")
-    ap.add_argument("--out", type=Path, default=None, help="output directory")
-    ap.add_argument("--seed", type=int, default=0, help="synthetic pit and pair seed")
-    ap.add_argument("--cref", type=Path, default=CREF, help="path of astar_ref.py")
-    add_args(ap)
-    args = ap.parse_args(argv)
-    args.reps = args.reps or (2 if args.quick else 5)
-    args.out = args.out or (_BENCH_DIR / "results" / ("quick" if args.quick else ""))
-    settle_args(args)
-    env = _common.environment()
-    _common.print_environment(env)
-    with tempfile.TemporaryDirectory(prefix="bench_fields_") as d:
-        res: dict[str, Any] = {"env": env, "fields": run(args, Path(d))}
-    res["settings"] = {
-        "command": " ".join([".venv/bin/python", "-m", "bench.fields",
-                             *(sys.argv[1:] if argv is None else argv)]),
-        "loadavg_at_end": [round(v, 2) for v in os.getloadavg()]}
-    return _common.write_results(res, args.out, "fields", write_report)
+    def own_args(ap: argparse.ArgumentParser) -> None:
+        ap.add_argument("--cref", type=Path, default=CREF, help="path of astar_ref.py")
+        add_args(ap)
+
+    return _common.section_main(
+        argv, "fields", __doc__, run=run, write_report=write_report, add_args=own_args,
+        settle_args=settle_args, seed_help="synthetic pit and pair seed")
 
 
 if __name__ == "__main__":

@@ -38,6 +38,7 @@ import numpy as np
 
 from bench import _common
 from bench import fields as bench_fields
+from bench import roads as bench_roads
 from bench._common import (
     environment_section,
     fmt,
@@ -813,6 +814,9 @@ def write_report(res: dict[str, Any], path: Path) -> None:
     if "fields" in res:
         L.extend(bench_fields.section(res["fields"]))
         L.append("")
+    if "roads" in res:
+        L.extend(bench_roads.section(res["roads"]))
+        L.append("")
     path.write_text("\n".join(L))
 
 
@@ -845,6 +849,9 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--no-fields", dest="fields", action="store_false",
                     help="leave out the distance-field section (bench/fields.py)")
     bench_fields.add_args(ap)
+    ap.add_argument("--no-roads", dest="roads", action="store_false",
+                    help="leave out the roads and drivable-routes section (bench/roads.py)")
+    bench_roads.add_args(ap)
     ap.add_argument("--render", type=Path, default=None, metavar="JSON",
                     help="measure nothing: rewrite planner.md in --out from an earlier "
                          "planner.json")
@@ -864,6 +871,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     a.unreachable_calls = 20 if a.quick else 200
     a.first_query_repeats = 1 if a.quick else 3
     bench_fields.settle_args(a)
+    bench_roads.settle_args(a)
     if a.skimage:
         try:
             import skimage.graph  # noqa: F401
@@ -911,6 +919,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 log.warning("%s not found: maze512 skipped", MAZE)
         if args.fields:
             res["fields"] = bench_fields.run(args, tmp)
+        if args.roads:
+            res["roads"] = bench_roads.run(args, tmp)
     if pit_maps:
         log.info("== first query in fresh processes")
         res["first_query"] = bench_first_query(args.first_query_repeats, args.seed)
