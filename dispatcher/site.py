@@ -77,6 +77,14 @@ errors, so a typo never passes silently; each table is a pydantic model below
     # drivable = true              # answer with the polyline a truck steers (planner.drivable);
                                    #   default: true where the site has [roads], else false
 
+    [traffic]                      # clearances on the roads (dispatcher.traffic; needs [roads])
+    enabled = true                 # the table alone turns it on
+    following_m = 50.0             # kept on every lane
+    truck_length_m = 15.0
+    horizon_m = 200.0              # how far ahead a clearance reaches when nothing is in the way
+    loaded_priority_s = 60.0       # a loaded truck waits as if it had come this much earlier
+    junction_margin_m = 5.0        # a junction's area: widest road's half width plus this
+
     [shift]                        # kept raw for the shift simulation (fleet_sim)
 
 Roads: the site's terrain is the terrain with the road layer applied
@@ -122,6 +130,7 @@ from pydantic import (
 
 from dispatcher.errors import BadRequest
 from dispatcher.protocol import check_id
+from dispatcher.traffic import TrafficRules
 from planner.errors import InvalidOptions, PlannerError
 from planner.loaders import load_terrain
 from planner.roads import FreeZone, Road, RoadLayer, apply_roads
@@ -277,6 +286,10 @@ class Site:
         empty (the default): no road network, the terrain open as loaded. A
         terrain that already carries a layer must carry this one; with the
         default, ``roads`` becomes the terrain's.
+    traffic
+        The traffic rules (:class:`~dispatcher.traffic.TrafficRules`, ``[traffic]``):
+        clearances are granted on the roads; None (the default): trucks drive their
+        routes without them. Needs roads.
 
     Raises
     ------
@@ -302,11 +315,14 @@ class Site:
     planner: PlannerDefaults = field(default_factory=PlannerDefaults)
     shift: Mapping[str, Any] = field(default_factory=dict)
     roads: RoadLayer = field(default_factory=RoadLayer)
+    traffic: TrafficRules | None = None
 
     def __post_init__(self) -> None:
         _check_id(self.name, "site name")
         if not isinstance(self.roads, RoadLayer):
             raise SiteError(f"roads must be a planner.roads.RoadLayer, got {self.roads!r}")
+        if self.traffic is not None and self.roads.empty and self.terrain.roads is None:
+            raise SiteError("[traffic] needs [roads]: clearances are granted on the roads")
         carried = self.terrain.roads
         if carried is None and not self.roads.empty:
             try:
@@ -648,6 +664,20 @@ class _Roads(_Table):
         return self
 
 
+class _Traffic(_Table):
+    """``[traffic]``: :class:`~dispatcher.traffic.TrafficRules` fields, and ``enabled``."""
+
+    enabled: bool = True
+    following_m: _Positive = 50.0
+    truck_length_m: _Positive = 15.0
+    horizon_m: _Positive = 200.0
+    loaded_priority_s: Annotated[float, Field(ge=0, le=3600, allow_inf_nan=False)] = 60.0
+    junction_margin_m: _Positive = 5.0
+
+    def rules(self) -> TrafficRules | None:
+        return TrafficRules(**self.model_dump(exclude={"enabled"})) if self.enabled else None
+
+
 class _SiteFile(_Table):
     """A site file; what needs the terrain (bounds, locations, profiles in use) is checked later."""
 
@@ -663,6 +693,7 @@ class _SiteFile(_Table):
     planner: _Planner = _Planner()
     shift: dict[str, Any] = {}
     roads: _Roads | None = None
+    traffic: _Traffic | None = None
 
     @field_validator("profiles")
     @classmethod
@@ -832,7 +863,8 @@ def _site(path: Path, spec: _SiteFile) -> Site:
     try:
         return Site(name=name, terrain=terrain, profiles=profiles, fleet=fleet,
                     planner=PlannerDefaults(**spec.planner.model_dump(exclude_unset=True)),
-                    shift=spec.shift, roads=layer)
+                    shift=spec.shift, roads=layer,
+                    traffic=spec.traffic.rules() if spec.traffic is not None else None)
     except SiteError as exc:
         raise _error(path, "", str(exc)) from None
 

@@ -37,10 +37,12 @@ from dispatcher.protocol.operator import (
     TruckInfo,
     TruckList,
 )
+from dispatcher.protocol.traffic import Clearance
 
 __all__ = [
     "ALGORITHMS",
     "ID_PATTERN",
+    "Clearance",
     "Error",
     "ErrorCode",
     "HaulTask",

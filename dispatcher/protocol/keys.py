@@ -78,6 +78,13 @@ class Keys:
     def truck_route(self, truck_id: str) -> str:
         return f"{self.root}/trucks/{check_id(truck_id, 'truck_id')}/route"
 
+    def truck_clearance(self, truck_id: str) -> str:
+        """Where a dispatcher tells a truck how far it may drive (a Clearance)."""
+        return f"{self.root}/trucks/{check_id(truck_id, 'truck_id')}/clearance"
+
+    def truck_clearances_all(self) -> str:
+        return f"{self.root}/trucks/*/clearance"
+
     def truck_routes_all(self) -> str:
         return f"{self.root}/trucks/*/route"
 

@@ -334,6 +334,10 @@ class TruckState(Message):
     route_id: Id | None = None
     revision: Revision | None = None
     progress: Fraction = 0.0
+    distance_m: LengthM | None = None
+    """How far along its route's waypoints it is, in metres (3-D): what the traffic
+    manager's clearances count (None: not said; ``progress`` times the route's length
+    is then used)."""
     last_task: Id | None = None
     """The last task whose load this truck has dumped: proof it is done, even when every
     TripReport of the task was lost (a cut of the truck's or the dispatcher's link)."""

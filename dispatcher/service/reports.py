@@ -30,6 +30,7 @@ from dispatcher.protocol import Error, ErrorCode, TripReport, TruckState, decode
 from dispatcher.service import deadlines
 from dispatcher.service.records import LIVE, Leg, TaskRecord, TruckRecord
 from dispatcher.service.terrain import TerrainVersions
+from dispatcher.service.traffic import TrafficDesk
 from dispatcher.store import Fence, TaskStore
 from planner import Cell
 
@@ -52,6 +53,7 @@ class TruckReports:
     _pending: list[str]
     _waiting: dict[str, str]
     _take_up_later: set[str]
+    traffic: TrafficDesk | None
 
     if TYPE_CHECKING:  # the book's other parts (tasks, handover, outcomes)
         def dispatch_pending(self) -> None: ...
@@ -80,6 +82,8 @@ class TruckReports:
         self.terrains.current.cell_of_world(state.x, state.y, field="truck_state")
         was_new = truck.state is None
         truck.state = state
+        if self.traffic is not None:
+            self.traffic.on_state(state, self._leg_message(truck, state))
         if truck.stuck_at is not None and deadlines.moved(truck.stuck_at, state):
             truck.stuck_at, was_new = None, True  # it moves again: free for work
         freed = self._note_foreign_state(truck, state)
@@ -101,6 +105,14 @@ class TruckReports:
             self._finish(mine)
         elif was_new or freed:
             self.dispatch_pending()
+
+    def _leg_message(self, truck: TruckRecord, state: TruckState) -> bytes | None:
+        """The encoded route of this dispatcher's leg the state names (None: none)."""
+        rec = self._tasks.get(truck.task_id) if truck.task_id else None
+        if rec is None or rec.truck_id != truck.truck_id or state.route_id is None:
+            return None
+        return next((leg.message for leg in rec.legs
+                     if leg.route_id == state.route_id and leg.message), None)
 
     def on_trip(self, key: str, payload: bytes) -> None:
         trip = decode(TripReport, payload)

@@ -62,6 +62,7 @@ from dispatcher.service.planning import Headers, Planning
 from dispatcher.service.records import LIVE, Leg, TaskRecord, TruckRecord, stored_leg
 from dispatcher.service.reports import TruckReports
 from dispatcher.service.terrain import TerrainVersions, crosses
+from dispatcher.service.traffic import TrafficDesk
 from dispatcher.store import Fenced, StoredTask, StoreError, TaskStore
 from dispatcher.transport import Bus
 from planner import Cell, Terrain
@@ -107,6 +108,9 @@ class TaskBook(Handover, TruckReports, Outcomes, Console):
         # truck -> a named task, accepted, planned once the truck is this one's and has reported
         self._waiting: dict[str, str] = {}
         self._take_up_later: set[str] = set()  # let go on a store failure (on_store_error)
+        self.traffic = (TrafficDesk(self.site, self.site.traffic, bus=bus, keys=keys,
+                                    headers=headers, metrics=metrics)
+                        if self.site.traffic is not None else None)
 
     # -- what the metrics read --------------------------------------------------------------
     def trucks_alive(self) -> int:

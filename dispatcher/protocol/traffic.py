@@ -1,0 +1,47 @@
+"""Traffic messages: the clearance a dispatcher grants each truck (issue 15).
+
+``mine/{site}/trucks/{id}/clearance``: a :class:`Clearance` says how far along
+its current route (``route_id``, ``revision``) the truck may drive:
+``until_m`` metres along the route's waypoints (3-D, as
+:class:`~dispatcher.protocol.TruckState` ``distance_m`` counts them), the point
+there (``stop``), what the truck holds (single lanes, junctions) and, when it
+is stopped short, what it waits for. A truck without a current clearance for
+the route it drives stops at the end of the last one it had; a truck that
+loses the bus stops there too. Clearances only grow within a route: a
+dispatcher never takes back a granted stretch.
+"""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from dispatcher.protocol.messages import (
+    ElevationM,
+    Header,
+    Id,
+    LengthM,
+    Message,
+    Revision,
+    WorldM,
+)
+
+__all__ = ["MAX_HELD", "Clearance"]
+
+MAX_HELD = 64
+"""Resources one clearance names, at most."""
+
+ResourceName = str
+"""``junction:{node}``, ``single:{segment_id}`` or ``lane:{segment_id}:{+|-}``."""
+
+
+class Clearance(Message):
+    """How far a truck may drive now (see the module docstring)."""
+
+    header: Header
+    truck_id: Id
+    route_id: Id
+    revision: Revision
+    until_m: LengthM
+    stop: tuple[WorldM, WorldM, ElevationM]
+    holds: tuple[ResourceName, ...] = Field(default=(), max_length=MAX_HELD)
+    waiting_for: ResourceName | None = None

@@ -1,0 +1,117 @@
+"""The dispatcher's traffic desk: truck states in, clearances out (issue 15).
+
+On a site with ``[traffic]``, every :class:`~dispatcher.protocol.TruckState` of a
+truck driving one of this dispatcher's legs (``to_origin`` or ``hauling``, on
+the route and revision it names) moves that truck along its route in the
+:class:`~dispatcher.traffic.TrafficManager`; then every truck's clearance is
+extended and each one that changed is published on
+``trucks/{id}/clearance``. A truck that stops driving (at a station, idle,
+offline) or reports a route this dispatcher no longer has leaves the manager
+and so frees what it held. Runs on the control thread, like the task book.
+
+Caveats (first step): ``loaded_priority_s`` and tickets are on this process's
+monotonic clock, so a simulation at 20x gives loaded trucks a twentieth of the
+priority it means; a truck that reports a position beyond its clearance is
+counted (``traffic_overrun``) and kept at the clearance's end.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from dispatcher.metrics import DispatcherMetrics
+from dispatcher.protocol import Clearance, Keys, Route, TruckState, decode, encode
+from dispatcher.service.planning import Headers
+from dispatcher.site import Site
+from dispatcher.traffic import Resource, TrafficManager, TrafficMap, TrafficRules
+from dispatcher.transport import Bus
+from planner.answer import road_graph_of
+
+__all__ = ["TrafficDesk", "resource_name"]
+
+log = logging.getLogger(__name__)
+
+DRIVING = ("to_origin", "hauling")
+
+
+def resource_name(r: Resource) -> str:
+    """``junction:{node}``, ``single:{segment_id}`` or ``lane:{segment_id}:{+|-}``."""
+    if r[0] == "lane":
+        return f"lane:{r[1]}:{'+' if r[2] > 0 else '-'}"
+    return f"{r[0]}:{r[1]}"
+
+
+class TrafficDesk:
+    """Clearances for the trucks of one dispatcher's legs; see the module docstring."""
+
+    def __init__(self, site: Site, rules: TrafficRules, *, bus: Bus, keys: Keys,
+                 headers: Headers, metrics: DispatcherMetrics,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        assert site.terrain.roads is not None, "a site with [traffic] has roads"
+        self.bus, self.keys, self.headers, self.metrics = bus, keys, headers, metrics
+        self.clock = clock
+        self.manager = TrafficManager(rules)
+        graph = road_graph_of(site.terrain, site.profile("loaded"))
+        self.map = TrafficMap(graph, site.terrain.roads, junction_margin_m=rules.junction_margin_m)
+        # truck -> (route id, revision, waypoints, metres along them at each)
+        self._routes: dict[str, tuple[str, int, NDArray[np.float64], NDArray[np.float64]]] = {}
+        self._sent: dict[str, tuple[float, str | None]] = {}
+
+    def on_state(self, state: TruckState, route_message: bytes | None) -> None:
+        """A truck's report; ``route_message``: the encoded Route of the leg it names (None:
+        not one of this dispatcher's, or no route yet)."""
+        tid = state.truck_id
+        route = decode(Route, route_message) if route_message else None
+        if (state.status not in DRIVING or route is None or route.cancelled
+                or (route.route_id, route.revision) != (state.route_id, state.revision)):
+            self.leave(tid)
+            return
+        known = self._routes.get(tid)
+        if known is None or known[:2] != (route.route_id, route.revision):
+            pts = route.points
+            cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0),
+                                                                  axis=1))])
+            self._routes[tid] = (route.route_id, route.revision, pts, cum)
+            self.manager.assign(tid, f"{route.route_id}#{route.revision}",
+                                self.map.itinerary(pts), loaded=state.loaded,
+                                at_s=self._distance(state, cum))
+            self._sent.pop(tid, None)
+        try:
+            self.manager.advance(tid, self._distance(state, self._routes[tid][3]))
+        except ValueError as exc:
+            self.metrics.request("traffic", "overrun")
+            log.warning("traffic: %s", exc)
+        self.grant()
+
+    @staticmethod
+    def _distance(state: TruckState, cum: NDArray[np.float64]) -> float:
+        s = state.distance_m if state.distance_m is not None else state.progress * cum[-1]
+        return min(float(s), float(cum[-1]))
+
+    def leave(self, truck_id: str) -> None:
+        """The truck is off the roads (or off this dispatcher's legs): what it held is free."""
+        if self._routes.pop(truck_id, None) is not None:
+            self.manager.remove(truck_id)
+            self._sent.pop(truck_id, None)
+            self.grant()
+
+    def grant(self) -> None:
+        """Extend every clearance; publish those that changed."""
+        for tid, c in self.manager.grant(self.clock()).items():
+            waiting = resource_name(c.waiting_for) if c.waiting_for else None
+            if self._sent.get(tid) == (c.until_s, waiting):
+                continue
+            route_id, revision, pts, cum = self._routes[tid]
+            stop = tuple(float(np.interp(c.until_s, cum, pts[:, k])) for k in range(3))
+            msg = Clearance(header=self.headers.next(), truck_id=tid, route_id=route_id,
+                            revision=revision, until_m=float(c.until_s),
+                            stop=stop,  # type: ignore[arg-type]
+                            holds=tuple(resource_name(r) for r in c.holds),
+                            waiting_for=waiting)
+            self.bus.put(self.keys.truck_clearance(tid), encode(msg))
+            self._sent[tid] = (c.until_s, waiting)
