@@ -1,15 +1,16 @@
 """The traffic manager (issue 15, first step): clearances on lanes, single lanes and junctions.
 
-A small site of the tests' own: a flat ground with a loading zone A in the
-west, a dump B in the east, a second loading zone C in the north, a two-lane
-road from A to a junction J1, a single-lane ramp from J1 to J2, a two-lane
-road from J2 to B and a two-lane spur from J1 to C. The road graph is the
+Two small sites of the tests' own on flat ground, loading zones A (west) and
+C (north), a dump B (east): ``ONE`` has a two-lane road from A to a junction
+J1, a single-lane ramp from J1 to J2, a two-lane road on to B and a two-lane
+spur from J1 to C; ``TWO`` has two single-lane ramps with a two-lane road
+between them and the spur to C from the middle. The road graph is the
 product's (:func:`planner.road_graph.road_graph`); the routes are the tests'
-own polylines along the centrelines; the invariants are checked with the
-tests' own geometry (which road a point is on, its heading, distances), never
-the manager's spans:
+own polylines along the centrelines; the invariants are checked every step of
+a small kinematic stepper with the tests' own geometry (which road a point is
+on, its heading, distances), never the manager's spans:
 
-- never two trucks heading opposite ways on the ramp's interior;
+- never two trucks heading opposite ways on a single lane's interior;
 - never two trucks heading the same way on one road closer than the
   following distance;
 - never two trucks inside one junction's circle;
