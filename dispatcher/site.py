@@ -446,6 +446,32 @@ def builtin_site(name: str = "demo", *, roads: bool = True) -> Site:
                 roads=builtin_roads(name) if roads else RoadLayer())
 
 
+STRESS_SITE = "demo-single-ramp"
+"""The traffic stress site's name (:func:`stress_site`; ``--site demo-single-ramp``)."""
+
+
+def stress_site(trucks: int = _DEMO_FLEET) -> Site:
+    """The traffic issue's stress site: the demo pit with its spiral ramp a single lane,
+    used both ways (loaded trucks up, empty ones down), ``[traffic]`` on with the default
+    :class:`~dispatcher.traffic.TrafficRules`, ``trucks`` trucks at the park."""
+    demo = builtin_site("demo")
+    terrain = _stress_terrain()
+    assert terrain.roads is not None
+    fleet = tuple(TruckSpec(f"truck-{i}", _DEMO_START, _DEMO_PAYLOAD_T)
+                  for i in range(1, trucks + 1))
+    return Site(name=STRESS_SITE, terrain=terrain, profiles=demo.profiles, fleet=fleet,
+                planner=replace(demo.planner, drivable=None), roads=terrain.roads,
+                traffic=TrafficRules())
+
+
+@functools.cache
+def _stress_terrain() -> Terrain:
+    """The demo terrain with the stress site's roads: the ramp one lane (built once)."""
+    demo = builtin_roads("demo")
+    return apply_roads(builtin_terrain("demo"), replace(demo, roads=tuple(
+        replace(r, lanes=1) if r.name == "ramp" else r for r in demo.roads)))
+
+
 @functools.cache
 def _builtin_terrain_with_roads(name: str) -> Terrain:
     """The built-in terrain ``name`` with its road layer applied (built once)."""
@@ -739,8 +765,11 @@ def load_site(path_or_name: str | os.PathLike[str]) -> Site:
     if not is_path:
         if text in SITES:
             return builtin_site(text)
+        if text == STRESS_SITE:
+            return stress_site()
         raise SiteError(f"unknown site {text!r}: not a built-in site "
-                        f"({', '.join(sorted(SITES))}) and not a .toml site file")
+                        f"({', '.join(sorted([*SITES, STRESS_SITE]))}) and not a .toml "
+                        f"site file")
     data = _read_toml(p)
     try:
         spec = _SiteFile.model_validate(data)

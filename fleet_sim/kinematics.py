@@ -112,6 +112,18 @@ class LegTimes:
         p = self.points[k] + frac * (self.points[k + 1] - self.points[k])
         return (float(p[0]), float(p[1]), float(p[2])), float(self.speed_mps[k]), k
 
+    def time_at(self, d: float) -> float:
+        """Seconds after the first waypoint at which ``d`` metres are driven (the inverse of
+        :meth:`distance_at`, clamped to the leg)."""
+        cum_m = self._cum_m
+        if d <= 0 or len(cum_m) == 1:
+            return 0.0
+        if d >= cum_m[-1]:
+            return self._cum_s[-1]
+        k = min(max(bisect_right(cum_m, d) - 1, 0), len(cum_m) - 2)
+        speed = self._speed[k]
+        return self._cum_s[k] + ((d - cum_m[k]) / speed if speed > 0 else 0.0)
+
     def distance_at(self, t: float) -> float:
         """Metres driven ``t`` seconds after the first waypoint (3-D, clamped to the leg)."""
         if len(self.points) == 1 or t >= self.total_s:

@@ -1,10 +1,11 @@
 """The boundary to the dispatcher: :class:`DispatchLink`, and :class:`BusLink` over a Bus.
 
 The simulation sends HaulTasks, TruckStates and TripReports and declares one
-liveliness token per truck; it receives Routes (per truck) and TaskStatuses.
-Incoming messages are handed to a ``deliver`` callable as :class:`RouteIn` /
-:class:`StatusIn`; the link calls it on the transport's thread, so ``deliver``
-must only enqueue (the simulation passes a ``queue.Queue.put``).
+liveliness token per truck; it receives Routes and Clearances (per truck) and
+TaskStatuses. Incoming messages are handed to a ``deliver`` callable as
+:class:`RouteIn` / :class:`ClearanceIn` / :class:`StatusIn`; the link calls it on
+the transport's thread, so ``deliver`` must only enqueue (the simulation passes a
+``queue.Queue.put``).
 
 Only ``dispatcher.protocol`` and the ``dispatcher.transport`` seam are imported from
 the dispatcher: the simulation is a client like any other.
@@ -22,6 +23,7 @@ from dataclasses import dataclass
 from pydantic import ValidationError
 
 from dispatcher.protocol import (
+    Clearance,
     HaulTask,
     Keys,
     Route,
@@ -34,7 +36,7 @@ from dispatcher.protocol import (
 from dispatcher.protocol.route_body import RouteReader
 from dispatcher.transport import Bus, Closeable
 
-__all__ = ["BusLink", "DispatchLink", "Incoming", "RouteIn", "StatusIn"]
+__all__ = ["BusLink", "ClearanceIn", "DispatchLink", "Incoming", "RouteIn", "StatusIn"]
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +57,14 @@ class StatusIn:
     status: TaskStatus
 
 
-Incoming = RouteIn | StatusIn
+@dataclass(frozen=True)
+class ClearanceIn:
+    """A clearance received on a truck's clearance key."""
+
+    clearance: Clearance
+
+
+Incoming = RouteIn | StatusIn | ClearanceIn
 
 
 class DispatchLink(ABC):
@@ -123,9 +132,18 @@ class BusLink(DispatchLink):
                 return
             deliver(StatusIn(status))
 
+        def on_clearance(key: str, payload: bytes) -> None:
+            try:
+                clearance = decode(Clearance, payload)
+            except ValidationError as exc:
+                log.warning("clearance on %s ignored: %s", key, exc.errors()[0]["msg"])
+                return
+            deliver(ClearanceIn(clearance))
+
         self._handles.append(self.bus.subscribe(k.task_status_all(), on_status))
         for t in ids:
             self._handles.append(self.bus.subscribe(k.truck_route(t), on_route))
+            self._handles.append(self.bus.subscribe(k.truck_clearance(t), on_clearance))
         for t in ids:
             self._handles.append(self.bus.token(k.alive_truck(t)))
 

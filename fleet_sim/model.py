@@ -40,7 +40,7 @@ import simpy.rt
 
 from fleet_sim.config import ShiftPlan, TruckSpec
 from fleet_sim.control import MineControl
-from fleet_sim.link import DispatchLink, Incoming, RouteIn, StatusIn
+from fleet_sim.link import ClearanceIn, DispatchLink, Incoming, RouteIn, StatusIn
 from fleet_sim.records import SimResult
 from fleet_sim.stations import Stations
 from fleet_sim.truck import Fleet, Truck, ignore_route
@@ -81,6 +81,14 @@ class Simulation:
         Wall seconds to wait for an outstanding dispatcher answer (virtual time).
     start_time
         UTC stamp of sim time 0 in message headers.
+    traffic
+        Trucks drive only as far as their clearances (the site's ``[traffic]``; see
+        :meth:`fleet_sim.truck.Truck.on_clearance`): each state a driving truck
+        reports is a request the dispatcher answers with its clearance, and virtual
+        time waits for that answer.
+    trace_period_s
+        Sample every truck's position this often (sim seconds) into the result's
+        ``trace`` (``trace.csv``); None: no trace.
 
     Notes
     -----
@@ -94,7 +102,8 @@ class Simulation:
 
     def __init__(self, trucks: Sequence[TruckSpec], plan: ShiftPlan, link: DispatchLink, *,
                  seed: int | None = None, speedup: float | None = None, run_id: str = "sim",
-                 reply_timeout_s: float = 15.0, start_time: datetime = EPOCH) -> None:
+                 reply_timeout_s: float = 15.0, start_time: datetime = EPOCH,
+                 traffic: bool = False, trace_period_s: float | None = None) -> None:
         if not trucks:
             raise ValueError("a simulation needs at least one truck")
         ids = [t.truck_id for t in trucks]
@@ -113,7 +122,7 @@ class Simulation:
         self.start_time = start_time
         self.inbox: queue.SimpleQueue[Incoming] = queue.SimpleQueue()
         self.stations = Stations(self.env, plan)
-        self.fleet = Fleet(self.env, self.rng, link, self.stations, start_time)
+        self.fleet = Fleet(self.env, self.rng, link, self.stations, start_time, traffic=traffic)
         self.control = MineControl(self.env, plan, link, self.fleet.trucks, run_id=run_id,
                                    virtual=speedup is None, reply_timeout_s=reply_timeout_s)
         for spec in trucks:
@@ -121,6 +130,10 @@ class Simulation:
         self.env.process(self._start())
         if self.link.periodic_states:
             self.env.process(self.fleet.report_states(plan.state_period_s))
+        if trace_period_s is not None:
+            if not trace_period_s > 0:
+                raise ValueError(f"trace_period_s must be > 0, got {trace_period_s!r}")
+            self.env.process(self.fleet.sample_trace(trace_period_s))
 
     @property
     def trucks(self) -> dict[str, Truck]:
@@ -131,7 +144,7 @@ class Simulation:
     def outstanding(self) -> int:
         """Requests to the dispatcher not yet answered (virtual time waits for them): see
         :meth:`fleet_sim.control.MineControl.outstanding`."""
-        return self.control.outstanding(self.fleet.waiting)
+        return self.control.outstanding(self.fleet.waiting) + len(self.fleet.awaiting_clearance)
 
     def _start(self) -> Any:
         """At t=0: every truck's state, then one task per truck, in fleet order."""
@@ -152,6 +165,10 @@ class Simulation:
         elif isinstance(msg, StatusIn):
             self.control.heard(msg.status.task_id)
             self.control.on_status(msg.status)
+        elif isinstance(msg, ClearanceIn):
+            truck = self.fleet.trucks.get(msg.clearance.truck_id)
+            if truck is not None:
+                truck.on_clearance(msg.clearance)
 
     # -- drivers ----------------------------------------------------------------------
     def run(self, duration_s: float, *, progress: Callable[[float], None] | None = None,
@@ -182,7 +199,9 @@ class Simulation:
             services=tuple(fleet.services),
             status_s={t.id: t.time_in_status(end) for t in fleet.trucks.values()},
             shovels=tuple(dict.fromkeys(f.shovel for f in self.plan.feeds)),
-            paths=fleet.paths())
+            paths=fleet.paths(), traffic=fleet.traffic,
+            clearance_wait_s={t.id: t.waited_s for t in fleet.trucks.values()},
+            trace=tuple(fleet.trace))
 
     def _drain(self) -> None:
         while True:

@@ -13,7 +13,16 @@ from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
-__all__ = ["DumpRecord", "PathUse", "ServiceRecord", "SimResult", "TripRecord"]
+import numpy as np
+
+__all__ = ["TRACE_COLUMNS", "DumpRecord", "PathUse", "ServiceRecord", "SimResult", "TraceRow",
+           "TripRecord"]
+
+TraceRow = tuple[float, str, float, float, float, float, str, str, float | None]
+"""One truck at one instant: the columns of :data:`TRACE_COLUMNS`."""
+TRACE_COLUMNS = ("t_s", "truck_id", "x", "y", "z", "speed_mps", "status", "route_id",
+                 "distance_m")
+"""The columns of ``trace.csv`` (``distance_m``: along the route, with traffic only)."""
 
 
 @dataclass(frozen=True)
@@ -134,6 +143,12 @@ class SimResult:
     foreign: tuple[DumpRecord, ...] = ()
     cancelled: tuple[tuple[str, str, float], ...] = ()
     """``(truck_id, task_id, t_s)`` of each task a truck stopped on a cancelled route."""
+    traffic: bool = False
+    """Whether the trucks drove within the dispatcher's clearances."""
+    clearance_wait_s: Mapping[str, float] = field(default_factory=dict)
+    """Per truck, sim seconds it stood at the end of a clearance (traffic)."""
+    trace: tuple[TraceRow, ...] = ()
+    """With a trace period: every truck's position at each sample (``trace.csv``)."""
 
     def report(self) -> dict[str, Any]:
         """Per-truck, per-shovel and fleet KPIs (plain JSON): :func:`fleet_sim.kpi.report`,
@@ -142,7 +157,22 @@ class SimResult:
         # import time, so records stays the bottom layer
         from fleet_sim.kpi import report
 
-        return {**report(self), "foreign": self.foreign_report()}
+        out = {**report(self), "foreign": self.foreign_report()}
+        if self.traffic:
+            out["traffic"] = self.traffic_report()
+        return out
+
+    def traffic_report(self) -> dict[str, Any]:
+        """``clearance_wait_s`` per truck and in all, and ``eta_error_pct`` per leg as a
+        distribution: ``(travel - planned ETA) / planned ETA``, p50, p95 and max (legs
+        re-planned on the way left out: their ETA was of another route)."""
+        errs = [100.0 * (t.travel_time_s - t.planned_eta_s) / t.planned_eta_s
+                for t in self.trips if t.replans == 0 and t.planned_eta_s > 0]
+        dist = ({"p50": float(np.percentile(errs, 50)), "p95": float(np.percentile(errs, 95)),
+                 "max": float(max(errs)), "legs": len(errs)} if errs else None)
+        waits = {k: float(v) for k, v in sorted(self.clearance_wait_s.items())}
+        return {"clearance_wait_s": waits, "clearance_wait_s_total": float(sum(waits.values())),
+                "eta_error_pct": dist}
 
     def route_report(self) -> dict[str, Any]:
         """What the routes driven said of themselves: :func:`fleet_sim.kpi.route_stats`.

@@ -24,7 +24,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from fleet_sim.kpi import BREAKDOWN
-from fleet_sim.records import SimResult, TripRecord
+from fleet_sim.records import TRACE_COLUMNS, SimResult, TripRecord
 
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
@@ -47,7 +47,8 @@ _PART_COLOURS = {"queue_shovel_s": "#d62728", "load_s": "#8c564b", "loaded_haul_
 def write_outputs(result: SimResult, out_dir: str | Path, *,
                   meta: Mapping[str, Any] | None = None, plots: bool = True,
                   terrain: Terrain | None = None) -> dict[str, Any]:
-    """Write ``report.json``, ``trips.csv`` and (``plots``) the PNGs of :data:`PLOTS`.
+    """Write ``report.json``, ``trips.csv``, ``trace.csv`` (when the run sampled a trace) and
+    (``plots``) the PNGs of :data:`PLOTS`.
 
     ``meta`` (site, trucks asked for, dispatcher, ...) is stored under ``"run"``,
     :meth:`~fleet_sim.records.SimResult.route_report` under ``"routes"``.
@@ -68,6 +69,11 @@ def write_outputs(result: SimResult, out_dir: str | Path, *,
         w = csv.DictWriter(fh, fieldnames=names)
         w.writeheader()
         w.writerows(result.trip_rows())
+    if result.trace:
+        with (out / "trace.csv").open("w", newline="") as fh:
+            tw = csv.writer(fh)
+            tw.writerow(TRACE_COLUMNS)
+            tw.writerows(("" if v is None else v for v in row) for row in result.trace)
     if plots:
         if terrain is not None:
             plot_routes(result, terrain, out / "routes.png")

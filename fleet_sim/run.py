@@ -35,7 +35,8 @@ def run_shift(site: Any, bus: Bus, keys: Keys, *, trucks: int | None, hours: flo
               run_id: str | None = None, progress: bool = True, plots: bool = True,
               dispatcher_timeout_s: float = 10.0, periodic_states: bool = True,
               stop: threading.Event | None = None,
-              algorithm: str | None = None) -> dict[str, Any]:
+              algorithm: str | None = None, trace_period_s: float | None = None
+              ) -> dict[str, Any]:
     """Run a shift of ``site`` (a ``dispatcher.site.Site``) against the dispatcher on ``bus``.
 
     Waits for a dispatcher's liveliness token, runs ``hours`` of sim time with
@@ -52,6 +53,9 @@ def run_shift(site: Any, bus: Bus, keys: Keys, *, trucks: int | None, hours: flo
     ``algorithm``: the planner algorithm the dispatcher was set to, where the
     caller knows it (``pitdispatch sim --embedded``), stored as ``run.algorithm``;
     what the routes said is under ``routes`` (``algorithms``, ``methods``, gaps).
+    Where the site has ``[traffic]``, the trucks drive within the dispatcher's
+    clearances (:class:`~fleet_sim.model.Simulation` ``traffic``). ``trace_period_s``:
+    sample every truck's position this often into ``trace.csv``.
     Print the report with :func:`fleet_sim.report.summary_table`.
 
     Raises
@@ -68,7 +72,9 @@ def run_shift(site: Any, bus: Bus, keys: Keys, *, trucks: int | None, hours: flo
     link = BusLink(bus, keys, periodic_states=periodic_states)
     dispatcher_id = link.wait_for_dispatcher(dispatcher_timeout_s, stop)
     rid = run_id or f"sim{seed if seed is not None else 'x'}-{int(time.time())}"
-    sim = Simulation(specs, plan, link, seed=seed, speedup=speedup, run_id=rid)
+    sim = Simulation(specs, plan, link, seed=seed, speedup=speedup, run_id=rid,
+                     traffic=getattr(site, "traffic", None) is not None,
+                     trace_period_s=trace_period_s)
     duration = hours * 3600.0
     with tqdm(total=round(duration), unit="sim s", disable=not progress) as bar:
         def tick(now: float) -> None:

@@ -43,11 +43,11 @@ from typing import Any, Protocol
 import numpy as np
 import simpy
 
-from dispatcher.protocol import Header, Route, TripReport, TruckState, TruckStatus
+from dispatcher.protocol import Clearance, Header, Route, TripReport, TruckState, TruckStatus
 from fleet_sim.config import Feed, TruckSpec
 from fleet_sim.kinematics import LegTimes, leg_times
 from fleet_sim.link import DispatchLink
-from fleet_sim.records import DumpRecord, PathUse, ServiceRecord, TripRecord
+from fleet_sim.records import DumpRecord, PathUse, ServiceRecord, TraceRow, TripRecord
 from fleet_sim.stations import Kind, Place, Station, Stations
 from planner.vehicle import VehicleProfile
 
@@ -56,6 +56,10 @@ __all__ = ["Fleet", "TaskDesk", "Truck", "ignore_route"]
 log = logging.getLogger(__name__)
 
 Waypoints = tuple[tuple[float, float, float], ...]
+REPORT_M = 50.0
+"""With traffic, a driving truck reports its state every this many metres (so those behind
+it are cleared on as it goes), besides where its clearance ends."""
+
 Limits = tuple[float | None, ...] | None
 """A route's speed limit per step in m/s (None: none; the whole: no limits)."""
 
@@ -106,7 +110,7 @@ class Fleet:
     """
 
     def __init__(self, env: simpy.Environment, rng: np.random.Generator, link: DispatchLink,
-                 stations: Stations, start_time: datetime) -> None:
+                 stations: Stations, start_time: datetime, *, traffic: bool = False) -> None:
         self.env = env
         self.rng = rng
         self.link = link
@@ -122,6 +126,9 @@ class Fleet:
         self._paths: dict[tuple[Any, Any, bool], list[Any]] = {}
         self._legs: dict[tuple[Waypoints, Place, VehicleProfile, Limits], LegTimes] = {}
         self._stamp_at, self._stamp = 0.0, start_time
+        self.traffic = traffic  # trucks drive only as far as their clearances
+        self.awaiting_clearance: set[str] = set()  # trucks whose report is not answered yet
+        self.trace: list[TraceRow] = []  # with a trace period: positions over time
 
     def add(self, spec: TruckSpec, desk: TaskDesk) -> Truck:
         """Make the truck of ``spec`` (its process starts at once) working for ``desk``."""
@@ -174,6 +181,17 @@ class Fleet:
         self._legs[key] = lt
         return lt
 
+    def sample_trace(self, period_s: float) -> Any:
+        """A process: every ``period_s`` sim seconds, one :data:`~fleet_sim.records.TraceRow`
+        per truck (where it is, how fast, on which route and how far along it)."""
+        while True:
+            now = float(self.env.now)
+            for truck in self.trucks.values():
+                (x, y, z), speed, _, distance = truck.where()
+                self.trace.append((now, truck.id, x, y, z, speed, truck.status,
+                                   truck.route.route_id if truck.route else "", distance))
+            yield self.env.timeout(period_s)
+
     def path_used(self, waypoints: Waypoints, loaded: bool) -> None:
         """Count a finished leg for the routes plot (by its end points and load state)."""
         key = (tuple(waypoints[0]), tuple(waypoints[-1]), loaded)
@@ -212,6 +230,13 @@ class Truck:
         self.ready: list[str] = []  # tasks with both legs, in arrival order
         self.wake: simpy.Event | None = None
         self.seq = 0
+        self.held_at: float | None = None  # leg seconds where it stands (traffic), None: moving
+        self.offset_m = 0.0  # metres of the leg before the route's first waypoint (a connector)
+        self.cleared: dict[tuple[str, int], float] = {}  # (route, revision) -> until_m
+        self.answer_seq: int | None = None  # the report a clearance must answer
+        self.more: simpy.Event | None = None  # fires when the clearance grows
+        self.waited_s = 0.0  # sim seconds stood at the end of a clearance
+        self._stood_since: float | None = None
         self.status_since = 0.0
         self.status_s: dict[str, float] = {}  # sim time spent per status, closed intervals
         self.proc = self.env.process(self._run())
@@ -261,6 +286,20 @@ class Truck:
                 self.wake.succeed()
                 self.fleet.waiting -= 1
 
+    def on_clearance(self, c: Clearance) -> None:
+        """Take a Clearance: how far along its route (and revision) the truck may drive."""
+        if not self.fleet.traffic:
+            return
+        key = (c.route_id, c.revision)
+        grew = c.until_m > self.cleared.get(key, -1.0)
+        if grew:
+            self.cleared[key] = c.until_m
+        if c.answers_seq is not None and c.answers_seq == self.answer_seq:
+            self.answer_seq = None
+            self.fleet.awaiting_clearance.discard(self.id)
+        if grew and self.more is not None and not self.more.triggered:
+            self.more.succeed()
+
     def _cancelled(self, route: Route) -> None:
         """The task of ``route`` was cancelled: forget it, or stop the cycle under way."""
         task_id = route.task_id
@@ -276,15 +315,20 @@ class Truck:
             ignore_route(route, self.id, "a cancel of a task it is not on")
 
     # -- state ------------------------------------------------------------------------
+    def where(self) -> tuple[Place, float, float, float | None]:
+        """Position, speed, progress along the leg (0..1) and, with traffic, metres along the
+        route's waypoints (else None), now."""
+        if self.drive is None or self.route is None:
+            return self.pos, 0.0, 0.0, None
+        pos, speed, dist = self.drive.sample(self._leg_t())
+        length = self.drive.length_m
+        return (pos, 0.0 if self.held_at is not None else speed,
+                min(1.0, dist / length) if length > 0 else 1.0,
+                max(0.0, dist - self.offset_m) if self.fleet.traffic else None)
+
     def state(self) -> TruckState:
         """The truck's TruckState now (position and progress interpolated while driving)."""
-        now = self.env.now
-        speed, progress = 0.0, 0.0
-        pos = self.pos
-        if self.drive is not None and self.route is not None:
-            pos, speed, dist = self.drive.sample(now - self.drive_t0)
-            length = self.drive.length_m
-            progress = min(1.0, dist / length) if length > 0 else 1.0
+        pos, speed, progress, distance = self.where()
         self.seq += 1
         return TruckState(
             header=self.fleet.header(self.id, self.seq), truck_id=self.id, x=pos[0], y=pos[1],
@@ -292,7 +336,20 @@ class Truck:
             payload_t=self.spec.payload_t if self.loaded else 0.0, task_id=self.task_id,
             last_task=self.last_task,
             route_id=self.route.route_id if self.route else None,
-            revision=self.route.revision if self.route else None, progress=progress)
+            revision=self.route.revision if self.route else None, progress=progress,
+            distance_m=distance)
+
+    def _leg_t(self) -> float:
+        """Seconds into the leg's timing (frozen while the truck stands at a clearance)."""
+        return self.held_at if self.held_at is not None else self.env.now - self.drive_t0
+
+    def _report(self) -> None:
+        """Publish the state as a request for a clearance (traffic): virtual time waits for
+        the answer."""
+        state = self.state()
+        self.answer_seq = state.header.seq
+        self.fleet.awaiting_clearance.add(self.id)
+        self.fleet.link.publish_state(state)
 
     def set_status(self, status: TruckStatus) -> None:
         now = self.env.now
@@ -391,6 +448,40 @@ class Truck:
         return DumpRecord(self.id, task_id, *names, self.spec.payload_t, env.now, q_shovel,
                           load_s, q_dump, dump_s, depart, empty_s, haul_s)
 
+    def _drive_cleared(self, route: Route, lt: LegTimes) -> Any:
+        """Drive leg ``lt`` of ``route`` within its clearances: report at the start, at every
+        ``REPORT_M`` and where the clearance ends; stand there until it grows."""
+        env = self.env
+        self.offset_m = max(0.0, lt.length_m - float(
+            np.linalg.norm(np.diff(np.asarray(route.waypoints), axis=0), axis=1).sum()))
+        key = (route.route_id, route.revision)
+        self.held_at = 0.0  # it stands until the first clearance
+        self._report()
+        while True:
+            t = self._leg_t()
+            d = lt.distance_at(t)
+            if d >= lt.length_m - 1e-9:
+                return
+            until = self.cleared.get(key, 0.0) + self.offset_m
+            target = min(lt.length_m, until, d + REPORT_M)
+            if target <= d + 1e-6:  # at the end of its clearance: stand until it grows
+                if self.held_at is None:
+                    self.held_at = t
+                    self._report()
+                if self._stood_since is None:
+                    self._stood_since = float(env.now)
+                self.more = env.event()
+                yield self.more
+                self.more = None
+                continue
+            if self._stood_since is not None:
+                self.waited_s += float(env.now) - self._stood_since
+                self._stood_since = None
+            if self.held_at is not None:  # set off again from where it stood
+                self.drive_t0, self.held_at = env.now - self.held_at, None
+            yield env.timeout(max(0.0, lt.time_at(target) - t))
+            self._report()
+
     def _station(self, feed: Feed | None, kind: Kind) -> Station:
         stations = self.fleet.stations
         if feed is None:
@@ -424,22 +515,28 @@ class Truck:
             lt = fleet.leg_times(route.waypoints, self.pos, self.spec.profile(loaded),
                                  route.speed_limits_mps)
             self.route, self.drive, self.drive_t0 = route, lt, env.now
+            self.held_at = None
             try:
-                yield env.timeout(lt.total_s)
+                if fleet.traffic:
+                    yield from self._drive_cleared(route, lt)
+                else:
+                    yield env.timeout(lt.total_s)
                 length += lt.length_m
                 break
             except simpy.Interrupt as intr:
                 assert isinstance(intr.cause, Route)  # only on_route interrupts a truck
                 if intr.cause.cancelled:
+                    self.held_at = None
                     raise  # the cycle stops (Truck._run), the truck where it is now
-                self.pos, _, driven = lt.sample(env.now - self.drive_t0)
+                self.pos, _, driven = lt.sample(self._leg_t())
                 length += driven
                 route = intr.cause
                 replans += 1
-                fleet.link.publish_state(self.state())
+                if not fleet.traffic:  # with traffic the new leg starts with a report
+                    fleet.link.publish_state(self.state())
         end = route.waypoints[-1]
         self.pos = (float(end[0]), float(end[1]), float(end[2]))
-        self.route, self.drive = None, None
+        self.route, self.drive, self.held_at = None, None, None
         self.driven.add(route_id)
         fleet.path_used(route.waypoints, loaded)
         trip = TripRecord(self.id, route.task_id or "", route.route_id, route.revision,

@@ -77,6 +77,12 @@ def add(subparsers: Subparsers) -> None:
                         f"--out/compare.json (default: the site's [planner] algorithm)")
     p.add_argument("--no-progress", action="store_true",
                    help="no progress bar (default: a bar on stderr)")
+    p.add_argument("--trace", action="store_true",
+                   help="write trace.csv in --out: every truck's position each second of "
+                        "sim time")
+    p.add_argument("--no-traffic", action="store_true",
+                   help="trucks drive their routes without clearances even where the site "
+                        "has [traffic] (the --embedded dispatcher grants none)")
     add_verbose(p)
     p.set_defaults(handler=_cmd_sim)
 
@@ -118,6 +124,8 @@ def _cmd_sim(args: argparse.Namespace) -> int:
                                            "dispatcher plans with its own site's algorithm "
                                            "(add --embedded, or drop --algorithm)")
     site = load_site(args.site)
+    if args.no_traffic and site.traffic is not None:
+        site = replace(site, traffic=None)
     check_shift(args, len(site.fleet))
     try:
         keys = Keys(args.prefix, site.name)
@@ -182,7 +190,8 @@ def _shift(args: argparse.Namespace, site: Site, keys: Keys, stop: StopEvent,
             report = run_shift(site, bus, keys, trucks=args.trucks, hours=args.hours,
                                seed=args.seed, out_dir=out_dir, speedup=args.speedup,
                                progress=not args.no_progress, stop=stop,
-                               algorithm=site.planner.algorithm if args.embedded else None)
+                               algorithm=site.planner.algorithm if args.embedded else None,
+                               trace_period_s=1.0 if args.trace else None)
     except (TimeoutError, DispatcherTimeout, ValueError) as exc:  # ValueError: [shift]
         return fail(*error_of(exc)), None
     return 0, report

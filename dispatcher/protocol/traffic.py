@@ -8,7 +8,9 @@ there (``stop``), what the truck holds (single lanes, junctions) and, when it
 is stopped short, what it waits for. A truck without a current clearance for
 the route it drives stops at the end of the last one it had; a truck that
 loses the bus stops there too. Clearances only grow within a route: a
-dispatcher never takes back a granted stretch.
+dispatcher never takes back a granted stretch. A state of a driving truck on
+a route the dispatcher does not (yet) know is answered with a clearance to
+where the truck stands.
 """
 
 from __future__ import annotations
@@ -45,3 +47,8 @@ class Clearance(Message):
     stop: tuple[WorldM, WorldM, ElevationM]
     holds: tuple[ResourceName, ...] = Field(default=(), max_length=MAX_HELD)
     waiting_for: ResourceName | None = None
+    answers_seq: int | None = Field(default=None, ge=0)
+    """The ``header.seq`` of the truck's TruckState this clearance answers: every state of a
+    truck driving a leg the dispatcher knows is answered with its clearance, changed or
+    not, after the clearances that state changed for other trucks (a simulation in
+    virtual time waits for it)."""

@@ -9,17 +9,16 @@ extended and each one that changed is published on
 offline) or reports a route this dispatcher no longer has leaves the manager
 and so frees what it held. Runs on the control thread, like the task book.
 
-Caveats (first step): ``loaded_priority_s`` and tickets are on this process's
-monotonic clock, so a simulation at 20x gives loaded trucks a twentieth of the
-priority it means; a truck that reports a position beyond its clearance is
-counted (``traffic_overrun``) and kept at the clearance's end.
+Tickets (who waited first, ``loaded_priority_s``) count the reporting trucks'
+clocks: the stamp of the state that made the grant (sim time in a simulation,
+so a shift in virtual time keeps the priority it means). A truck that reports
+a position beyond its clearance is counted (``traffic`` ``overrun``) and kept at
+the clearance's end.
 """
 
 from __future__ import annotations
 
 import logging
-import time
-from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import NDArray
@@ -28,6 +27,7 @@ from dispatcher.metrics import DispatcherMetrics
 from dispatcher.protocol import Clearance, Keys, Route, TruckState, decode, encode
 from dispatcher.service.planning import Headers
 from dispatcher.site import Site
+from dispatcher.traffic import Clearance as ManagerClearance
 from dispatcher.traffic import Resource, TrafficManager, TrafficMap, TrafficRules
 from dispatcher.transport import Bus
 from planner.answer import road_graph_of
@@ -50,11 +50,10 @@ class TrafficDesk:
     """Clearances for the trucks of one dispatcher's legs; see the module docstring."""
 
     def __init__(self, site: Site, rules: TrafficRules, *, bus: Bus, keys: Keys,
-                 headers: Headers, metrics: DispatcherMetrics,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 headers: Headers, metrics: DispatcherMetrics) -> None:
         assert site.terrain.roads is not None, "a site with [traffic] has roads"
         self.bus, self.keys, self.headers, self.metrics = bus, keys, headers, metrics
-        self.clock = clock
+        self._now = 0.0  # the stamp of the latest state, in seconds
         self.manager = TrafficManager(rules)
         graph = road_graph_of(site.terrain, site.profile("loaded"))
         self.map = TrafficMap(graph, site.terrain.roads, junction_margin_m=rules.junction_margin_m)
@@ -64,12 +63,24 @@ class TrafficDesk:
 
     def on_state(self, state: TruckState, route_message: bytes | None) -> None:
         """A truck's report; ``route_message``: the encoded Route of the leg it names (None:
-        not one of this dispatcher's, or no route yet)."""
+        not one of this dispatcher's, or no route yet). A driving truck's report is
+        answered with its clearance (``answers_seq``), after those it changed."""
         tid = state.truck_id
+        self._now = max(self._now, state.header.stamp.timestamp())
         route = decode(Route, route_message) if route_message else None
-        if (state.status not in DRIVING or route is None or route.cancelled
+        if state.status not in DRIVING:
+            self.leave(tid)
+            return
+        if (route is None or route.cancelled
                 or (route.route_id, route.revision) != (state.route_id, state.revision)):
             self.leave(tid)
+            if state.route_id is not None and state.revision is not None:
+                # not (yet) a route this desk knows: stop where it stands until it is
+                self._put(Clearance(header=self.headers.next(), truck_id=tid,
+                                    route_id=state.route_id, revision=state.revision,
+                                    until_m=state.distance_m or 0.0,
+                                    stop=(state.x, state.y, state.z),
+                                    answers_seq=state.header.seq))
             return
         known = self._routes.get(tid)
         if known is None or known[:2] != (route.route_id, route.revision):
@@ -86,7 +97,7 @@ class TrafficDesk:
         except ValueError as exc:
             self.metrics.request("traffic", "overrun")
             log.warning("traffic: %s", exc)
-        self.grant()
+        self.grant(answer=(tid, state.header.seq))
 
     @staticmethod
     def _distance(state: TruckState, cum: NDArray[np.float64]) -> float:
@@ -100,18 +111,29 @@ class TrafficDesk:
             self._sent.pop(truck_id, None)
             self.grant()
 
-    def grant(self) -> None:
-        """Extend every clearance; publish those that changed."""
-        for tid, c in self.manager.grant(self.clock()).items():
-            waiting = resource_name(c.waiting_for) if c.waiting_for else None
-            if self._sent.get(tid) == (c.until_s, waiting):
+    def grant(self, answer: tuple[str, int] | None = None) -> None:
+        """Extend every clearance; publish those that changed, then (``answer``: a truck and
+        the seq of its state) that truck's, changed or not."""
+        clearances = self.manager.grant(self._now)
+        for tid, c in clearances.items():
+            if answer is not None and tid == answer[0]:
                 continue
-            route_id, revision, pts, cum = self._routes[tid]
-            stop = tuple(float(np.interp(c.until_s, cum, pts[:, k])) for k in range(3))
-            msg = Clearance(header=self.headers.next(), truck_id=tid, route_id=route_id,
+            waiting = resource_name(c.waiting_for) if c.waiting_for else None
+            if self._sent.get(tid) != (c.until_s, waiting):
+                self._publish(tid, c, None)
+        if answer is not None and answer[0] in clearances:
+            self._publish(answer[0], clearances[answer[0]], answer[1])
+
+    def _publish(self, tid: str, c: ManagerClearance, answers_seq: int | None) -> None:
+        route_id, revision, pts, cum = self._routes[tid]
+        stop = tuple(float(np.interp(c.until_s, cum, pts[:, k])) for k in range(3))
+        waiting = resource_name(c.waiting_for) if c.waiting_for else None
+        self._put(Clearance(header=self.headers.next(), truck_id=tid, route_id=route_id,
                             revision=revision, until_m=float(c.until_s),
                             stop=stop,  # type: ignore[arg-type]
                             holds=tuple(resource_name(r) for r in c.holds),
-                            waiting_for=waiting)
-            self.bus.put(self.keys.truck_clearance(tid), encode(msg))
-            self._sent[tid] = (c.until_s, waiting)
+                            waiting_for=waiting, answers_seq=answers_seq))
+        self._sent[tid] = (c.until_s, waiting)
+
+    def _put(self, msg: Clearance) -> None:
+        self.bus.put(self.keys.truck_clearance(msg.truck_id), encode(msg))

@@ -25,8 +25,9 @@ A truck's *claim* is ``[s - truck_length_m, until_s]`` of its route.
    waited, minus ``loaded_priority_s`` for a loaded truck: loaded trucks climbing
    a ramp go first); a group with a single lane goes to a truck only when no
    truck with an earlier ticket waits for that single lane, unless that truck
-   waits only for room after its group (then it would hold others up for
-   nothing). Tickets are totally ordered ``(ticket, truck_id)``; junctions go to
+   waits only for space in or after its group (its mutexes are free: it would
+   hold others up for nothing, and a ticket must never wait on a lane).
+   Tickets are totally ordered ``(ticket, truck_id)``; junctions go to
    whoever can take them, in ticket order.
 
 Why it cannot deadlock (on the networks it is made for)
@@ -35,8 +36,8 @@ A waiting truck waits for (a) the truck ahead on its lane, (b) a mutex holder,
 (c) room after a group, or (d) an earlier ticket. (b) ends by itself: a holder
 is cleared through the group to room beyond and so releases every mutex of
 it without needing any further grant (rule 3). (d) points at a truck waiting
-for (b) or (d), never (c) (rule 4), with a strictly earlier ticket: a chain of
-(d) ends in a (b). (a) and (c) point at a truck further along the route, on
+for (b) or (d), never (a) or (c) (rule 4), with a strictly earlier ticket: a
+chain of (d) ends in a (b). (a) and (c) point at a truck further along the route, on
 the next lane of a non-backtracking walk (a route turns back only in a free
 zone, where it ends). On a road network without cycles (a tree:
 spiral ramps with spurs to benches, rim roads to the crusher and dumps, as
@@ -108,8 +109,9 @@ class _Truck:
     holds: set[Resource] = field(default_factory=set)
     ticket: float | None = None
     waiting_for: tuple[Resource, ...] = ()
-    room_wait: bool = False
-    """Its group is free but the room after it is not (such a wait holds up no one else)."""
+    space_wait: bool = False
+    """Its group's mutexes are free but the space in it or after it is not (such a wait holds
+    up no one else by its ticket: rule 4)."""
     blocked_by: set[str] = field(default_factory=set)
 
 
@@ -345,9 +347,9 @@ class TrafficManager:
         blockers = self._mutex_blockers(t, mutexes)
         mine = self._order(t, now)
         blockers |= {o.truck_id for o in self._trucks.values()
-                     if o is not t and o.ticket is not None and not o.room_wait
+                     if o is not t and o.ticket is not None and not o.space_wait
                      and self._order(o, now) < mine and singles & set(o.waiting_for)}
-        t.room_wait = False
+        t.space_wait = False
         if not blockers:
             # the group's single lanes (after a truck of the same direction) and the room
             # after it must be free of other claims: the group is granted whole
@@ -357,7 +359,7 @@ class TrafficManager:
                 lo, hi = max(sp.s0, t.until), min(sp.s1, room_to)
                 if (sp.resource is None or sp.resource[0] != "junction") and (
                         self._lane_reach(t, sp, lo, hi) < hi - 1e-9):
-                    t.room_wait = sp.s0 >= group_end - 1e-9
+                    t.space_wait = True
                     blockers = set(t.blocked_by)
                     break
         if blockers:

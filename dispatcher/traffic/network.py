@@ -11,20 +11,24 @@ metres along it, 3-D, as the trucks measure it) that uses one resource:
 ``("single", segment_id)``
     a single-lane segment, whichever way (the span's ``direction`` says which);
 ``("junction", node)``
-    the area within :attr:`TrafficMap.junction_radius` of a junction node;
+    the area within :attr:`TrafficMap.junction_radius` of a junction node, and
+    where the corridors of its roads overlap next to it (a shallow merge runs
+    long), widened by the margin (:attr:`TrafficMap.junction_area`);
 ``None``
     anything else: a free zone (loading areas, dumps, the park: the fleet's
     station queues manage them), or off-road ground.
 
 A polyline step belongs to the resource under its midpoint: inside a free zone
-first, then within a junction's radius, then on the nearest centreline within
-half the road's width plus :data:`ON_ROAD_SLACK_M` (a drivable polyline cuts
-corners inside the road's width). Caveat: a route that runs along a road for
-less than a step is not seen on it.
+first, then within a junction's radius, then on the segment of the step before
+while within its half width plus :data:`ON_ROAD_SLACK_M` (a drivable polyline
+cuts corners inside the road's width; a road close beside another keeps its
+trucks), else on the nearest centreline within that distance. Caveat: a route
+that runs along a road for less than a step is not seen on it.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -35,7 +39,7 @@ import numpy as np
 import shapely
 from numpy.typing import NDArray
 
-from planner.roads import RoadLayer
+from planner.roads import RoadLayer, road_polygon
 
 __all__ = ["ON_ROAD_SLACK_M", "Resource", "Span", "TrafficMap"]
 
@@ -114,19 +118,40 @@ class TrafficMap:
         self.junction_radius: dict[Any, float] = {
             n: max(widths[r] for r in graph.nodes[n]["roads"]) / 2.0 + junction_margin_m
             for n in self.junctions}
+        corridors = {r.name: road_polygon(r) for r in layer.roads}
+        self.junction_area: dict[Any, shapely.Geometry] = {}
+        for n, (jx, jy) in self.junctions.items():
+            circle = shapely.Point(jx, jy).buffer(self.junction_radius[n])
+            roads = graph.nodes[n]["roads"]
+            overlaps = [corridors[a].intersection(corridors[b])
+                        for a, b in itertools.combinations(roads, 2)]
+            # where the roads' corridors overlap next to the node (a shallow merge runs
+            # long): one truck at a time there too
+            near = [g for o in overlaps for g in getattr(o, "geoms", [o])
+                    if not g.is_empty and g.intersects(circle)]
+            self.junction_area[n] = shapely.union_all(
+                [circle, *(g.buffer(junction_margin_m) for g in near)])
         self._zones = [shapely.Polygon(z.polygon) for z in layer.zones]
         self._zone_union = shapely.union_all(self._zones) if self._zones else None
 
     def lanes(self, segment_id: str) -> int:
         return self.segments[segment_id].lanes
 
-    def _label(self, x: float, y: float) -> tuple[Resource | None, str | None]:
+    def _label(self, x: float, y: float, keep: str | None = None
+               ) -> tuple[Resource | None, str | None]:
+        """A point's zone (None, None), junction (resource, None) or segment (None, id); a
+        route on segment ``keep`` stays on it while it is within its width (so a road
+        running close beside another does not steal a few steps of it)."""
         pt = shapely.Point(x, y)
         if self._zone_union is not None and self._zone_union.covers(pt):
             return None, None
-        for n, (jx, jy) in self.junctions.items():
-            if math.hypot(x - jx, y - jy) <= self.junction_radius[n]:
+        for n, area in self.junction_area.items():
+            if area.covers(pt):
                 return ("junction", n), None
+        if keep is not None:
+            seg = self.segments[keep]
+            if seg.line.distance(pt) <= seg.half_width + ON_ROAD_SLACK_M:
+                return None, keep
         best, best_d = None, math.inf
         for k in self._tree.query(pt, predicate="dwithin",
                                   distance=max(s.half_width for s in self.segments.values())
@@ -151,9 +176,11 @@ class TrafficMap:
         step = np.linalg.norm(np.diff(p, axis=0), axis=1)
         s = np.concatenate([[0.0], np.cumsum(step)])
         spans: list[Span] = []
+        sid_before: str | None = None
         for k in range(len(p) - 1):
             mx, my = (p[k, 0] + p[k + 1, 0]) / 2.0, (p[k, 1] + p[k + 1, 1]) / 2.0
-            res, sid = self._label(mx, my)
+            res, sid = self._label(mx, my, keep=sid_before)
+            sid_before = sid if res is None else None
             a0 = a1 = 0.0
             direction = 0
             if sid is not None:
