@@ -9,7 +9,9 @@ on the model.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import itertools
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any, Literal
 
@@ -18,11 +20,40 @@ import numpy as np
 __all__ = ["TRACE_COLUMNS", "DumpRecord", "PathUse", "ServiceRecord", "SimResult", "TraceRow",
            "TripRecord"]
 
-TraceRow = tuple[float, str, float, float, float, float, str, str, float | None]
+TraceRow = tuple[float, str, float, float, float, float, str, str, float | None, str, str, int]
 """One truck at one instant: the columns of :data:`TRACE_COLUMNS`."""
 TRACE_COLUMNS = ("t_s", "truck_id", "x", "y", "z", "speed_mps", "status", "route_id",
-                 "distance_m")
-"""The columns of ``trace.csv`` (``distance_m``: along the route, with traffic only)."""
+                 "distance_m", "segment_id", "lane", "direction")
+"""The columns of ``trace.csv``. With traffic, from the truck's clearance: ``distance_m``
+along the route, the road ``segment_id`` it is on (empty off the roads and in a
+junction), ``lane`` (``+`` or ``-``: the lane of a two-lane segment driven along or
+against the road's points, ``single``: a single-lane segment, ``junction``, or empty)
+and ``direction`` (+1, -1; 0 in a junction or off the roads)."""
+
+
+def _trace_kpis(trace: Sequence[TraceRow]) -> dict[str, Any]:
+    """From a trace (rows in time order): ``min_gap_m``, the smallest distance between two
+    trucks on one lane of one segment heading the same way (None: never two), and
+    ``opposing_single_lane``, the samples at which trucks heading opposite ways were on one
+    single-lane segment."""
+    min_gap: float | None = None
+    opposing = 0
+    for _, rows in itertools.groupby(trace, key=lambda r: r[0]):
+        lanes: dict[tuple[str, str, int], list[tuple[float, float]]] = {}
+        singles: dict[str, set[int]] = {}
+        for row in rows:
+            segment, lane, direction = row[9], row[10], row[11]
+            if not segment or row[6] not in ("to_origin", "hauling"):
+                continue
+            lanes.setdefault((segment, lane, direction), []).append((row[2], row[3]))
+            if lane == "single":
+                singles.setdefault(segment, set()).add(direction)
+        opposing += sum(1 for d in singles.values() if len(d) > 1)
+        for points in lanes.values():
+            for a, b in itertools.combinations(points, 2):
+                gap = math.dist(a, b)
+                min_gap = gap if min_gap is None else min(min_gap, gap)
+    return {"min_gap_m": min_gap, "opposing_single_lane": opposing}
 
 
 @dataclass(frozen=True)
@@ -163,16 +194,22 @@ class SimResult:
         return out
 
     def traffic_report(self) -> dict[str, Any]:
-        """``clearance_wait_s`` per truck and in all, and ``eta_error_pct`` per leg as a
+        """``clearance_wait_s`` per truck and in all, ``eta_error_pct`` per leg as a
         distribution: ``(travel - planned ETA) / planned ETA``, p50, p95 and max (legs
-        re-planned on the way left out: their ETA was of another route)."""
+        re-planned on the way left out: their ETA was of another route), and from the
+        trace (None without one) ``min_gap_m`` and ``opposing_single_lane``."""
         errs = [100.0 * (t.travel_time_s - t.planned_eta_s) / t.planned_eta_s
                 for t in self.trips if t.replans == 0 and t.planned_eta_s > 0]
         dist = ({"p50": float(np.percentile(errs, 50)), "p95": float(np.percentile(errs, 95)),
                  "max": float(max(errs)), "legs": len(errs)} if errs else None)
         waits = {k: float(v) for k, v in sorted(self.clearance_wait_s.items())}
-        return {"clearance_wait_s": waits, "clearance_wait_s_total": float(sum(waits.values())),
-                "eta_error_pct": dist}
+        out: dict[str, Any] = {"clearance_wait_s": waits,
+                               "clearance_wait_s_total": float(sum(waits.values())),
+                               "eta_error_pct": dist, "min_gap_m": None,
+                               "opposing_single_lane": None}
+        if self.trace:
+            out.update(_trace_kpis(self.trace))
+        return out
 
     def route_report(self) -> dict[str, Any]:
         """What the routes driven said of themselves: :func:`fleet_sim.kpi.route_stats`.

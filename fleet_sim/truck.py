@@ -43,7 +43,15 @@ from typing import Any, Protocol
 import numpy as np
 import simpy
 
-from dispatcher.protocol import Clearance, Header, Route, TripReport, TruckState, TruckStatus
+from dispatcher.protocol import (
+    Clearance,
+    Header,
+    Route,
+    RouteSpan,
+    TripReport,
+    TruckState,
+    TruckStatus,
+)
 from fleet_sim.config import Feed, TruckSpec
 from fleet_sim.kinematics import LegTimes, leg_times
 from fleet_sim.link import DispatchLink
@@ -189,7 +197,8 @@ class Fleet:
             for truck in self.trucks.values():
                 (x, y, z), speed, _, distance = truck.where()
                 self.trace.append((now, truck.id, x, y, z, speed, truck.status,
-                                   truck.route.route_id if truck.route else "", distance))
+                                   truck.route.route_id if truck.route else "", distance,
+                                   *truck.on_road(distance)))
             yield self.env.timeout(period_s)
 
     def path_used(self, waypoints: Waypoints, loaded: bool) -> None:
@@ -233,6 +242,7 @@ class Truck:
         self.held_at: float | None = None  # leg seconds where it stands (traffic), None: moving
         self.offset_m = 0.0  # metres of the leg before the route's first waypoint (a connector)
         self.cleared: dict[tuple[str, int], float] = {}  # (route, revision) -> until_m
+        self.spans: tuple[RouteSpan, ...] = ()  # of the latest clearance
         self.answer_seq: int | None = None  # the report a clearance must answer
         self.more: simpy.Event | None = None  # fires when the clearance grows
         self.waited_s = 0.0  # sim seconds stood at the end of a clearance
@@ -294,6 +304,8 @@ class Truck:
         grew = c.until_m > self.cleared.get(key, -1.0)
         if grew:
             self.cleared[key] = c.until_m
+        if c.spans:
+            self.spans = c.spans
         if c.answers_seq is not None and c.answers_seq == self.answer_seq:
             self.answer_seq = None
             self.fleet.awaiting_clearance.discard(self.id)
@@ -338,6 +350,22 @@ class Truck:
             route_id=self.route.route_id if self.route else None,
             revision=self.route.revision if self.route else None, progress=progress,
             distance_m=distance)
+
+    def on_road(self, distance: float | None) -> tuple[str, str, int]:
+        """``(segment_id, lane, direction)`` at ``distance`` along the route, from the latest
+        clearance's spans (see :data:`~fleet_sim.records.TRACE_COLUMNS`); empty: unknown."""
+        if distance is None or self.route is None:
+            return "", "", 0
+        for sp in self.spans:
+            if sp.from_m <= distance <= sp.to_m and sp.resource is not None:
+                kind, _, rest = sp.resource.partition(":")
+                if kind == "lane":
+                    segment, _, lane = rest.rpartition(":")
+                    return segment, lane, sp.direction
+                if kind == "single":
+                    return rest, "single", sp.direction
+                return "", "junction", 0
+        return "", "", 0
 
     def _leg_t(self) -> float:
         """Seconds into the leg's timing (frozen while the truck stands at a clearance)."""

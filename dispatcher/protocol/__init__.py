@@ -37,7 +37,7 @@ from dispatcher.protocol.operator import (
     TruckInfo,
     TruckList,
 )
-from dispatcher.protocol.traffic import Clearance
+from dispatcher.protocol.traffic import Clearance, RouteSpan
 
 __all__ = [
     "ALGORITHMS",
@@ -55,6 +55,7 @@ __all__ = [
     "Region",
     "Route",
     "RouteRequest",
+    "RouteSpan",
     "TaskCancel",
     "TaskList",
     "TaskQuery",

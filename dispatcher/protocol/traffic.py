@@ -15,7 +15,9 @@ where the truck stands.
 
 from __future__ import annotations
 
-from pydantic import Field
+from typing import Literal
+
+from pydantic import BaseModel, Field
 
 from dispatcher.protocol.messages import (
     ElevationM,
@@ -27,13 +29,24 @@ from dispatcher.protocol.messages import (
     WorldM,
 )
 
-__all__ = ["MAX_HELD", "Clearance"]
+__all__ = ["MAX_HELD", "Clearance", "RouteSpan"]
 
 MAX_HELD = 64
 """Resources one clearance names, at most."""
 
 ResourceName = str
 """``junction:{node}``, ``single:{segment_id}`` or ``lane:{segment_id}:{+|-}``."""
+
+
+class RouteSpan(BaseModel):
+    """A stretch ``[from_m, to_m]`` of a route on one resource (None: a free zone or
+    off-road), driven ``direction`` (+1: the way the road's points run, -1: against, 0:
+    a junction or none)."""
+
+    from_m: LengthM
+    to_m: LengthM
+    resource: ResourceName | None = None
+    direction: Literal[-1, 0, 1] = 0
 
 
 class Clearance(Message):
@@ -47,6 +60,9 @@ class Clearance(Message):
     stop: tuple[WorldM, WorldM, ElevationM]
     holds: tuple[ResourceName, ...] = Field(default=(), max_length=MAX_HELD)
     waiting_for: ResourceName | None = None
+    spans: tuple[RouteSpan, ...] = Field(default=(), max_length=MAX_HELD)
+    """What the route uses from the truck's rear to ``until_m`` (so a truck, and a trace of
+    it, knows which segment, lane and direction it is on)."""
     answers_seq: int | None = Field(default=None, ge=0)
     """The ``header.seq`` of the truck's TruckState this clearance answers: every state of a
     truck driving a leg the dispatcher knows is answered with its clearance, changed or

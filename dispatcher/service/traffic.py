@@ -24,7 +24,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from dispatcher.metrics import DispatcherMetrics
-from dispatcher.protocol import Clearance, Keys, Route, TruckState, decode, encode
+from dispatcher.protocol import Clearance, Keys, Route, RouteSpan, TruckState, decode, encode
+from dispatcher.protocol.traffic import MAX_HELD
 from dispatcher.service.planning import Headers
 from dispatcher.site import Site
 from dispatcher.traffic import Clearance as ManagerClearance
@@ -128,11 +129,17 @@ class TrafficDesk:
         route_id, revision, pts, cum = self._routes[tid]
         stop = tuple(float(np.interp(c.until_s, cum, pts[:, k])) for k in range(3))
         waiting = resource_name(c.waiting_for) if c.waiting_for else None
+        rear = self.manager.position(tid) - self.manager.rules.truck_length_m
+        spans = tuple(RouteSpan(from_m=max(0.0, sp.s0), to_m=sp.s1,
+                                resource=resource_name(sp.resource) if sp.resource else None,
+                                direction=sp.direction)  # type: ignore[arg-type]
+                      for sp in self.manager.spans(tid)
+                      if sp.s1 >= rear and sp.s0 <= c.until_s)[:MAX_HELD]
         self._put(Clearance(header=self.headers.next(), truck_id=tid, route_id=route_id,
                             revision=revision, until_m=float(c.until_s),
                             stop=stop,  # type: ignore[arg-type]
                             holds=tuple(resource_name(r) for r in c.holds),
-                            waiting_for=waiting, answers_seq=answers_seq))
+                            waiting_for=waiting, spans=spans, answers_seq=answers_seq))
         self._sent[tid] = (c.until_s, waiting)
 
     def _put(self, msg: Clearance) -> None:

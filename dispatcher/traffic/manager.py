@@ -187,6 +187,14 @@ class TrafficManager:
     def trucks(self) -> Iterable[str]:
         return self._trucks.keys()
 
+    def position(self, truck_id: str) -> float:
+        """How far along its route the truck is (what it last reported), metres."""
+        return self._trucks[truck_id].s
+
+    def spans(self, truck_id: str) -> Sequence[Span]:
+        """The spans of the truck's route."""
+        return self._trucks[truck_id].spans
+
     def deadlocked(self) -> list[str]:
         """Trucks on a cycle of waits, in order; empty when there is none.
 

@@ -29,6 +29,7 @@ from dispatcher.transport.zenoh_bus import ZenohBus, client_config
 
 START_S = 90.0  # first start compiles or loads the planner kernels
 WAIT_S = 20.0
+STOP_S = 60.0  # the whole demo (router, dispatcher, fleet, dashboard) winding down, busy
 
 
 def test_demo_runs_router_dispatcher_fleet_and_dashboard_until_sigint(
@@ -82,7 +83,7 @@ def test_demo_runs_router_dispatcher_fleet_and_dashboard_until_sigint(
         placed = {t["truck_id"] for t in state["trucks"] if t["x"] is not None}
         assert placed == {t.truck_id for t in builtin_site("demo").fleet}, state["trucks"]
     finally:
-        rc = demo.stop(sig=signal.SIGINT)
+        rc = demo.stop(timeout=STOP_S, sig=signal.SIGINT)
     assert rc == 0, (demo.lines, demo.stderr())
     assert demo.wait_line("stopped", 5.0) is not None, demo.lines
     report = json.loads((out / "report.json").read_text())
@@ -144,7 +145,7 @@ def test_secure_demo_runs_over_mtls_with_access_control_and_a_login(
                                                        builtin_site("demo").fleet}
             assert any(t.get("task_id") for t in trucks)  # the fleet works, under the ACL
     finally:
-        rc = demo.stop(sig=signal.SIGINT)  # type: ignore[attr-defined]
+        rc = demo.stop(timeout=STOP_S, sig=signal.SIGINT)  # type: ignore[attr-defined]
     log = (tmp_path / "demo.stderr").read_text()
     assert rc == 0, log
     assert password.group(1) not in log  # printed once, on stdout; never logged

@@ -149,7 +149,7 @@ def check_trace(res: SimResult) -> int:
     on_roads = 0
     for t_s, rows in itertools.groupby(res.trace, key=lambda r: r[0]):
         here = []
-        for _, truck, x, y, _z, _speed, status, route, _d in rows:
+        for _, truck, x, y, _z, _speed, status, route, *_ in rows:
             if status not in DRIVING:
                 continue
             at = road_at(x, y, junctions)
@@ -190,6 +190,11 @@ def test_the_stress_site_keeps_every_rule_and_every_truck_moves(seed: int) -> No
         if trip.replans == 0:
             assert trip.travel_time_s >= trip.planned_eta_s * (1 - 1e-9), trip
     report = res.report()["traffic"]
+    # the report's own reading of the trace (segments from the clearances) agrees
+    assert report["opposing_single_lane"] == 0
+    assert report["min_gap_m"] is not None and report["min_gap_m"] >= RULES.following_m - 1.0
+    single = {r[9] for r in res.trace if r[10] == "single"}
+    assert single and all(s.startswith("ramp:") for s in single)  # the ramp, one lane
     assert set(report["clearance_wait_s"]) == set(res.truck_ids)
     assert report["clearance_wait_s_total"] > 0  # one lane both ways: somebody waited
     assert report["eta_error_pct"]["max"] >= report["eta_error_pct"]["p50"] >= 0.0
