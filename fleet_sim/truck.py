@@ -435,8 +435,9 @@ class Truck:
     def _stop(self, task_id: str) -> None:
         """Stop where it is, off the task (a load stays on)."""
         if self.drive is not None:
-            self.pos, _, _ = self.drive.sample(self.env.now - self.drive_t0)
-        self.route, self.drive, self.task_id = None, None, None
+            self.pos, _, _ = self.drive.sample(self._leg_t())
+        self.route, self.drive, self.task_id, self.held_at = None, None, None, None
+        self._end_wait()
         self.fleet.cancelled.append((self.id, task_id, float(self.env.now)))
         self.set_status("idle")
 
@@ -502,13 +503,17 @@ class Truck:
                 yield self.more
                 self.more = None
                 continue
-            if self._stood_since is not None:
-                self.waited_s += float(env.now) - self._stood_since
-                self._stood_since = None
+            self._end_wait()
             if self.held_at is not None:  # set off again from where it stood
                 self.drive_t0, self.held_at = env.now - self.held_at, None
             yield env.timeout(max(0.0, lt.time_at(target) - t))
             self._report()
+
+    def _end_wait(self) -> None:
+        """A wait at the end of a clearance is over (it sets off, or its task was cancelled)."""
+        if self._stood_since is not None:
+            self.waited_s += float(self.env.now) - self._stood_since
+            self._stood_since = None
 
     def _station(self, feed: Feed | None, kind: Kind) -> Station:
         stations = self.fleet.stations
@@ -554,7 +559,6 @@ class Truck:
             except simpy.Interrupt as intr:
                 assert isinstance(intr.cause, Route)  # only on_route interrupts a truck
                 if intr.cause.cancelled:
-                    self.held_at = None
                     raise  # the cycle stops (Truck._run), the truck where it is now
                 self.pos, _, driven = lt.sample(self._leg_t())
                 length += driven
