@@ -201,7 +201,7 @@ class Simulation:
             shovels=tuple(dict.fromkeys(f.shovel for f in self.plan.feeds)),
             paths=fleet.paths(), traffic=fleet.traffic,
             clearance_wait_s={t.id: t.waited_s for t in fleet.trucks.values()},
-            trace=tuple(fleet.trace))
+            trace=tuple(fleet.trace), deadlocks=len(fleet.deadlocks))
 
     def _drain(self) -> None:
         while True:

@@ -180,6 +180,8 @@ class SimResult:
     """Per truck, sim seconds it stood at the end of a clearance (traffic)."""
     trace: tuple[TraceRow, ...] = ()
     """With a trace period: every truck's position at each sample (``trace.csv``)."""
+    deadlocks: int = 0
+    """Distinct cycles of waits the dispatcher's clearances reported (traffic)."""
 
     def report(self) -> dict[str, Any]:
         """Per-truck, per-shovel and fleet KPIs (plain JSON): :func:`fleet_sim.kpi.report`,
@@ -194,7 +196,8 @@ class SimResult:
         return out
 
     def traffic_report(self) -> dict[str, Any]:
-        """``clearance_wait_s`` per truck and in all, ``eta_error_pct`` per leg as a
+        """``clearance_wait_s`` per truck and in all, ``deadlocks`` (distinct cycles of
+        waits the dispatcher reported), ``eta_error_pct`` per leg as a
         distribution: ``(travel - planned ETA) / planned ETA``, p50, p95 and max (legs
         re-planned on the way left out: their ETA was of another route), and from the
         trace (None without one) ``min_gap_m`` and ``opposing_single_lane``."""
@@ -205,7 +208,8 @@ class SimResult:
         waits = {k: float(v) for k, v in sorted(self.clearance_wait_s.items())}
         out: dict[str, Any] = {"clearance_wait_s": waits,
                                "clearance_wait_s_total": float(sum(waits.values())),
-                               "eta_error_pct": dist, "min_gap_m": None,
+                               "eta_error_pct": dist, "deadlocks": self.deadlocks,
+                               "min_gap_m": None,
                                "opposing_single_lane": None}
         if self.trace:
             out.update(_trace_kpis(self.trace))

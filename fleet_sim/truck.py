@@ -137,6 +137,7 @@ class Fleet:
         self.traffic = traffic  # trucks drive only as far as their clearances
         self.awaiting_clearance: set[str] = set()  # trucks whose report is not answered yet
         self.trace: list[TraceRow] = []  # with a trace period: positions over time
+        self.deadlocks: set[frozenset[str]] = set()  # cycles of waits the dispatcher saw
 
     def add(self, spec: TruckSpec, desk: TaskDesk) -> Truck:
         """Make the truck of ``spec`` (its process starts at once) working for ``desk``."""
@@ -306,6 +307,8 @@ class Truck:
             self.cleared[key] = c.until_m
         if c.spans:
             self.spans = c.spans
+        if c.deadlock:
+            self.fleet.deadlocks.add(frozenset(c.deadlock))
         if c.answers_seq is not None and c.answers_seq == self.answer_seq:
             self.answer_seq = None
             self.fleet.awaiting_clearance.discard(self.id)

@@ -63,6 +63,9 @@ class Clearance(Message):
     spans: tuple[RouteSpan, ...] = Field(default=(), max_length=MAX_HELD)
     """What the route uses from the truck's rear to ``until_m`` (so a truck, and a trace of
     it, knows which segment, lane and direction it is on)."""
+    deadlock: tuple[Id, ...] = Field(default=(), max_length=MAX_HELD)
+    """The trucks of a cycle of waits this truck is on, when the dispatcher sees one (a
+    deadlock the rules did not prevent: a road network with a cycle); empty: none."""
     answers_seq: int | None = Field(default=None, ge=0)
     """The ``header.seq`` of the truck's TruckState this clearance answers: every state of a
     truck driving a leg the dispatcher knows is answered with its clearance, changed or

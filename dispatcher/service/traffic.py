@@ -55,6 +55,7 @@ class TrafficDesk:
         assert site.terrain.roads is not None, "a site with [traffic] has roads"
         self.bus, self.keys, self.headers, self.metrics = bus, keys, headers, metrics
         self._now = 0.0  # the stamp of the latest state, in seconds
+        self._deadlock: frozenset[str] = frozenset()  # the cycle of waits last seen
         self.manager = TrafficManager(rules)
         graph = road_graph_of(site.terrain, site.profile("loaded"))
         self.map = TrafficMap(graph, site.terrain.roads, junction_margin_m=rules.junction_margin_m)
@@ -116,16 +117,23 @@ class TrafficDesk:
         """Extend every clearance; publish those that changed, then (``answer``: a truck and
         the seq of its state) that truck's, changed or not."""
         clearances = self.manager.grant(self._now)
+        cycle = tuple(self.manager.deadlocked())
+        if cycle and frozenset(cycle) != self._deadlock:
+            self.metrics.request("traffic", "deadlock")
+            log.error("traffic: a cycle of waits: %s", " -> ".join(cycle))
+        self._deadlock = frozenset(cycle)
         for tid, c in clearances.items():
             if answer is not None and tid == answer[0]:
                 continue
             waiting = resource_name(c.waiting_for) if c.waiting_for else None
-            if self._sent.get(tid) != (c.until_s, waiting):
-                self._publish(tid, c, None)
+            if self._sent.get(tid) != (c.until_s, waiting) or (cycle and tid in cycle):
+                self._publish(tid, c, None, cycle if tid in cycle else ())
         if answer is not None and answer[0] in clearances:
-            self._publish(answer[0], clearances[answer[0]], answer[1])
+            self._publish(answer[0], clearances[answer[0]], answer[1],
+                          cycle if answer[0] in cycle else ())
 
-    def _publish(self, tid: str, c: ManagerClearance, answers_seq: int | None) -> None:
+    def _publish(self, tid: str, c: ManagerClearance, answers_seq: int | None,
+                 deadlock: tuple[str, ...] = ()) -> None:
         route_id, revision, pts, cum = self._routes[tid]
         stop = tuple(float(np.interp(c.until_s, cum, pts[:, k])) for k in range(3))
         waiting = resource_name(c.waiting_for) if c.waiting_for else None
@@ -139,7 +147,8 @@ class TrafficDesk:
                             revision=revision, until_m=float(c.until_s),
                             stop=stop,  # type: ignore[arg-type]
                             holds=tuple(resource_name(r) for r in c.holds),
-                            waiting_for=waiting, spans=spans, answers_seq=answers_seq))
+                            waiting_for=waiting, spans=spans, deadlock=deadlock,
+                            answers_seq=answers_seq))
         self._sent[tid] = (c.until_s, waiting)
 
     def _put(self, msg: Clearance) -> None:

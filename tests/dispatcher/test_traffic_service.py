@@ -30,7 +30,7 @@ from dispatcher.protocol import (
 )
 from dispatcher.server import in_process
 from dispatcher.site import Site, builtin_site
-from dispatcher.traffic import TrafficMap, TrafficRules
+from dispatcher.traffic import TrafficManager, TrafficMap, TrafficRules
 from fleet_sim.link import BusLink, Incoming, RouteIn
 from fleet_sim.model import EPOCH
 from planner.answer import road_graph_of
@@ -116,3 +116,15 @@ def test_a_follower_is_cleared_to_the_following_distance_behind_the_leader(
     # the leader reaches its station and leaves the road: the follower may go on
     link.publish_state(state("truck-1", r1, lead, seq=12, status="queued"))
     clearances.wait("truck-2", lambda c: c.until_m > lead, "once the leader left the road")
+
+
+def test_a_cycle_of_waits_is_said_on_the_clearances_of_its_trucks(
+        shift: tuple[BusLink, Clearances, dict[str, Route]],
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where the manager finds a cycle of waits (it cannot on the demo's tree of roads: the
+    finding is forced here), the clearances of the trucks on it name the cycle."""
+    link, clearances, routes = shift
+    monkeypatch.setattr(TrafficManager, "deadlocked", lambda self: ["truck-1", "truck-2"])
+    link.publish_state(state("truck-1", routes["truck-1"], 0.0, seq=20))
+    c = clearances.wait("truck-1", lambda c: bool(c.deadlock), "naming the cycle")
+    assert c.deadlock == ("truck-1", "truck-2")

@@ -191,7 +191,7 @@ def test_the_stress_site_keeps_every_rule_and_every_truck_moves(seed: int) -> No
             assert trip.travel_time_s >= trip.planned_eta_s * (1 - 1e-9), trip
     report = res.report()["traffic"]
     # the report's own reading of the trace (segments from the clearances) agrees
-    assert report["opposing_single_lane"] == 0
+    assert report["opposing_single_lane"] == 0 and report["deadlocks"] == 0
     assert report["min_gap_m"] is not None and report["min_gap_m"] >= RULES.following_m - 1.0
     single = {r[9] for r in res.trace if r[10] == "single"}
     assert single and all(s.startswith("ramp:") for s in single)  # the ramp, one lane
