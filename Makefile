@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 # an editable install is being made, on every install (the filter matches that text only)
 QUIET_EDITABLE := PYTHONWARNINGS='ignore:Editable installation'
 
-.PHONY: demo demo-secure test lint bench bench-dispatcher bench-sim bench-memory bench-reliability paper clean
+.PHONY: demo demo-secure test lint bench bench-dispatcher bench-sim bench-traffic bench-memory bench-reliability paper clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -40,6 +40,9 @@ bench-dispatcher: $(STAMP)
 
 bench-sim: $(STAMP)
 	$(BIN)/python -m bench.sim
+
+bench-traffic: $(STAMP)
+	$(BIN)/python -m bench.traffic
 
 bench-memory: $(STAMP)
 	$(BIN)/python -m bench.memory

@@ -359,8 +359,8 @@ class Truck:
         clearance's spans (see :data:`~fleet_sim.records.TRACE_COLUMNS`); empty: unknown."""
         if distance is None or self.route is None:
             return "", "", 0
-        for sp in self.spans:
-            if sp.from_m <= distance <= sp.to_m and sp.resource is not None:
+        for sp in self.spans:  # a truck at a span's start is still on the one before
+            if sp.from_m < distance <= sp.to_m and sp.resource is not None:
                 kind, _, rest = sp.resource.partition(":")
                 if kind == "lane":
                     segment, _, lane = rest.rpartition(":")

@@ -280,8 +280,8 @@ class TrafficManager:
                 continue
             lo, hi = o.s - o.length, o.until
             for span in o.spans:
-                if _lane_key(span) != lane or span.s1 < lo or span.s0 > hi:
-                    continue
+                if _lane_key(span) != lane or span.s1 <= lo or span.s0 >= hi:
+                    continue  # not on this lane, or only touching it (standing at its entry)
                 out.append((span.along(max(lo, span.s0)), span.along(min(hi, span.s1)),
                             o.truck_id))
         return out
