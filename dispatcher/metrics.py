@@ -222,6 +222,7 @@ class DispatcherMetrics:
         self._n_errors: dict[str, int] = {}
         self._n_hits = self._n_misses = self._n_nodes = self._n_published = 0
         self._queue_depth = self._trucks_alive = self._tasks_active = 0
+        self._dispatchers_alive = 1
         self._n_methods: dict[str, int] = {}
         self._field_counts = (0, 0, 0, 0)  # ready, pending, skipped, bytes
         self._route_ok: Any = None  # the requests{kind="route",outcome="ok"} child, once used
@@ -307,6 +308,11 @@ class DispatcherMetrics:
             self._queue_depth = max(0, int(n))
             self._queue.set(self._queue_depth)
 
+    def set_dispatchers_alive(self, n: int) -> None:
+        """Dispatchers seen alive, this one included (on the Metrics message only)."""
+        with self._lock:
+            self._dispatchers_alive = max(1, int(n))
+
     def set_trucks_alive(self, n: int) -> None:
         with self._lock:
             self._trucks_alive = max(0, int(n))
@@ -349,7 +355,8 @@ class DispatcherMetrics:
                 routes_published=self._n_published, trucks_alive=self._trucks_alive,
                 tasks_active=self._tasks_active, plans=dict(self._n_methods),
                 gap_pct=self._gap_window.percentiles(), fields_ready=self._field_counts[0],
-                fields_pending=self._field_counts[1], field_mb=self._field_counts[3] / 1e6)
+                fields_pending=self._field_counts[1], field_mb=self._field_counts[3] / 1e6,
+                dispatchers_alive=self._dispatchers_alive)
 
     def text(self) -> bytes:
         """The registry in Prometheus text exposition format."""

@@ -477,6 +477,9 @@ class Metrics(Message):
     fields_ready: int = Field(default=0, ge=0)
     fields_pending: int = Field(default=0, ge=0)
     field_mb: NonNegative = 0.0
+    dispatchers_alive: int = Field(default=1, ge=1)
+    """Dispatchers whose liveliness tokens this one sees, itself included (so whether it
+    shares the trucks with the others yet)."""
 
 
 M = TypeVar("M", bound=BaseModel)

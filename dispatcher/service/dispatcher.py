@@ -389,6 +389,7 @@ class Dispatcher:
         self.metrics.set_queue_depth(self.pool.in_flight())
         self.metrics.set_trucks_alive(self.book.trucks_alive())
         self.metrics.set_tasks_active(self.book.tasks_active())
+        self.metrics.set_dispatchers_alive(self.book.peers.alive_count)
         if self.pool.fields is not None:
             f = self.pool.fields.status()
             self.metrics.set_fields(f.ready, f.pending, f.skipped, f.nbytes)

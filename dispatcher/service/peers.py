@@ -55,6 +55,11 @@ class Peers:
         holders = self.holders if self.leased else None
         return task_owner(key_id, task_truck, self.fleet, self.members, holders) == self.me
 
+    @property
+    def alive_count(self) -> int:
+        """Dispatchers seen alive, this one included (any thread)."""
+        return len(self._answering)
+
     def answers_request(self, key: bytes) -> bool:
         """Whether this dispatcher answers the route request with this key (its request
         id, or its bytes when it has none): ``crc32(key) % n`` of the sorted alive ids.

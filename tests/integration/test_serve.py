@@ -703,6 +703,12 @@ def test_two_dispatchers_split_tasks_and_publish_each_route_once(
             alive.wait_for(lambda it: all((KEYS.alive_dispatcher(d), True) in it for d in ids),
                            what="both dispatchers alive")
             settle(bus, probe="test/settle/two")
+            # each dispatcher sees the other's token (the test's session seeing both is not
+            # enough: a token reaches each dispatcher in its own time) before tasks come
+            metrics.wait_for(lambda it: {m.dispatcher_id for m in (decode(Metrics, p)
+                                                                   for _, p in it)
+                                         if m.dispatchers_alive == len(ids)} == set(ids),
+                             what="each dispatcher seeing the other")
 
             tasks = {f"split-{i}": f"truck-{i}" for i in range(1, 13)}
             # a task naming a truck is handled by the truck's owner
