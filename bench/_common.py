@@ -163,6 +163,17 @@ def section_main(argv: Sequence[str] | None, name: str, doc: str | None, *,
     return write_results(res, args.out, name, write_report)
 
 
+def write_section_report(res: dict[str, Any], path: Path, title: str,
+                         section: Sequence[str]) -> None:
+    """A standalone section's report: the title, the command and load, the environment,
+    then ``section``'s lines."""
+    head = [f"# {title}", "",
+            f"`{res['settings']['command']}`, {res['env'].get('date_utc', '')} UTC, on a "
+            f"shared 2-core machine (load average {res['env'].get('loadavg_at_start')} at the "
+            f"start, {res['settings']['loadavg_at_end']} at the end).", ""]
+    path.write_text("\n".join([*head, *environment_section(res["env"]), "", *section]) + "\n")
+
+
 def median(values: Iterable[float]) -> float:
     vals = list(values)
     return statistics.median(vals) if vals else math.nan

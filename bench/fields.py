@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from bench import _common
-from bench._common import environment_section, fmt, fmt_ms, md_table, median, time_calls
+from bench._common import fmt, fmt_ms, md_table, median, time_calls
 from dispatcher.protocol.route_body import planned_part
 from dispatcher.site import builtin_site
 from planner import PlanOptions, Terrain, VehicleProfile, move_graph, plan
@@ -327,12 +327,7 @@ def section(res: dict[str, Any]) -> list[str]:
 
 
 def write_report(res: dict[str, Any], path: Path) -> None:
-    head = ["# Distance-field benchmark", "",
-            f"`{res['settings']['command']}`, {res['env'].get('date_utc', '')} UTC, on a "
-            f"shared 2-core machine (load average {res['env'].get('loadavg_at_start')} at the "
-            f"start, {res['settings']['loadavg_at_end']} at the end).", ""]
-    path.write_text("\n".join([*head, *environment_section(res["env"]), "",
-                               *section(res["fields"])]) + "\n")
+    _common.write_section_report(res, path, "Distance-field benchmark", section(res["fields"]))
 
 
 def add_args(ap: argparse.ArgumentParser) -> None:

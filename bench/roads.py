@@ -55,7 +55,7 @@ import numpy as np
 import shapely
 
 from bench import _common
-from bench._common import environment_section, fmt, fmt_ms, md_table, median, time_calls
+from bench._common import fmt, fmt_ms, md_table, median, time_calls
 from dispatcher.site import builtin_site
 from planner import PlanOptions, Terrain, VehicleProfile, move_graph
 from planner.answer import answer, drive, road_graph_of
@@ -691,12 +691,8 @@ def section(res: dict[str, Any]) -> list[str]:
 
 
 def write_report(res: dict[str, Any], path: Path) -> None:
-    head = ["# Roads and drivable routes benchmark", "",
-            f"`{res['settings']['command']}`, {res['env'].get('date_utc', '')} UTC, on a "
-            f"shared machine (load average {res['env'].get('loadavg_at_start')} at the "
-            f"start, {res['settings']['loadavg_at_end']} at the end).", ""]
-    path.write_text("\n".join([*head, *environment_section(res["env"]), "",
-                               *section(res["roads"])]) + "\n")
+    _common.write_section_report(res, path, "Roads and drivable routes benchmark",
+                                 section(res["roads"]))
 
 
 def add_args(ap: argparse.ArgumentParser) -> None:

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from bench import _common
-from bench._common import environment_section, fmt, md_table
+from bench._common import fmt, md_table
 
 SEED = 1
 
@@ -150,9 +150,7 @@ def section(res: dict[str, Any]) -> list[str]:
 
 
 def write_report(res: dict[str, Any], path: Path) -> None:
-    L = ["# Traffic benchmark", "", *environment_section(res["env"]), "",
-         *section(res["traffic"])]
-    path.write_text("\n".join(L) + "\n")
+    _common.write_section_report(res, path, "Traffic benchmark", section(res["traffic"]))
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -19,6 +19,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import Any
 
 from pydantic import ValidationError
 
@@ -124,21 +125,19 @@ class BusLink(DispatchLink):
                 return
             deliver(RouteIn(truck_id, route))
 
-        def on_status(key: str, payload: bytes) -> None:
-            try:
-                status = decode(TaskStatus, payload)
-            except ValidationError as exc:
-                log.warning("task status on %s ignored: %s", key, exc.errors()[0]["msg"])
-                return
-            deliver(StatusIn(status))
+        def decoded(model: type[Any], wrap: Callable[[Any], Incoming], what: str
+                    ) -> Callable[[str, bytes], None]:
+            def on(key: str, payload: bytes) -> None:
+                try:
+                    msg = decode(model, payload)
+                except ValidationError as exc:
+                    log.warning("%s on %s ignored: %s", what, key, exc.errors()[0]["msg"])
+                    return
+                deliver(wrap(msg))
+            return on
 
-        def on_clearance(key: str, payload: bytes) -> None:
-            try:
-                clearance = decode(Clearance, payload)
-            except ValidationError as exc:
-                log.warning("clearance on %s ignored: %s", key, exc.errors()[0]["msg"])
-                return
-            deliver(ClearanceIn(clearance))
+        on_status = decoded(TaskStatus, StatusIn, "task status")
+        on_clearance = decoded(Clearance, ClearanceIn, "clearance")
 
         self._handles.append(self.bus.subscribe(k.task_status_all(), on_status))
         for t in ids:

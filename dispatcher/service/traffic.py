@@ -69,10 +69,15 @@ class TrafficDesk:
         answered with its clearance (``answers_seq``), after those it changed."""
         tid = state.truck_id
         self._now = max(self._now, state.header.stamp.timestamp())
-        route = decode(Route, route_message) if route_message else None
         if state.status not in DRIVING:
             self.leave(tid)
             return
+        known = self._routes.get(tid)
+        if known is not None and route_message and known[:2] == (state.route_id,
+                                                                   state.revision):
+            self._advance(tid, state)  # the route it is known on: no need to decode it
+            return
+        route = decode(Route, route_message) if route_message else None
         if (route is None or route.cancelled
                 or (route.route_id, route.revision) != (state.route_id, state.revision)):
             self.leave(tid)
@@ -84,16 +89,16 @@ class TrafficDesk:
                                     stop=(state.x, state.y, state.z),
                                     answers_seq=state.header.seq))
             return
-        known = self._routes.get(tid)
-        if known is None or known[:2] != (route.route_id, route.revision):
-            pts = route.points
-            cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0),
-                                                                  axis=1))])
-            self._routes[tid] = (route.route_id, route.revision, pts, cum)
-            self.manager.assign(tid, f"{route.route_id}#{route.revision}",
-                                self.map.itinerary(pts), loaded=state.loaded,
-                                at_s=self._distance(state, cum))
-            self._sent.pop(tid, None)
+        pts = route.points
+        cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+        self._routes[tid] = (route.route_id, route.revision, pts, cum)
+        self.manager.assign(tid, f"{route.route_id}#{route.revision}", self.map.itinerary(pts),
+                            loaded=state.loaded, at_s=self._distance(state, cum))
+        self._sent.pop(tid, None)
+        self._advance(tid, state)
+
+    def _advance(self, tid: str, state: TruckState) -> None:
+        """Move the truck to where the state says; grant; answer the state."""
         try:
             self.manager.advance(tid, self._distance(state, self._routes[tid][3]))
         except ValueError as exc:
