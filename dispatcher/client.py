@@ -11,7 +11,9 @@ Every wait is bounded by ``timeout_s``. A dispatcher's Error reply is raised as
 
 With several dispatchers, list replies are merged: a task in two replies is
 the one with the higher epoch (then the later header); a truck is the reply of
-the dispatcher that holds it.
+the dispatcher that holds it. The list queries ask the bus for every reply
+(``all_replies``: every dispatcher replies on the query's own key, and Zenoh's
+default consolidation would keep one of them).
 """
 
 from __future__ import annotations
@@ -241,8 +243,13 @@ class ConsoleClient:
 
     # -- the bus --------------------------------------------------------------------------
     def _ask(self, key: str, payload: bytes, what: str, *, one: bool = False) -> list[Reply]:
-        """The ok replies of a get; the first Error reply raised; none at all: ``timeout``."""
-        replies = [r for r in self.bus.get(key, payload, timeout_s=self.timeout_s)
+        """The ok replies of a get; the first Error reply raised; none at all: ``timeout``.
+
+        ``one``: a single answer is wanted (the bus's default consolidation);
+        otherwise every dispatcher's reply, to merge (``all_replies``).
+        """
+        replies = [r for r in self.bus.get(key, payload, timeout_s=self.timeout_s,
+                                           all_replies=not one)
                    if r.ok or r.payload != b"Timeout"]
         if not replies:
             raise NoAnswer(f"no dispatcher answered {what} within {self.timeout_s:g} s "

@@ -96,11 +96,19 @@ class Bus(ABC):
         """
 
     @abstractmethod
-    def get(self, key_expr: str, payload: bytes, timeout_s: float = 2.0) -> list[Reply]:
+    def get(self, key_expr: str, payload: bytes, timeout_s: float = 2.0, *,
+            all_replies: bool = False) -> list[Reply]:
         """Query and collect the replies.
 
         None when no queryable matches; one :data:`TIMEOUT`, last, when some
         queryable did not finalize within ``timeout_s``.
+
+        ``all_replies``: keep every ok reply, several on one key too (Zenoh's
+        ``ConsolidationMode.NONE``), for a query each of several queryables
+        answers with its own part (a dispatcher's task or truck list). By
+        default ok replies that share a key merge into one (Zenoh's default
+        consolidation), as when any one of several answers will do (a route).
+        Error replies are never merged, except timeouts (above).
         """
 
     @abstractmethod

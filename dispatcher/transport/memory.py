@@ -74,7 +74,8 @@ class InMemoryBus(Bus):
     lock): once one subscriber has seen it, all have it queued.
 
     Like Zenoh's default consolidation, :meth:`get` merges ok replies that
-    share a key (the first one is kept) and never merges errors; it returns
+    share a key (the first one is kept; with ``all_replies=True`` none are
+    merged, as with Zenoh's ``ConsolidationMode.NONE``) and never merges errors; it returns
     the errors first, then the ok replies, then one :data:`TIMEOUT` when some
     queryable had not answered within ``timeout_s`` (a queryable's own error
     reply ``b"Timeout"`` merges into it, as on :class:`ZenohBus`).
@@ -151,7 +152,8 @@ class InMemoryBus(Bus):
         self._check_open()
         return self._declare(self._net.queryables, (key_expr, self, (handler, direct)))
 
-    def get(self, key_expr: str, payload: bytes, timeout_s: float = 2.0) -> list[Reply]:
+    def get(self, key_expr: str, payload: bytes, timeout_s: float = 2.0, *,
+            all_replies: bool = False) -> list[Reply]:
         self._check_open()
         with self._net.lock:
             targets = [(bus, h) for expr, bus, h in self._net.queryables
@@ -177,16 +179,19 @@ class InMemoryBus(Bus):
             if not q.done.wait(max(0.0, deadline - time.monotonic())):
                 timed_out = True
         errors: list[Reply] = []
-        oks: dict[str | None, Reply] = {}
+        oks: list[Reply] = []
+        keys: set[str | None] = set()
         for q in queries:
             for r in list(q.replies):
                 if r.ok:
-                    oks.setdefault(r.key, r)
+                    if all_replies or r.key not in keys:
+                        keys.add(r.key)
+                        oks.append(r)
                 elif r.payload == TIMEOUT.payload:
                     timed_out = True
                 else:
                     errors.append(r)
-        return errors + list(oks.values()) + ([TIMEOUT] if timed_out else [])
+        return errors + oks + ([TIMEOUT] if timed_out else [])
 
     def token(self, key: str) -> Closeable:
         self._check_open()

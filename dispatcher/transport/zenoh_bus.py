@@ -73,6 +73,9 @@ Notes
 - :meth:`ZenohBus.get` uses zenoh's default consolidation (AUTO, which acts
   as LATEST here): ok replies on the same key collapse into one, so two
   dispatchers answering the same plan query give the querier one reply.
+  ``get(..., all_replies=True)`` uses ``ConsolidationMode.NONE`` instead: every
+  ok reply is kept (the operator's list queries, which each dispatcher answers
+  on the query's key with its own part).
   Error replies are never merged, except timeouts: when some queryable does
   not finalize in time, the get ends with one :data:`~dispatcher.transport.TIMEOUT`.
   Zenoh can give two (the router times the routed query out with the same
@@ -623,8 +626,9 @@ class ZenohBus(Bus):
             raise self._zenoh_error(exc, f"a queryable on {key_expr!r}") from exc
         return self._register(handle)
 
-    def get(self, key_expr: str, payload: bytes, timeout_s: float = 2.0) -> list[Reply]:
-        """Query and collect the replies (default consolidation: see the module Notes).
+    def get(self, key_expr: str, payload: bytes, timeout_s: float = 2.0, *,
+            all_replies: bool = False) -> list[Reply]:
+        """Query and collect the replies (consolidation: see the module Notes).
 
         Never call it from a handler: this bus's own queryables could not be
         served while the delivery thread waits here.
@@ -633,8 +637,10 @@ class ZenohBus(Bus):
         replies: list[Reply] = []
         timed_out = False
         try:
+            consolidation = (zenoh.ConsolidationMode.NONE if all_replies
+                             else zenoh.ConsolidationMode.DEFAULT)
             for r in self._session.get(key_expr, payload=payload, encoding=_ENCODING,
-                                       timeout=timeout_s):
+                                       consolidation=consolidation, timeout=timeout_s):
                 if r.ok is not None:
                     replies.append(Reply(True, str(r.ok.key_expr), r.ok.payload.to_bytes()))
                 elif r.err is not None:

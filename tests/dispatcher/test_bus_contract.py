@@ -265,6 +265,23 @@ def test_same_key_replies_collapse_errors_do_not(new_bus: NewBus) -> None:
     assert len(errors) == 2 and set(errors) == {Reply(False, None, b"b"), Reply(False, None, b"c")}
 
 
+def test_all_replies_keeps_every_same_key_reply(new_bus: NewBus) -> None:
+    """The console relies on this: every dispatcher's list, each on the query's key."""
+    a, b, c = new_bus(), new_bus(), new_bus()
+
+    def lister(name: bytes) -> Callable[[Query], None]:
+        return lambda q: q.reply(q.key, name)
+
+    for bus, name in ((b, b"b"), (c, b"c")):
+        bus.queryable("s/list", lister(name))
+    settle(a, b)
+    settle(a, c)
+    replies = a.get("s/list", b"", timeout_s=WAIT_S, all_replies=True)
+    assert sorted(replies, key=lambda r: r.payload) == [Reply(True, "s/list", b"b"),
+                                                         Reply(True, "s/list", b"c")]
+    assert len(a.get("s/list", b"", timeout_s=WAIT_S)) == 1  # the default still merges
+
+
 def test_one_answer_and_one_hung_queryable_give_the_answer_and_one_timeout(
         new_bus: NewBus) -> None:
     a, b, c = new_bus(), new_bus(), new_bus()
