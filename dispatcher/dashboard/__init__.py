@@ -1,6 +1,7 @@
 """The live dispatcher dashboard: a web page over a site's bus (``pitdispatch dashboard``).
 
 - :mod:`dispatcher.dashboard.state`: bus messages folded into a snapshot and a history;
+- :mod:`dispatcher.dashboard.clearances`: what the snapshot says of the traffic desk's clearances;
 - :mod:`dispatcher.dashboard.server`: the Starlette app, :class:`Dashboard`, :func:`run_dashboard`;
 - :mod:`dispatcher.dashboard.terrain_view`: the map picture, following terrain updates.
 

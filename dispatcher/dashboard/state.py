@@ -1,11 +1,11 @@
 """What the dashboard knows: bus messages folded into one snapshot, plus a metrics history.
 
 :class:`DashboardState` subscribes to a site's keys on a :class:`dispatcher.transport.Bus`
-(truck states, routes, task statuses, dispatcher metrics, and the liveliness
-of dispatchers and trucks) and keeps the latest of each. :meth:`DashboardState.sample`
-appends one point to a bounded history of the fleet-wide numbers; a point
-taken while no dispatcher is alive, or none has sent metrics for ``stale_s``,
-holds ``None`` values: that is the gap a chart shows across a restart.
+(truck states, routes, the traffic desk's clearances, task statuses, dispatcher
+metrics, and the liveliness of dispatchers and trucks) and keeps the latest of each.
+:meth:`DashboardState.sample` appends one point to a bounded history of the fleet-wide
+numbers; a point taken while no dispatcher is alive, or none has sent metrics for
+``stale_s``, holds ``None`` values: that is the gap a chart shows across a restart.
 
 Threads: the bus's delivery thread calls the handlers (decode, update under
 a lock, return); any thread may call :meth:`~DashboardState.snapshot`,
@@ -20,6 +20,7 @@ messages with *sim* time.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
 import re
@@ -32,7 +33,14 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from dispatcher.protocol import Keys, Metrics, Route, TaskStatus, TruckState, decode
+from dispatcher.dashboard.clearances import (
+    clearance_json,
+    is_waiting,
+    replaces,
+    still_holds,
+    traffic_json,
+)
+from dispatcher.protocol import Clearance, Keys, Metrics, Route, TaskStatus, TruckState, decode
 from dispatcher.transport import Bus, Closeable
 
 __all__ = ["HISTORY_FIELDS", "DashboardState", "TerrainInfo"]
@@ -100,6 +108,11 @@ class _Truck:
     state_at: float | None = None
     alive: bool | None = None  # None: no liveliness seen either way
     alive_since: float | None = None
+    clearance: Clearance | None = None  # the latest one that still holds (_on_clearance)
+
+    def shown_clearance(self) -> Clearance | None:
+        """The clearance the page shows: none for a truck offline (one may come late)."""
+        return self.clearance if self.alive is not False else None
 
 
 @dataclass
@@ -201,7 +214,10 @@ class DashboardState:
       work before its first metrics message is still counted.
     - Errors by code are the dispatchers' counts since they started; after a
       restart they start again from zero.
-    - Per truck only the routes of its latest task are kept.
+    - Per truck only the routes of its latest task are kept, and at most one clearance:
+      the latest, dropped when the truck reports another route or revision, stops
+      driving a leg, goes offline, or its route goes with its task
+      (:mod:`dispatcher.dashboard.clearances`).
     """
 
     def __init__(self, keys: Keys, terrain: TerrainInfo | None = None, *,
@@ -244,6 +260,7 @@ class DashboardState:
         self._handles += [
             bus.subscribe(k.truck_states_all(), self._on_truck_state),
             bus.subscribe(k.truck_routes_all(), self._on_route),
+            bus.subscribe(k.truck_clearances_all(), self._on_clearance),
             bus.subscribe(k.task_status_all(), self._on_task_status),
             bus.subscribe(k.metrics_all(), self._on_metrics),
             bus.watch_alive(k.alive_dispatchers_all(), self._on_dispatcher_alive),
@@ -283,6 +300,21 @@ class DashboardState:
         with self._cond:
             rec = self._trucks.setdefault(st.truck_id, _Truck(st.truck_id))
             rec.state, rec.state_at = st, self._clock()
+            if rec.clearance is not None and not still_holds(rec.clearance, st):
+                rec.clearance = None
+            self._changed()
+
+    def _on_clearance(self, key: str, payload: bytes) -> None:
+        try:
+            c = decode(Clearance, payload)
+        except ValidationError as exc:
+            self.count_bad(key, exc)
+            return
+        with self._cond:
+            rec = self._trucks.setdefault(c.truck_id, _Truck(c.truck_id))
+            if not replaces(c, rec.clearance):
+                return  # an older revision's, come late
+            rec.clearance = c
             self._changed()
 
     def _on_route(self, key: str, payload: bytes) -> None:
@@ -297,10 +329,14 @@ class DashboardState:
             if known is not None and known["revision"] >= route.revision:
                 return  # a stale or repeated revision
             mine = self._truck_routes.setdefault(truck_id, {})
+            rec = self._trucks.get(truck_id)
             for rid, task in list(mine.items()):  # keep only the latest task's routes
                 if task != route.task_id:
                     del mine[rid]
                     self._routes.pop(rid, None)
+                    if rec is not None and rec.clearance is not None \
+                            and rec.clearance.route_id == rid:
+                        rec.clearance = None
             mine[route.route_id] = route.task_id or ""
             self._routes[route.route_id] = self._route_json(route, truck_id)
             self._route_rev += 1
@@ -309,9 +345,13 @@ class DashboardState:
     def _route_json(self, route: Route, truck_id: str) -> JSON:
         pts = route.waypoints
         step = max(1, math.ceil((len(pts) - 1) / (self.max_route_points - 1)))
-        kept = list(pts[::step])
-        if kept[-1] is not pts[-1]:
-            kept.append(pts[-1])
+        kept = list(range(0, len(pts), step))
+        if kept[-1] != len(pts) - 1:
+            kept.append(len(pts) - 1)
+        # metres along the full waypoints (3-D, as TruckState.distance_m and
+        # Clearance.until_m count them) at each kept point: the page cuts the cleared
+        # stretch out of the thinned line with them
+        along = [0.0, *itertools.accumulate(math.dist(a, b) for a, b in itertools.pairwise(pts))]
         return {"route_id": route.route_id, "revision": route.revision, "truck_id": truck_id,
                 "task_id": route.task_id, "leg": route.leg, "length_m": route.length_m,
                 "eta_s": route.eta_s, "max_grade_pct": route.max_grade_pct,
@@ -319,7 +359,8 @@ class DashboardState:
                 "method": route.method if "method" in route.model_fields_set else None,
                 "cost": route.cost, "optimal_cost": route.optimal_cost,
                 "gap_pct": route.gap_pct,
-                "points": [[round(p[0], 1), round(p[1], 1)] for p in kept]}
+                "points": [[round(pts[i][0], 1), round(pts[i][1], 1)] for i in kept],
+                "along_m": [round(along[i], 1) for i in kept]}
 
     def _on_task_status(self, key: str, payload: bytes) -> None:
         try:
@@ -393,6 +434,8 @@ class DashboardState:
         with self._cond:
             rec = self._trucks.setdefault(tid, _Truck(tid))
             rec.alive, rec.alive_since = alive, self._clock()
+            if not alive:
+                rec.clearance = None  # off the bus, the truck stops (and the page shows none)
             self._changed()
 
     # -- reading --------------------------------------------------------------------------
@@ -452,7 +495,10 @@ class DashboardState:
 
     def _truck_json(self, rec: _Truck) -> JSON:
         st = rec.state
-        out: JSON = {"truck_id": rec.truck_id, "alive": rec.alive, "updated_at": rec.state_at}
+        shown = rec.shown_clearance()
+        out: JSON = {"truck_id": rec.truck_id, "alive": rec.alive, "updated_at": rec.state_at,
+                     "clearance": None if shown is None else clearance_json(shown),
+                     "waiting": is_waiting(shown, st)}
         if st is None:
             out.update(status="offline" if rec.alive is False else "unknown", x=None, y=None)
             return out
@@ -463,7 +509,7 @@ class DashboardState:
             status="offline" if rec.alive is False else st.status, reported_status=st.status,
             x=st.x, y=st.y, z=st.z, speed_mps=st.speed_mps, loaded=st.loaded,
             payload_t=st.payload_t, task_id=st.task_id, route_id=st.route_id,
-            revision=st.revision, progress=st.progress, eta_s=eta,
+            revision=st.revision, progress=st.progress, distance_m=st.distance_m, eta_s=eta,
             leg=route["leg"] if route is not None else None,
             method=route["method"] if route is not None else None,
             gap_pct=route["gap_pct"] if route is not None else None)
@@ -487,9 +533,12 @@ class DashboardState:
         ``metrics``, None before its first metrics), ``metrics`` (fleet-wide
         figures, None when no dispatcher is alive and fresh), ``trucks_alive``
         (from liveliness),
-        ``trucks``, ``tasks`` (active first, then the most recently finished,
-        at most ``max_tasks``), ``task_counts``, ``route_ids`` (per truck),
-        ``routes_rev``, ``bad_messages``.
+        ``trucks`` (each with its ``clearance``, as
+        :func:`~dispatcher.dashboard.clearances.clearance_json`, None when it has
+        none, and ``waiting``), ``traffic`` (fleet counts, as
+        :func:`~dispatcher.dashboard.clearances.traffic_json`), ``tasks`` (active
+        first, then the most recently finished, at most ``max_tasks``),
+        ``task_counts``, ``route_ids`` (per truck), ``routes_rev``, ``bad_messages``.
         """
         now = self._clock()
         with self._cond:
@@ -519,6 +568,8 @@ class DashboardState:
                 "trucks": [self._truck_json(t) for _, t in sorted(self._trucks.items(),
                                                                    key=lambda kv: _natural(kv[0]))],
                 "tasks": [self._task_json(t) for t in tasks[:max_tasks]],
+                "traffic": traffic_json((t.shown_clearance(), t.state)
+                                        for t in self._trucks.values()),
                 "task_counts": dict(sorted(counts.items())),
                 "route_ids": {t: sorted(r) for t, r in sorted(self._truck_routes.items(),
                                                                key=lambda kv: _natural(kv[0]))},

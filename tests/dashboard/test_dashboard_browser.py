@@ -20,6 +20,7 @@ from dispatcher.dashboard import Dashboard
 from dispatcher.metrics import DispatcherMetrics
 from dispatcher.pool import ThreadPool
 from dispatcher.protocol import (
+    Clearance,
     Keys,
     Metrics,
     Percentiles,
@@ -292,8 +293,20 @@ def test_route_quality_tiles_show_the_fed_numbers_and_a_dash_when_absent(
         pub.put(keys.truck_state(truck), encode(TruckState(
             header=header(truck), truck_id=truck, x=150.0, y=120.0, status="hauling",
             loaded=True, payload_t=200.0, route_id=rid, revision=1, progress=0.3)))
+        # the traffic desk's answer: truck-1 (standing) waits for the ramp, truck-2 is cleared
+        pub.put(keys.truck_clearance(truck), encode(Clearance(
+            header=header("d-new"), truck_id=truck, route_id=rid, revision=1, until_m=150.0,
+            stop=(234.2, 167.1, 0.0), holds=("lane:haul-1:+",),
+            waiting_for="single:ramp" if truck == "truck-1" else None)))
     page.wait_for_function("() => document.querySelectorAll('#trucks tbody td.gap').length === 2",
                            timeout=WAIT_MS)
+    # the clearance layer: both stretches drawn, truck-1 ringed as waiting for the ramp
+    page.wait_for_function("() => document.querySelector('#map').dataset.clearances === '2'",
+                           timeout=WAIT_MS)
+    assert json.loads(page.locator("#map").get_attribute("data-waiting") or "") == {
+        "truck-1": "single:ramp"}
+    assert page.locator("#trucks tr[data-waiting]").count() == 1
+    assert page.locator("#mapinfo").inner_text() == "2 cleared · 1 waiting"
     page.wait_for_function("() => document.querySelector('#trucks tr[data-truck=\"truck-1\"]"
                            " td.gap').textContent === '4.17'", timeout=WAIT_MS)
     cell = page.locator('#trucks tr[data-truck="truck-1"] td.gap')

@@ -15,6 +15,7 @@ from dash_helpers import FakeClock, header
 from dispatcher.dashboard import DashboardState, TerrainInfo
 from dispatcher.metrics import DispatcherMetrics
 from dispatcher.protocol import (
+    Clearance,
     Error,
     ErrorCode,
     HaulTask,
@@ -419,3 +420,83 @@ def test_routes_carry_method_and_gap_to_the_truck_table(
     t1, t2 = snap["trucks"]
     assert (t1["method"], t1["gap_pct"]) == ("landmarks", 5.0)
     assert (t2["method"], t2["gap_pct"]) == (None, None)
+
+
+def clearance(truck: str, route_id: str, until_m: float, *, revision: int = 1,
+              waiting_for: str | None = None, deadlock: tuple[str, ...] = (),
+              holds: tuple[str, ...] = ()) -> Clearance:
+    return Clearance(header=header("d1"), truck_id=truck, route_id=route_id,
+                     revision=revision, until_m=until_m, stop=(until_m, 2 * until_m, 0.0),
+                     holds=holds, waiting_for=waiting_for, deadlock=deadlock)
+
+
+def driving(truck: str, route_id: str, *, revision: int = 1, speed_mps: float = 0.0,
+            status: str = "hauling", distance_m: float | None = 1.0) -> TruckState:
+    return TruckState(header=header(truck), truck_id=truck, x=1.0, y=2.0,
+                      status=status, route_id=route_id, revision=revision,  # type: ignore[arg-type]
+                      speed_mps=speed_mps, progress=0.1, distance_m=distance_m)
+
+
+def by_truck(snap: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {t["truck_id"]: t for t in snap["trucks"]}
+
+
+def test_clearances_show_who_waits_for_what(net: tuple[InMemoryBus, InMemoryBus]) -> None:
+    """Real Clearance messages, as the traffic desk publishes them, reach the truck rows."""
+    dash_bus, pub = net
+    st = make_state(dash_bus, FakeClock())
+    for truck, rid in (("truck-1", "r-1"), ("truck-2", "r-2"), ("truck-3", "r-3")):
+        pub.put(KEYS.truck_route(truck), encode(route(rid, truck, f"t-{truck}", "haul", n=5)))
+    pub.put(KEYS.truck_state("truck-1"), encode(driving("truck-1", "r-1")))  # standing
+    pub.put(KEYS.truck_state("truck-2"), encode(driving("truck-2", "r-2", speed_mps=6.0)))
+    pub.put(KEYS.truck_state("truck-3"), encode(driving("truck-3", "r-3", speed_mps=6.0)))
+    pub.put(KEYS.truck_clearance("truck-1"), encode(clearance(
+        "truck-1", "r-1", 1.5, waiting_for="single:ramp", holds=("lane:haul-2:+",))))
+    # rolling up to a stop short of the junction: cleared, not waiting yet
+    pub.put(KEYS.truck_clearance("truck-2"), encode(clearance(
+        "truck-2", "r-2", 3.0, waiting_for="junction:7")))
+    pub.put(KEYS.truck_clearance("truck-3"), encode(clearance("truck-3", "r-3", 4.0)))
+    pub.put(KEYS.truck_clearance("truck-3"), b'{"truck_id": "truck-3"}')  # counted, dropped
+    snap = until(st, lambda s: s["traffic"]["cleared"] == 3 and s["bad_messages"] == 1,
+                 "three clearances and a bad one")
+    t = by_truck(snap)
+    assert t["truck-1"]["waiting"] is True
+    assert t["truck-1"]["clearance"] == {
+        "route_id": "r-1", "revision": 1, "until_m": 1.5, "stop": [1.5, 3.0, 0.0],
+        "holds": ["lane:haul-2:+"], "waiting_for": "single:ramp", "deadlock": []}
+    assert (t["truck-2"]["waiting"], t["truck-2"]["clearance"]["waiting_for"]) == (
+        False, "junction:7")
+    assert (t["truck-3"]["waiting"], t["truck-3"]["clearance"]["until_m"]) == (False, 4.0)
+    assert t["truck-1"]["distance_m"] == 1.0
+    assert snap["traffic"] == {"cleared": 3, "waiting": 1, "deadlocked": 0, "deadlock": []}
+    json.dumps(snap, allow_nan=False)
+
+    # the route polylines carry the metres along them, to cut the cleared stretch out of
+    along = st.routes()[1]["r-1"]["along_m"]
+    assert along == pytest.approx([i * 5 ** 0.5 for i in range(5)], abs=0.05)
+
+    # one per truck: the latest replaces it, an older revision's coming late does not
+    pub.put(KEYS.truck_state("truck-3"), encode(driving("truck-3", "r-3", revision=2,
+                                                        speed_mps=0.0)))
+    pub.put(KEYS.truck_clearance("truck-3"), encode(clearance(
+        "truck-3", "r-3", 2.5, revision=2, waiting_for="single:ramp",
+        deadlock=("truck-1", "truck-3"))))
+    pub.put(KEYS.truck_clearance("truck-3"), encode(clearance("truck-3", "r-3", 9.0)))
+    pub.put(KEYS.truck_clearance("truck-1"), encode(clearance(
+        "truck-1", "r-1", 1.6, waiting_for="single:ramp", deadlock=("truck-1", "truck-3"))))
+    snap = until(st, lambda s: s["traffic"]["deadlocked"] == 2
+                 and by_truck(s)["truck-1"]["clearance"]["until_m"] == 1.6, "a deadlock")
+    t = by_truck(snap)
+    assert (t["truck-3"]["clearance"]["revision"], t["truck-3"]["clearance"]["until_m"]) == (2, 2.5)
+    assert snap["traffic"] == {"cleared": 3, "waiting": 2, "deadlocked": 2,
+                               "deadlock": ["truck-1", "truck-3"]}
+
+    # dropped when the truck stops driving its leg, goes offline, or its task's route goes
+    token = pub.token(KEYS.alive_truck("truck-2"))
+    pub.put(KEYS.truck_state("truck-1"), encode(driving("truck-1", "r-1", status="queued")))
+    token.close()
+    pub.put(KEYS.truck_route("truck-3"), encode(route("r-9", "truck-3", "t-next", "to_origin")))
+    snap = until(st, lambda s: s["traffic"]["cleared"] == 0, "every clearance dropped")
+    assert all(t["clearance"] is None and t["waiting"] is False for t in snap["trucks"])
+    assert snap["traffic"] == {"cleared": 0, "waiting": 0, "deadlocked": 0, "deadlock": []}
+    assert snap["bad_messages"] == 1

@@ -6,6 +6,8 @@
     idle: "#9aa4ae", to_origin: "#4aa3ff", queued: "#ffbf3c", loading: "#b884ff",
     hauling: "#ff5a4e", dumping: "#c28a5c", offline: "#222222", unknown: "#d0d0d0",
   };
+  // traffic (issue 15): the stretch a truck is cleared to drive, a truck that waits, a deadlock
+  const CLEARED = "#35e0c2", WAITING = "#ff2a2a", DEADLOCK = "#ff3df0";
   const $ = (id) => document.getElementById(id);
   // hooks: the console (console.js) paints on the map (draw: f(ctx, geometry), under the routes),
   // follows the snapshots (state: f(snap), after each render) and the lock (locked: f(locked))
@@ -72,6 +74,41 @@
   D.geometry = mapGeometry;
   D.redraw = () => { if (D.snap) drawMap(); };
 
+  // the point ``s`` metres along a route, between its (thinned) points: ``along_m`` holds the
+  // metres at each one, counted as TruckState.distance_m and Clearance.until_m count them
+  function pointAt(r, s) {
+    const pts = r.points, m = r.along_m;
+    let i = 1;
+    while (i < m.length - 1 && m[i] < s) i++;
+    const t = m[i] > m[i - 1] ? Math.min(1, Math.max(0, (s - m[i - 1]) / (m[i] - m[i - 1]))) : 1;
+    return [pts[i - 1][0] + t * (pts[i][0] - pts[i - 1][0]), pts[i - 1][1] + t * (pts[i][1] - pts[i - 1][1])];
+  }
+  // a truck's cleared stretch in world metres: its route from where it is to the clearance's
+  // stop; a straight line to the stop when the page has not got that route (or it is older)
+  function clearedStretch(t) {
+    const c = t.clearance, r = D.routes[c.route_id];
+    const stop = [c.stop[0], c.stop[1]];
+    if (!r || r.revision !== c.revision || !r.along_m || r.along_m.length !== r.points.length ||
+        r.points.length < 2) return [[t.x, t.y], stop];
+    const total = r.along_m[r.along_m.length - 1];
+    const from = (t.route_id === c.route_id && t.distance_m !== null && t.distance_m !== undefined) ?
+      t.distance_m : (t.route_id === c.route_id && t.progress !== null ? t.progress * total : null);
+    if (from === null) return [[t.x, t.y], stop];
+    const out = [pointAt(r, from)];
+    r.along_m.forEach((m, i) => { if (m > from && m < c.until_m) out.push(r.points[i]); });
+    out.push(stop);
+    return out;
+  }
+  const waitText = (t) => {
+    const c = t.clearance;
+    if (!c) return "";
+    const lines = [t.truck_id + (t.waiting ? " waits for " + c.waiting_for : c.waiting_for ?
+      " stops short of " + c.waiting_for : " cleared to its stop") + ` (${fmtNum(c.until_m, 0)} m along)`];
+    if (c.holds.length) lines.push("holds " + c.holds.join(", "));
+    if (c.deadlock.length) lines.push("deadlock: " + c.deadlock.join(" → "));
+    return lines.join("\n");
+  };
+
   function drawMap() {
     const g = mapGeometry();
     if (!g) return;
@@ -115,21 +152,65 @@
       ctx.stroke();
     }
     ctx.setLineDash([]);
-    // trucks
-    const drawn = {};
+    // clearances: the stretch each truck may drive now, over its route, and a bar at the stop
+    let cleared = 0;
+    for (const t of trucks) {
+      if (!t.clearance || t.x === null || t.x === undefined) continue;
+      const line = clearedStretch(t);
+      ctx.beginPath();
+      line.forEach(([x, y], i) => { if (i === 0) ctx.moveTo(g.px(x), g.py(y)); else ctx.lineTo(g.px(x), g.py(y)); });
+      ctx.lineWidth = 4; ctx.strokeStyle = "rgba(0,0,0,0.45)"; ctx.stroke();  // dark edge: seen on any ground
+      ctx.lineWidth = 2.5; ctx.strokeStyle = CLEARED; ctx.stroke();
+      const SX = g.px(t.clearance.stop[0]), SY = g.py(t.clearance.stop[1]);
+      ctx.fillStyle = t.clearance.waiting_for ? WAITING : CLEARED;
+      ctx.strokeStyle = "#111"; ctx.lineWidth = 1;
+      ctx.fillRect(SX - 4, SY - 4, 8, 8); ctx.strokeRect(SX - 4, SY - 4, 8, 8);
+      cleared++;
+    }
+    // trucks (a red ring: waits for what its clearance names; magenta: on a cycle of waits)
+    const drawn = {}, waiting = {};
     for (const t of trucks) {
       if (t.x === null || t.x === undefined) continue;
       const X = g.px(t.x), Y = g.py(t.y);
       drawn[t.truck_id] = [Math.round(X * 10) / 10, Math.round(Y * 10) / 10];
+      const c = t.clearance, stuck = c && c.deadlock.length > 0;
+      if (t.waiting || stuck) {
+        ctx.beginPath(); ctx.arc(X, Y, 11, 0, 2 * Math.PI);
+        ctx.lineWidth = 2.5; ctx.strokeStyle = stuck ? DEADLOCK : WAITING; ctx.stroke();
+      }
       ctx.beginPath(); ctx.arc(X, Y, 7, 0, 2 * Math.PI);
       ctx.fillStyle = STATUS_COLOURS[t.status] || "#fff"; ctx.fill();
       ctx.lineWidth = t.loaded ? 3 : 1.5; ctx.strokeStyle = t.loaded ? "#ffe08a" : "#fff"; ctx.stroke();
       ctx.fillStyle = "#fff"; ctx.font = "bold 10px DejaVu Sans, sans-serif";
-      ctx.fillText(t.truck_id.replace(/^truck-/, "T"), X + 9, Y + 4);
+      ctx.fillText(t.truck_id.replace(/^truck-/, "T"), X + 12, Y + 4);
+      if (t.waiting) {
+        waiting[t.truck_id] = c.waiting_for;
+        const label = "waits " + c.waiting_for;
+        ctx.font = "10px DejaVu Sans, sans-serif";
+        ctx.fillStyle = "rgba(0,0,0,0.7)";
+        ctx.fillRect(X + 11, Y + 7, ctx.measureText(label).width + 4, 12);
+        ctx.fillStyle = "#ffb3b3"; ctx.fillText(label, X + 13, Y + 17);
+      }
     }
     canvas.dataset.positions = JSON.stringify(drawn);
     canvas.dataset.trucks = String(Object.keys(drawn).length);
+    canvas.dataset.clearances = String(cleared);
+    canvas.dataset.waiting = JSON.stringify(waiting);
   }
+  // a truck's clearance as the map's tooltip when the pointer is on it (the canvas itself
+  // lets the pointer through to the picture, except while a closure is drawn)
+  $("mapbox").addEventListener("mousemove", (e) => {
+    const g = mapGeometry(), box = canvas.getBoundingClientRect();
+    let text = "";
+    if (g && D.snap) {
+      const X = e.clientX - box.left, Y = e.clientY - box.top;
+      for (const t of D.snap.trucks) {
+        if (!t.clearance || t.x === null || t.x === undefined) continue;
+        if (Math.hypot(g.px(t.x) - X, g.py(t.y) - Y) <= 12) { text = waitText(t); break; }
+      }
+    }
+    if (canvas.parentElement.title !== text) canvas.parentElement.title = text;
+  });
   img.addEventListener("load", drawMap);
   window.addEventListener("resize", () => { drawMap(); resizeCharts(); });
   // the console below the map can change height (a login form shown, closures listed): the
@@ -140,7 +221,11 @@
     $("legend").innerHTML = Object.entries(STATUS_COLOURS).map(([s, c]) =>
       `<span><span class="sw" style="background:${c}"></span>${s.replace("_", " ")}</span>`).join("") +
       `<span><span class="sw" style="background:#777;border:2px solid #ffe08a"></span>loaded</span>` +
-      `<span class="muted">solid: leg driven · dashed: next leg</span>`;
+      `<span class="muted">solid: leg driven · dashed: next leg</span>` +
+      `<span><span class="ln" style="border-color:${CLEARED}"></span>cleared to the stop ▪</span>` +
+      `<span title="its clearance stops it short of a lane or junction another truck holds; hover the truck for which">` +
+      `<span class="sw ring" style="border-color:${WAITING}"></span>waiting</span>` +
+      `<span><span class="sw ring" style="border-color:${DEADLOCK}"></span>deadlock</span>`;
   }
 
   // -- charts (uPlot) -------------------------------------------------------------------
@@ -248,6 +333,10 @@
     const known = s.trucks.length;
     setTile("tile-trucks", String(s.trucks_alive), s.trucks_alive,
       `of ${known} seen` + (m ? ` · dispatcher sees ${m.trucks_alive_reported}` : ""), s.trucks_alive < known ? "alert" : "");
+    const tr = s.traffic;
+    $("mapinfo").textContent = !tr || !tr.cleared ? "" : `${tr.cleared} cleared · ${tr.waiting} waiting` +
+      (tr.deadlocked ? ` · deadlock: ${tr.deadlock.join(", ")}` : "");
+    $("mapinfo").classList.toggle("alert", !!(tr && tr.deadlocked));
     renderTrucks(s);
     renderTasks(s);
     drawMap();
@@ -291,8 +380,9 @@
     $("trucks").tBodies[0].innerHTML = s.trucks.map((t) => {
       const colour = STATUS_COLOURS[t.status] || "#fff";
       const load = t.loaded ? `${fmtNum(t.payload_t, 0)} t` : "empty";
-      return `<tr data-truck="${esc(t.truck_id)}"><td>${esc(t.truck_id)}</td>` +
-        `<td><span class="dot" style="background:${colour}"></span>${esc(t.status)}</td>` +
+      return `<tr data-truck="${esc(t.truck_id)}"${t.waiting ? ` data-waiting="${esc(t.clearance.waiting_for)}"` : ""}>` +
+        `<td>${esc(t.truck_id)}</td>` +
+        `<td title="${esc(waitText(t))}"><span class="dot" style="background:${colour}"></span>${esc(t.status)}</td>` +
         `<td>${t.status === "unknown" ? "–" : load}</td><td class="id" title="${esc(t.task_id || "")}">${esc(shortId(t.task_id) || "–")}</td><td>${esc(t.leg || "–")}</td>` +
         // the method goes in the tooltip: as text it would push ETA and km/h off a 1600 px screen
         `<td class="num gap" data-method="${esc(t.method || "")}" title="${t.method ? "planned by " + esc(t.method) : ""}">` +
@@ -391,7 +481,7 @@
   function clearView() {
     D.snap = null; D.hist = []; D.routes = {};
     $("site").textContent = "site ?";
-    for (const id of ["terrainv", "lastgap", "clock", "truckcount", "taskcount"]) $(id).textContent = "";
+    for (const id of ["terrainv", "lastgap", "clock", "truckcount", "taskcount", "mapinfo"]) $(id).textContent = "";
     const disp = $("disp");
     disp.textContent = "no dispatcher yet"; disp.className = "pill pill-wait";
     if ($("banner").className !== "locked") $("banner").hidden = true;
@@ -404,6 +494,8 @@
     canvas.getContext("2d").clearRect(0, 0, canvas.width, canvas.height);
     canvas.dataset.positions = "{}";
     canvas.dataset.trucks = "0";
+    canvas.dataset.clearances = "0";
+    canvas.dataset.waiting = "{}";
   }
 
   function connect(mine) {
