@@ -46,7 +46,8 @@ errors, so a typo never passes silently; each table is a pydantic model below
     [truck]                        # the site's default truck: VehicleProfile fields
     payload_kg = 220000.0          # (empty_mass_kg, payload_kg, power_w, efficiency,
     grade_limit = 0.15             #  rolling_resistance, top_speed_mps, grade_limit,
-    turning_radius_m = 15.0        #  turning_radius_m)
+    turning_radius_m = 15.0        #  turning_radius_m, accel_mps2, brake_mps2; inf: no
+    accel_mps2 = 0.5               #  limit)
 
     [profiles.small]               # more profiles: VehicleProfile fields over [truck],
     payload_kg = 90000.0           # plus `loaded` (default true)
@@ -508,6 +509,7 @@ def _profile_name(name: str) -> str:
 
 
 _Positive = Annotated[float, Field(gt=0)]
+_PositiveOrInf = Annotated[float, Field(gt=0, allow_inf_nan=True)]  # nan fails gt=0
 _NonNegative = Annotated[float, Field(ge=0)]
 _PositiveInt = Annotated[int, Field(gt=0)]
 _Count = Annotated[int, Field(ge=0)]
@@ -540,6 +542,8 @@ class _Truck(_Table):
     top_speed_mps: _Positive | None = None
     grade_limit: Annotated[float, Field(gt=0, lt=1)] | None = None
     turning_radius_m: _Positive | None = None
+    accel_mps2: _PositiveOrInf | None = None  # inf: no limit
+    brake_mps2: _PositiveOrInf | None = None
 
 
 class _Profile(_Truck):

@@ -26,6 +26,16 @@ utilisation
     fleet value is the mean over the trucks.
 eta error
     Mean over the legs of ``|travel_time_s - planned_eta_s| / planned_eta_s``, in %.
+headway (bunching)
+    Per shovel, the times between consecutive truck arrivals there
+    (:func:`shovel_arrivals`, :func:`headway_stats`): p10, p50, p90, mean and
+    ``cv`` = population std / mean, the bunching index (about 1 for random,
+    Poisson arrivals; 0 for perfectly even ones; above 1: trucks come in bunches).
+clearance waits (traffic)
+    The stands at the end of a clearance (:class:`~fleet_sim.records.WaitRecord`)
+    per resource waited for (:func:`wait_by_resource`) and per road segment or
+    junction (:func:`wait_by_segment`): count, total, p95 and max (stands of 0 s
+    left out of the count).
 route quality
     What the routes driven say of themselves (:func:`route_stats`): legs per
     ``algorithm`` and ``method``, how many knew their optimal cost, the mean
@@ -41,14 +51,17 @@ up to the end of the shift only.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import bisect
+from collections.abc import Callable, Iterable, Sequence
 from typing import Any
 
 import numpy as np
 
-from fleet_sim.records import DumpRecord, ServiceRecord, SimResult, TripRecord
+from fleet_sim.records import DumpRecord, ServiceRecord, SimResult, TripRecord, WaitRecord
 
-__all__ = ["BREAKDOWN", "PRODUCTIVE", "match_factor", "report", "route_stats"]
+__all__ = ["BREAKDOWN", "PRODUCTIVE", "UNNAMED", "headway_stats", "match_factor", "report",
+           "route_stats", "segment_of", "shovel_arrivals", "wait_by_resource",
+           "wait_by_segment"]
 
 BREAKDOWN: tuple[str, ...] = ("queue_shovel_s", "load_s", "loaded_haul_s", "queue_dump_s",
                               "dump_s", "empty_return_s")
@@ -56,6 +69,9 @@ BREAKDOWN: tuple[str, ...] = ("queue_shovel_s", "load_s", "loaded_haul_s", "queu
 
 PRODUCTIVE: tuple[str, ...] = ("to_origin", "loading", "hauling", "dumping")
 """Truck statuses that count as utilised."""
+
+UNNAMED = "unnamed"
+"""The key of the waits whose clearance named no resource (``WaitRecord.resource == ""``)."""
 
 
 def cycle_parts(d: DumpRecord) -> dict[str, float]:
@@ -88,6 +104,131 @@ def match_factor(n_trucks: int, n_loaders: int, dumps: Sequence[DumpRecord]) -> 
     load = float(np.mean([d.load_s for d in dumps]))
     cycle = float(np.mean([d.empty_s + d.load_s + d.haul_s + d.dump_s for d in dumps]))
     return (n_trucks * load) / (n_loaders * cycle) if cycle > 0 else None
+
+
+def shovel_arrivals(services: Iterable[ServiceRecord],
+                    trips: Iterable[TripRecord]) -> dict[str, list[float]]:
+    """Per shovel, the sorted instants trucks arrived there, one per load started.
+
+    A truck's arrival is the end of its last leg before the load started (the
+    drive to the shovel): the load's start minus its queue at the shovel.
+
+    Notes
+    -----
+    Derived from the :class:`~fleet_sim.records.ServiceRecord` of each load
+    rather than from the :class:`~fleet_sim.records.DumpRecord` of each cycle:
+    a cycle cut by the end of the shift, or a foreign task's, has a load but no
+    dump record, and leaving it out would merge two headways into one. A
+    shovel serves its queue in order (one ``simpy.Resource``), so the trucks
+    still queued at the end (not counted: no load started) arrived after every
+    counted one; the arrivals are the first ones, without gaps. A load with no
+    leg before it (a truck that started at the shovel) arrives at its start.
+
+    >>> leg = ("t1", "k", "k.e", 1, "to_origin", False, 0.0, 40.0, 40.0, 40.0, 400.0, 0)
+    >>> shovel_arrivals([ServiceRecord("s", "shovel", "t1", 55.0, 155.0)], [TripRecord(*leg)])
+    {'s': [40.0]}
+    """
+    ends: dict[str, list[float]] = {}
+    for t in trips:
+        ends.setdefault(t.truck_id, []).append(t.arrive_s)
+    for v in ends.values():
+        v.sort()
+    out: dict[str, list[float]] = {}
+    for s in services:
+        if s.kind != "shovel":
+            continue
+        before = ends.get(s.truck_id, [])
+        i = bisect.bisect_right(before, s.start_s)
+        out.setdefault(s.station, []).append(before[i - 1] if i else s.start_s)
+    return {k: sorted(v) for k, v in sorted(out.items())}
+
+
+def headway_stats(arrivals: Sequence[float]) -> dict[str, Any] | None:
+    """The distribution of the times between consecutive ``arrivals`` (any order), in s.
+
+    Returns
+    -------
+    dict or None
+        ``{"n", "p10", "p50", "p90", "mean", "cv"}``: ``n`` headways (one less
+        than the arrivals), percentiles by ``numpy.percentile`` (linear), ``cv``
+        = population std / mean (None when the mean is 0). None with fewer than
+        two arrivals.
+
+    Notes
+    -----
+    ``cv`` is the bunching index: about 1 when trucks arrive at random
+    (exponential headways), 0 when they arrive evenly spaced. Over a short
+    shift it rests on few headways.
+
+    >>> h = headway_stats([300.0, 0.0, 100.0])
+    >>> h["n"], h["p50"], h["mean"], round(h["cv"], 4)
+    (2, 150.0, 150.0, 0.3333)
+    >>> headway_stats([5.0]) is None
+    True
+    """
+    if len(arrivals) < 2:
+        return None
+    gaps = np.diff(np.sort(np.asarray(arrivals, dtype=np.float64)))
+    mean = float(gaps.mean())
+    return {"n": len(gaps), "p10": float(np.percentile(gaps, 10)),
+            "p50": float(np.percentile(gaps, 50)), "p90": float(np.percentile(gaps, 90)),
+            "mean": mean, "cv": float(gaps.std()) / mean if mean > 0 else None}
+
+
+def _wait_stats(durations: Sequence[float]) -> dict[str, Any]:
+    d = np.asarray(durations, dtype=np.float64)
+    return {"waits": len(d), "wait_s": float(d.sum()), "p95_s": float(np.percentile(d, 95)),
+            "max_s": float(d.max())}
+
+
+def _waits_by(waits: Iterable[WaitRecord], key: Callable[[str], str]) -> dict[str, Any]:
+    groups: dict[str, list[float]] = {}
+    for w in waits:
+        if w.end_s > w.start_s:  # a stand of 0 s: the clearance grew at the same instant
+            groups.setdefault(key(w.resource), []).append(w.end_s - w.start_s)
+    return {k: _wait_stats(v) for k, v in sorted(groups.items())}
+
+
+def segment_of(resource: str) -> str:
+    """What a resource name belongs to: ``segment:{id}`` for a lane or a single-lane
+    segment, ``junction:{node}`` for a junction, :data:`UNNAMED` for ``""``; any other
+    name as it is.
+
+    >>> [segment_of(r) for r in ("lane:ramp:2:+", "single:ramp:2", "junction:7", "")]
+    ['segment:ramp:2', 'segment:ramp:2', 'junction:7', 'unnamed']
+    """
+    if not resource:
+        return UNNAMED
+    if resource.startswith("lane:") and resource[-2:] in (":+", ":-"):
+        return f"segment:{resource[5:-2]}"
+    if resource.startswith("single:"):
+        return f"segment:{resource[7:]}"
+    return resource
+
+
+def wait_by_resource(waits: Iterable[WaitRecord]) -> dict[str, Any]:
+    """Per resource waited for (sorted; ``""`` as :data:`UNNAMED`): ``{"waits", "wait_s",
+    "p95_s", "max_s"}`` of the stands' durations, in s (``p95_s`` by ``numpy.percentile``).
+
+    Notes
+    -----
+    A stand of 0 s is left out (a truck at the end of its clearance as a leg
+    starts, answered at the same sim instant: no wait), so ``waits`` counts
+    real waits and a resource with none is not listed; the totals are the same
+    either way, so they add up to the trucks' ``clearance_wait_s``.
+
+    >>> w = [WaitRecord("t1", "single:r", 0.0, 10.0), WaitRecord("t2", "", 5.0, 7.0),
+    ...      WaitRecord("t1", "", 20.0, 20.0)]
+    >>> wait_by_resource(w)["unnamed"]
+    {'waits': 1, 'wait_s': 2.0, 'p95_s': 2.0, 'max_s': 2.0}
+    """
+    return _waits_by(waits, lambda r: r or UNNAMED)
+
+
+def wait_by_segment(waits: Iterable[WaitRecord]) -> dict[str, Any]:
+    """:func:`wait_by_resource` with the resources gathered by :func:`segment_of`: both lanes
+    of a segment together, under ``segment:{id}``."""
+    return _waits_by(waits, segment_of)
 
 
 def _busy_within(services: Iterable[ServiceRecord], until: float) -> float:
@@ -183,12 +324,14 @@ def report(result: SimResult) -> dict[str, Any]:
 
     trucks = {tid: truck_kpis(tid) for tid in result.truck_ids}
     shovels: dict[str, Any] = {}
+    arrivals = shovel_arrivals(result.services, result.trips)
     for name in result.shovels:
         served = [s for s in result.services if s.station == name and s.kind == "shovel"]
         busy = _busy_within(served, dur)
         shovels[name] = {"loads_started": sum(1 for s in served if s.start_s < dur),
                          "loading_s": busy, "hang_s": dur - busy,
-                         "hang_pct": (dur - busy) / dur * 100 if dur > 0 else 0.0}
+                         "hang_pct": (dur - busy) / dur * 100 if dur > 0 else 0.0,
+                         "headway_s": headway_stats(arrivals.get(name, []))}
     tonnes = float(sum(d.tonnes for d in result.dumps))
     fleet: dict[str, Any] = {
         "tonnes": tonnes, "tonnes_per_hour": tonnes / hours if hours > 0 else 0.0,

@@ -191,6 +191,8 @@ class Simulation:
         finally:
             self.link.close()
         fleet = self.fleet
+        for truck in fleet.trucks.values():
+            truck.end_wait()  # a stand open at the end counts up to the end
         return SimResult(
             duration_s=end, seed=self.seed, truck_ids=tuple(fleet.trucks),
             trips=tuple(fleet.trips), dumps=tuple(fleet.dumps),
@@ -201,7 +203,8 @@ class Simulation:
             shovels=tuple(dict.fromkeys(f.shovel for f in self.plan.feeds)),
             paths=fleet.paths(), traffic=fleet.traffic,
             clearance_wait_s={t.id: t.waited_s for t in fleet.trucks.values()},
-            trace=tuple(fleet.trace), deadlocks=len(fleet.deadlocks))
+            trace=tuple(fleet.trace), deadlocks=len(fleet.deadlocks), waits=tuple(fleet.waits),
+            hard_stops=fleet.hard_stops)
 
     def _drain(self) -> None:
         while True:

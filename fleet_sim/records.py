@@ -18,7 +18,7 @@ from typing import Any, Literal
 import numpy as np
 
 __all__ = ["TRACE_COLUMNS", "DumpRecord", "PathUse", "ServiceRecord", "SimResult", "TraceRow",
-           "TripRecord"]
+           "TripRecord", "WaitRecord"]
 
 TraceRow = tuple[float, str, float, float, float, float, str, str, float | None, str, str, int]
 """One truck at one instant: the columns of :data:`TRACE_COLUMNS`."""
@@ -137,6 +137,22 @@ class ServiceRecord:
 
 
 @dataclass(frozen=True)
+class WaitRecord:
+    """A truck stood at the end of its clearance from ``start_s`` to ``end_s`` (traffic),
+    waiting for ``resource`` (a :class:`~dispatcher.protocol.RouteSpan` resource name:
+    ``junction:{node}``, ``single:{segment}``, ``lane:{segment}:{+|-}``; empty when the
+    clearance did not name one, e.g. a wait for the dispatcher's first answer).
+
+    A wait still open at the end of the shift ends at the shift's end.
+    """
+
+    truck_id: str
+    resource: str
+    start_s: float
+    end_s: float
+
+
+@dataclass(frozen=True)
 class PathUse:
     """A distinct driven path (its final waypoints) and how many legs drove it."""
 
@@ -182,6 +198,10 @@ class SimResult:
     """With a trace period: every truck's position at each sample (``trace.csv``)."""
     deadlocks: int = 0
     """Distinct cycles of waits the dispatcher's clearances reported (traffic)."""
+    waits: tuple[WaitRecord, ...] = ()
+    """Every stand at the end of a clearance, with what it waited for (traffic)."""
+    hard_stops: int = 0
+    """Clearances a truck could not brake in time for (it stopped at once; traffic)."""
 
     def report(self) -> dict[str, Any]:
         """Per-truck, per-shovel and fleet KPIs (plain JSON): :func:`fleet_sim.kpi.report`,
@@ -199,8 +219,17 @@ class SimResult:
         """``clearance_wait_s`` per truck and in all, ``deadlocks`` (distinct cycles of
         waits the dispatcher reported), ``eta_error_pct`` per leg as a
         distribution: ``(travel - planned ETA) / planned ETA``, p50, p95 and max (legs
-        re-planned on the way left out: their ETA was of another route), and from the
-        trace (None without one) ``min_gap_m`` and ``opposing_single_lane``."""
+        re-planned on the way left out: their ETA was of another route), ``hard_stops``
+        (clearances too short to brake for), and from the trace (None without one)
+        ``min_gap_m`` and ``opposing_single_lane``.
+
+        From :attr:`waits`: ``wait_by_resource`` (per resource waited for, ``""`` as
+        ``unnamed``) and ``wait_by_segment`` (lanes and single lanes gathered under
+        ``segment:{id}``, junctions under ``junction:{node}``), each
+        ``{name: {"waits", "wait_s", "p95_s", "max_s"}}``
+        (:func:`fleet_sim.kpi.wait_by_resource`, :func:`fleet_sim.kpi.wait_by_segment`)."""
+        from fleet_sim.kpi import wait_by_resource, wait_by_segment  # see report()
+
         errs = [100.0 * (t.travel_time_s - t.planned_eta_s) / t.planned_eta_s
                 for t in self.trips if t.replans == 0 and t.planned_eta_s > 0]
         dist = ({"p50": float(np.percentile(errs, 50)), "p95": float(np.percentile(errs, 95)),
@@ -209,8 +238,10 @@ class SimResult:
         out: dict[str, Any] = {"clearance_wait_s": waits,
                                "clearance_wait_s_total": float(sum(waits.values())),
                                "eta_error_pct": dist, "deadlocks": self.deadlocks,
-                               "min_gap_m": None,
-                               "opposing_single_lane": None}
+                               "hard_stops": self.hard_stops, "min_gap_m": None,
+                               "opposing_single_lane": None,
+                               "wait_by_resource": wait_by_resource(self.waits),
+                               "wait_by_segment": wait_by_segment(self.waits)}
         if self.trace:
             out.update(_trace_kpis(self.trace))
         return out

@@ -242,6 +242,10 @@ def _table(head: list[str], rows: list[list[str]]) -> list[str]:
 def summary_table(report: Mapping[str, Any], *, trucks: bool | None = None) -> str:
     """A plain-text summary of a report: fleet KPIs, the cycle breakdown, shovels, trucks.
 
+    With traffic, the fleet table adds the clearance wait and the segment or
+    junction waited for longest; the shovel table gives the median headway
+    between arrivals and its bunching index (cv).
+
     Parameters
     ----------
     report
@@ -279,6 +283,14 @@ def summary_table(report: Mapping[str, Any], *, trucks: bool | None = None) -> s
     if foreign.get("tasks"):  # only when some came: the table is unchanged otherwise
         kv += [["foreign tasks (not this mine control's)", str(foreign["tasks"])],
                ["foreign tonnes (not in tonnes)", _num(foreign["tonnes"], ",.0f")]]
+    traffic = report.get("traffic")
+    if traffic is not None:  # only a run with traffic has the section
+        kv.append(["clearance wait (truck h)",
+                   _num(traffic["clearance_wait_s_total"] / 3600, ".2f")])
+        segments = traffic.get("wait_by_segment") or {}
+        if segments:
+            name, most = max(segments.items(), key=lambda item: item[1]["wait_s"])
+            kv.append(["most waited for (truck h)", f"{name} {_num(most['wait_s'] / 3600, '.2f')}"])
     lines += _table(["fleet", "value"], kv)
     lines.append("")
     if routes is not None:  # absent from a report.json written before it was recorded
@@ -290,9 +302,12 @@ def summary_table(report: Mapping[str, Any], *, trucks: bool | None = None) -> s
     lines += _table(["cycle (mean min)", "n", *(_PART_LABELS[k] for k in BREAKDOWN), "total",
                      "p95"], rows)
     lines.append("")
-    lines += _table(["shovel", "loads", "loading (h)", "hang (h)", "hang %"],
+    lines += _table(["shovel", "loads", "loading (h)", "hang (h)", "hang %",
+                     "headway p50 (min)", "headway cv"],
                     [[n, str(s["loads_started"]), _num(s["loading_s"] / 3600, ".2f"),
-                      _num(s["hang_s"] / 3600, ".2f"), _num(s["hang_pct"], ".1f")]
+                      _num(s["hang_s"] / 3600, ".2f"), _num(s["hang_pct"], ".1f"),
+                      _min((s.get("headway_s") or {}).get("p50")),
+                      _num((s.get("headway_s") or {}).get("cv"), ".2f")]
                      for n, s in report.get("shovels", {}).items()])
     per_truck = report.get("trucks", {})
     if trucks if trucks is not None else len(per_truck) <= 20:

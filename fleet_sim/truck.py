@@ -55,7 +55,14 @@ from dispatcher.protocol import (
 from fleet_sim.config import Feed, TruckSpec
 from fleet_sim.kinematics import LegTimes, leg_times
 from fleet_sim.link import DispatchLink
-from fleet_sim.records import DumpRecord, PathUse, ServiceRecord, TraceRow, TripRecord
+from fleet_sim.records import (
+    DumpRecord,
+    PathUse,
+    ServiceRecord,
+    TraceRow,
+    TripRecord,
+    WaitRecord,
+)
 from fleet_sim.stations import Kind, Place, Station, Stations
 from planner.vehicle import VehicleProfile
 
@@ -132,12 +139,14 @@ class Fleet:
         self.foreign: list[DumpRecord] = []  # loads of tasks this mine control did not issue
         self.cancelled: list[tuple[str, str, float]] = []  # (truck, task, sim time) stopped
         self._paths: dict[tuple[Any, Any, bool], list[Any]] = {}
-        self._legs: dict[tuple[Waypoints, Place, VehicleProfile, Limits], LegTimes] = {}
+        self._legs: dict[tuple[Waypoints, Place, VehicleProfile, Limits, float], LegTimes] = {}
         self._stamp_at, self._stamp = 0.0, start_time
         self.traffic = traffic  # trucks drive only as far as their clearances
         self.awaiting_clearance: set[str] = set()  # trucks whose report is not answered yet
         self.trace: list[TraceRow] = []  # with a trace period: positions over time
         self.deadlocks: set[frozenset[str]] = set()  # cycles of waits the dispatcher saw
+        self.waits: list[WaitRecord] = []  # stands at the end of a clearance, closed
+        self.hard_stops = 0  # clearances too short to brake for (traffic)
 
     def add(self, spec: TruckSpec, desk: TaskDesk) -> Truck:
         """Make the truck of ``spec`` (its process starts at once) working for ``desk``."""
@@ -163,17 +172,18 @@ class Fleet:
         return Header(sender=sender, seq=seq, stamp=self._stamp)
 
     def leg_times(self, waypoints: Waypoints, pos: Place, profile: VehicleProfile,
-                  limits: Limits = None) -> LegTimes:
-        """:func:`~fleet_sim.kinematics.leg_times` of driving from ``pos`` along ``waypoints``.
+                  limits: Limits = None, v_start: float = 0.0) -> LegTimes:
+        """:func:`~fleet_sim.kinematics.leg_times` of driving from ``pos`` along ``waypoints``,
+        setting off at ``v_start``.
 
         ``limits`` are the route's speed limits per step (None: none). A connector
         step from ``pos`` to the first waypoint is prepended when they differ (by
         more than 1 nm on an axis), at the first step's limit. Results are memoised by the
         waypoints (their values: a route from the bus is a new object each time,
         and a shift drives the same few routes again and again), start point and
-        profile, at most 256 of them.
+        profile (and start speed), at most 256 of them.
         """
-        key = (waypoints, pos, profile, limits)
+        key = (waypoints, pos, profile, limits, v_start)
         hit = self._legs.get(key)
         if hit is not None:
             return hit
@@ -184,7 +194,7 @@ class Fleet:
                 limits = (limits[0] if limits else None, *limits)
         else:
             pts = waypoints
-        lt = leg_times(pts, profile, limits)
+        lt = leg_times(pts, profile, limits, v_start=v_start)
         if len(self._legs) >= 256:  # bounded: a long shift with re-plans sees many routes
             self._legs.clear()
         self._legs[key] = lt
@@ -232,15 +242,16 @@ class Truck:
         self.task_id: str | None = None
         self.last_task: str | None = None  # the last task whose load it dumped
         self.route: Route | None = None  # the route being driven
-        self.drive: LegTimes | None = None
-        self.drive_t0 = 0.0
+        self.leg: LegTimes | None = None  # the leg being driven, whole
+        self.drive: LegTimes | None = None  # the motion under way: the leg, or a part of it
+        self.drive_t0 = 0.0  # when that motion started
+        self.drive_m = 0.0  # metres along the leg where it started
         self.latest: dict[str, Route] = {}  # newest revision seen per route_id
         self.driven: set[str] = set()  # route ids already driven to the end
         self.legs: dict[str, dict[str, Route]] = {}  # task_id -> leg -> route, not started
         self.ready: list[str] = []  # tasks with both legs, in arrival order
         self.wake: simpy.Event | None = None
         self.seq = 0
-        self.held_at: float | None = None  # leg seconds where it stands (traffic), None: moving
         self.offset_m = 0.0  # metres of the leg before the route's first waypoint (a connector)
         self.cleared: dict[tuple[str, int], float] = {}  # (route, revision) -> until_m
         self.spans: tuple[RouteSpan, ...] = ()  # of the latest clearance
@@ -248,6 +259,8 @@ class Truck:
         self.more: simpy.Event | None = None  # fires when the clearance grows
         self.waited_s = 0.0  # sim seconds stood at the end of a clearance
         self._stood_since: float | None = None
+        self.waiting_for = ""  # what the latest clearance says the truck waits for
+        self._stood_for = ""  # what the open stand waits for (the latest name during it)
         self.status_since = 0.0
         self.status_s: dict[str, float] = {}  # sim time spent per status, closed intervals
         self.proc = self.env.process(self._run())
@@ -309,6 +322,9 @@ class Truck:
             self.spans = c.spans
         if c.deadlock:
             self.fleet.deadlocks.add(frozenset(c.deadlock))
+        self.waiting_for = c.waiting_for or ""
+        if c.waiting_for and self._stood_since is not None:
+            self._stood_for = c.waiting_for
         if c.answers_seq is not None and c.answers_seq == self.answer_seq:
             self.answer_seq = None
             self.fleet.awaiting_clearance.discard(self.id)
@@ -333,13 +349,23 @@ class Truck:
     def where(self) -> tuple[Place, float, float, float | None]:
         """Position, speed, progress along the leg (0..1) and, with traffic, metres along the
         route's waypoints (else None), now."""
-        if self.drive is None or self.route is None:
+        if self.drive is None or self.route is None or self.leg is None:
             return self.pos, 0.0, 0.0, None
-        pos, speed, dist = self.drive.sample(self._leg_t())
-        length = self.drive.length_m
-        return (pos, 0.0 if self.held_at is not None else speed,
-                min(1.0, dist / length) if length > 0 else 1.0,
+        pos, speed, dist = self.drive.sample(self.env.now - self.drive_t0)
+        dist += self.drive_m
+        length = self.leg.length_m
+        return (pos, speed, min(1.0, dist / length) if length > 0 else 1.0,
                 max(0.0, dist - self.offset_m) if self.fleet.traffic else None)
+
+    def _moving(self) -> tuple[Place, float, float]:
+        """Where on the leg the truck is now: position, speed, metres along the leg."""
+        assert self.drive is not None
+        pos, speed, dist = self.drive.sample(self.env.now - self.drive_t0)
+        return pos, speed, self.drive_m + dist
+
+    def _set_off(self, motion: LegTimes, from_m: float) -> None:
+        """Drive ``motion`` (the leg, or a part of it starting ``from_m`` metres along) from now."""
+        self.drive, self.drive_t0, self.drive_m = motion, self.env.now, from_m
 
     def state(self) -> TruckState:
         """The truck's TruckState now (position and progress interpolated while driving)."""
@@ -369,10 +395,6 @@ class Truck:
                     return rest, "single", sp.direction
                 return "", "junction", 0
         return "", "", 0
-
-    def _leg_t(self) -> float:
-        """Seconds into the leg's timing (frozen while the truck stands at a clearance)."""
-        return self.held_at if self.held_at is not None else self.env.now - self.drive_t0
 
     def _report(self) -> None:
         """Publish the state as a request for a clearance (traffic): virtual time waits for
@@ -438,9 +460,9 @@ class Truck:
     def _stop(self, task_id: str) -> None:
         """Stop where it is, off the task (a load stays on)."""
         if self.drive is not None:
-            self.pos, _, _ = self.drive.sample(self._leg_t())
-        self.route, self.drive, self.task_id, self.held_at = None, None, None, None
-        self._end_wait()
+            self.pos, _, _ = self._moving()
+        self.route, self.leg, self.drive, self.task_id = None, None, None, None
+        self.end_wait()
         self.fleet.cancelled.append((self.id, task_id, float(self.env.now)))
         self.set_status("idle")
 
@@ -480,43 +502,58 @@ class Truck:
         return DumpRecord(self.id, task_id, *names, self.spec.payload_t, env.now, q_shovel,
                           load_s, q_dump, dump_s, depart, empty_s, haul_s)
 
-    def _drive_cleared(self, route: Route, lt: LegTimes) -> Any:
-        """Drive leg ``lt`` of ``route`` within its clearances: report at the start, at every
-        ``REPORT_M`` and where the clearance ends; stand there until it grows."""
-        env = self.env
+    def _drive_cleared(self, route: Route, lt: LegTimes, v_start: float) -> Any:
+        """Drive leg ``lt`` of ``route`` within its clearances, setting off at ``v_start``:
+        report at the start, every ``REPORT_M`` and where the clearance ends; plan each
+        stretch to stop at the clearance's end (braking in time), and plan again from where
+        it is, as fast as it goes, whenever the clearance grows; stand at the end until it
+        does. A clearance too short to brake for is a hard stop (``Fleet.hard_stops``)."""
+        env, fleet = self.env, self.fleet
         self.offset_m = max(0.0, lt.length_m - float(
             np.linalg.norm(np.diff(np.asarray(route.waypoints), axis=0), axis=1).sum()))
         key = (route.route_id, route.revision)
-        self.held_at = 0.0  # it stands until the first clearance
+        self._set_off(lt.part(0.0, 0.0, 0.0), 0.0)  # stands until the first clearance
+        stop_m, speed, reported_m = 0.0, v_start, 0.0
         self._report()
         while True:
-            t = self._leg_t()
-            d = lt.distance_at(t)
+            _, v, d = self._moving()
             if d >= lt.length_m - 1e-9:
                 return
-            until = self.cleared.get(key, 0.0) + self.offset_m
-            target = min(lt.length_m, until, d + REPORT_M)
-            if target <= d + 1e-6:  # at the end of its clearance: stand until it grows
-                if self.held_at is None:
-                    self.held_at = t
-                    self._report()
+            until = min(lt.length_m, self.cleared.get(key, 0.0) + self.offset_m)
+            if until > stop_m + 1e-6:  # the clearance grew past the planned stop: plan again
+                self.end_wait()
+                motion = lt.part(d, max(v, speed), until)
+                if motion.motion.v_in.size and motion.motion.v_in[0] < max(v, speed) - 1e-6:
+                    fleet.hard_stops += 1
+                self._set_off(motion, d)
+                stop_m, speed = until, 0.0
+            if d >= stop_m - 1e-9:  # at the end of its clearance: stand until it grows
                 if self._stood_since is None:
-                    self._stood_since = float(env.now)
+                    self._stood_since, self._stood_for = float(env.now), self.waiting_for
                 self.more = env.event()
                 yield self.more
                 self.more = None
                 continue
-            self._end_wait()
-            if self.held_at is not None:  # set off again from where it stood
-                self.drive_t0, self.held_at = env.now - self.held_at, None
-            yield env.timeout(max(0.0, lt.time_at(target) - t))
-            self._report()
+            next_m = min(stop_m, reported_m + REPORT_M)
+            if next_m <= d + 1e-9:
+                next_m = stop_m
+            assert self.drive is not None
+            dt = self.drive.time_at(next_m - self.drive_m) - (env.now - self.drive_t0)
+            self.more = env.event()
+            yield env.timeout(max(0.0, dt)) | self.more
+            grew, self.more = self.more.triggered, None
+            if not grew or self._moving()[2] >= next_m - 1e-6:
+                reported_m = next_m
+                self._report()
 
-    def _end_wait(self) -> None:
-        """A wait at the end of a clearance is over (it sets off, or its task was cancelled)."""
+    def end_wait(self) -> None:
+        """A wait at the end of a clearance is over (it sets off, its task was cancelled, or
+        the shift ends)."""
         if self._stood_since is not None:
-            self.waited_s += float(self.env.now) - self._stood_since
-            self._stood_since = None
+            now = float(self.env.now)
+            self.waited_s += now - self._stood_since
+            self.fleet.waits.append(WaitRecord(self.id, self._stood_for, self._stood_since, now))
+            self._stood_since, self._stood_for = None, ""
 
     def _station(self, feed: Feed | None, kind: Kind) -> Station:
         stations = self.fleet.stations
@@ -546,15 +583,18 @@ class Truck:
         route = self.latest[route_id]
         depart, first_eta, replans = env.now, route.eta_s, 0
         self.set_status("hauling" if loaded else "to_origin")
-        length = 0.0
+        length, v_start = 0.0, 0.0
         while True:
+            # without traffic the leg starts at the speed the truck has (a re-route under
+            # way); with traffic each stretch of it is planned from where the truck is
             lt = fleet.leg_times(route.waypoints, self.pos, self.spec.profile(loaded),
-                                 route.speed_limits_mps)
-            self.route, self.drive, self.drive_t0 = route, lt, env.now
-            self.held_at = None
+                                 route.speed_limits_mps, 0.0 if fleet.traffic else v_start)
+            self.route, self.leg = route, lt
+            if not fleet.traffic:
+                self._set_off(lt, 0.0)
             try:
                 if fleet.traffic:
-                    yield from self._drive_cleared(route, lt)
+                    yield from self._drive_cleared(route, lt, v_start)
                 else:
                     yield env.timeout(lt.total_s)
                 length += lt.length_m
@@ -563,7 +603,7 @@ class Truck:
                 assert isinstance(intr.cause, Route)  # only on_route interrupts a truck
                 if intr.cause.cancelled:
                     raise  # the cycle stops (Truck._run), the truck where it is now
-                self.pos, _, driven = lt.sample(self._leg_t())
+                self.pos, v_start, driven = self._moving()
                 length += driven
                 route = intr.cause
                 replans += 1
@@ -571,7 +611,7 @@ class Truck:
                     fleet.link.publish_state(self.state())
         end = route.waypoints[-1]
         self.pos = (float(end[0]), float(end[1]), float(end[2]))
-        self.route, self.drive, self.held_at = None, None, None
+        self.route, self.leg, self.drive = None, None, None
         self.driven.add(route_id)
         fleet.path_used(route.waypoints, loaded)
         trip = TripRecord(self.id, route.task_id or "", route.route_id, route.revision,

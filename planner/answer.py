@@ -16,7 +16,10 @@ Then, with ``options.mode == "roads"`` on a terrain with roads, the route goes
 over the road graph instead (:func:`planner.road_graph.plan_on_roads`, method
 ``"roads"``; the legs to the road network searched exactly), and with
 ``options.drivable`` the grid path becomes the polyline a truck steers
-(:func:`drive`).
+(:func:`drive`). Last, ``drive_eta_s`` is set: the time from standstill to
+standstill on the route's points with the profile's acceleration and braking
+(:func:`planner.motion.route_drive_s`; ``eta_s`` stays the cruise time the search
+minimised).
 
 Fields are looked up in the :class:`~planner.fields.FieldSet` of the terrain
 object planned on, so a route is never read from a field of another terrain
@@ -46,6 +49,7 @@ from planner.drivable import drivable_path, polyline_metrics
 from planner.errors import GoalBlocked, StartBlocked
 from planner.fields import FieldSet, fields_of, route_from_field
 from planner.landmarks import plan_with_landmarks
+from planner.motion import route_drive_s
 from planner.road_graph import plan_on_roads, road_graph
 from planner.search import PlanOptions, PlanResult, Point, plan, resolve_point
 from planner.terrain import Terrain
@@ -68,7 +72,10 @@ def answer(terrain: Terrain, start: Point, goal: Point, profile: VehicleProfile 
                                options=options)
     else:
         result = _grid_answer(terrain, start, goal, profile, options, fields)
-    return drive(terrain, result, profile) if options.drivable else result
+    if options.drivable:
+        result = drive(terrain, result, profile)
+    return replace(result, drive_eta_s=route_drive_s(result.points, profile,
+                                                     result.speed_limits))
 
 
 def drive(terrain: Terrain, result: PlanResult, profile: VehicleProfile) -> PlanResult:

@@ -90,6 +90,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
+from planner.motion import steps_of
 from planner.terrain import Terrain
 from planner.vehicle import VehicleProfile
 
@@ -122,7 +123,7 @@ _COLLINEAR_SIN = 1e-9  # |sin| of a deflection below this: a straight line
 _MERGE_M = 1e-3  # points closer than this are one point
 _BISECTIONS = 14
 _ROUNDS = 6
-_FLAT_EPS_M = 1e-9  # as fleet_sim.kinematics: a step with less horizontal extent has grade 0
+_FLAT_EPS_M = 1e-9  # as planner.motion.steps_of: a step with less horizontal extent has grade 0
 
 
 @dataclass(frozen=True)
@@ -477,11 +478,7 @@ def polyline_metrics(points: ArrayLike, speed_cap_mps: ArrayLike | None,
                              f"got shape {np.shape(speed_cap_mps)}")
         if np.isnan(cap).any() or (cap <= 0).any():
             raise ValueError("speed caps must be positive m/s (inf where none)")
-    d = np.diff(pts, axis=0)
-    horiz = np.hypot(d[:, 0], d[:, 1])
-    step = np.sqrt(horiz * horiz + d[:, 2] * d[:, 2])
-    flat = horiz < _FLAT_EPS_M
-    grade = np.where(flat, 0.0, d[:, 2] / np.where(flat, 1.0, horiz))
+    step, grade = steps_of(pts)
     speed = np.asarray(profile.speed_mps(grade, cap), dtype=np.float64).reshape(-1)
     eta = float(np.sum(step / speed))
     return (float(step.sum()), profile.v0_mps * eta, eta, float(np.abs(grade).max() * 100.0))

@@ -200,6 +200,13 @@ class PlanResult:
     points (m/s, ``inf``: none; None: no limits at all), ``min_turn_radius_m``
     its tightest turn and ``tight_turns`` each turn tighter than the truck's
     turning radius.
+
+    ``eta_s`` is the cruise time (every step at its slope speed, no acceleration
+    or braking: what the search minimises); ``drive_eta_s``, set by
+    :func:`planner.answer`, is the time from standstill to standstill with the
+    profile's acceleration and braking on ``points``
+    (:func:`planner.motion.route_drive_s`), None on a raw search result.
+    :attr:`planned_eta_s` is the one a dispatcher publishes.
     """
 
     path: NDArray[np.int64] = field(repr=False)
@@ -223,6 +230,7 @@ class PlanResult:
     speed_limits: NDArray[np.float64] | None = field(default=None, repr=False)
     min_turn_radius_m: float | None = None
     tight_turns: tuple[TightTurn, ...] = ()
+    drive_eta_s: float | None = None
 
     def __eq__(self, other: object) -> bool:
         """Equal values (the arrays compared element by element), like a dataclass's ``==``."""
@@ -245,6 +253,16 @@ class PlanResult:
     def waypoints(self) -> tuple[tuple[float, float, float], ...]:
         """The world ``(x, y, z)`` centres of :attr:`cells`."""
         return tuple(map(tuple, self.points.tolist()))
+
+    @property
+    def planned_eta_s(self) -> float:
+        """The planned ETA: ``drive_eta_s`` where known, else the cruise ``eta_s``."""
+        return self.eta_s if self.drive_eta_s is None else self.drive_eta_s
+
+    @property
+    def cruise_eta_s(self) -> float:
+        """The cruise ETA (``eta_s``: no acceleration or braking)."""
+        return self.eta_s
 
     @property
     def gap_pct(self) -> float | None:
@@ -272,7 +290,8 @@ class PlanResult:
                 "speed_limits_mps": self.speed_limits_mps,
                 "min_turn_radius_m": self.min_turn_radius_m,
                 "tight_turns": [{"x": t.x, "y": t.y, "radius_m": t.radius_m}
-                                for t in self.tight_turns]}
+                                for t in self.tight_turns],
+                "drive_eta_s": self.drive_eta_s}
 
     @property
     def speed_limits_mps(self) -> tuple[float | None, ...] | None:

@@ -51,13 +51,23 @@ class VehicleProfile:
     turning_radius_m
         The tightest turn the truck can steer (centre of the path), metres; a
         drivable route (:mod:`planner.drivable`) turns no tighter, or says where.
+    accel_mps2
+        The largest acceleration of the truck empty (m/s², ``inf``: none); laden it
+        is smaller by the mass ratio (the same tractive force moves more mass):
+        :attr:`acceleration_mps2`.
+    brake_mps2
+        The deceleration the truck plans with (service brake and retarder, m/s²,
+        ``inf``: none), laden or not.
 
     Notes
     -----
     The defaults describe a ~220 t class rigid-frame haul truck, rounded from
     public spec sheets (Caterpillar 793F: 227 t nominal payload, ~390 t gross
     machine mass, ~1.8 MW net power, 60 km/h top speed; the Komatsu 830E is
-    similar). ``efficiency = 0.85`` is a typical diesel-electric drive train;
+    similar). ``accel_mps2 = 0.5`` gives a laden truck 0.21 m/s² (0 to 30 km/h in
+    about 40 s); ``brake_mps2 = 1.0`` is a comfortable service stop (haul-road
+    stopping-distance rules assume 1.5 to 2.5 m/s² for emergencies).
+    ``efficiency = 0.85`` is a typical diesel-electric drive train;
     ``f = 0.03`` a well-kept haul road (the Caterpillar Performance Handbook
     gives 2 to 4 %). With these values a loaded truck reaches ~13.7 m/s on the
     level (below the cap) and ~3.7 m/s on an 8 % ramp; an empty one is capped
@@ -78,6 +88,8 @@ class VehicleProfile:
     grade_limit: float = 0.15
     loaded: bool = True
     turning_radius_m: float = 15.0
+    accel_mps2: float = 0.5
+    brake_mps2: float = 1.0
 
     def __post_init__(self) -> None:
         positive = ("empty_mass_kg", "power_w", "efficiency", "rolling_resistance",
@@ -87,6 +99,11 @@ class VehicleProfile:
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise InvalidOptions(f"vehicle profile {k} must be a positive number, got {v!r}",
                                      field=k)
+        for k in ("accel_mps2", "brake_mps2"):  # inf: no limit (the cruise model)
+            v = getattr(self, k)
+            if not (isinstance(v, int | float) and v > 0 and not math.isnan(v)):
+                raise InvalidOptions(f"vehicle profile {k} must be a positive number or inf, "
+                                     f"got {v!r}", field=k)
         if not (math.isfinite(self.payload_kg) and self.payload_kg >= 0):
             raise InvalidOptions(f"payload_kg must be >= 0, got {self.payload_kg!r}",
                                  field="payload_kg")
@@ -100,6 +117,12 @@ class VehicleProfile:
     @property
     def mass_kg(self) -> float:
         return self.empty_mass_kg + (self.payload_kg if self.loaded else 0.0)
+
+    @property
+    def acceleration_mps2(self) -> float:
+        """The largest acceleration in this load state: ``accel_mps2`` scaled by
+        empty mass over mass."""
+        return self.accel_mps2 * self.empty_mass_kg / self.mass_kg
 
     @property
     def v0_mps(self) -> float:
@@ -140,7 +163,9 @@ class VehicleProfile:
                 "efficiency": self.efficiency, "rolling_resistance": self.rolling_resistance,
                 "top_speed_mps": self.top_speed_mps, "grade_limit": self.grade_limit,
                 "loaded": self.loaded, "turning_radius_m": self.turning_radius_m,
-                "mass_kg": self.mass_kg, "v0_mps": self.v0_mps}
+                "accel_mps2": self.accel_mps2, "brake_mps2": self.brake_mps2,
+                "mass_kg": self.mass_kg, "v0_mps": self.v0_mps,
+                "acceleration_mps2": self.acceleration_mps2}
 
 
 def step_factor(grade: ArrayLike, rolling_resistance: float) -> NDArray[np.float64]:

@@ -218,6 +218,11 @@ class Route(Message):
     length_m: NonNegative
     cost: NonNegative
     eta_s: NonNegative
+    """The planned travel time from standstill to standstill: slope speeds, the road's
+    limits, and the truck's acceleration and braking (:mod:`planner.motion`)."""
+    cruise_eta_s: NonNegative | None = None
+    """The travel time at cruise speeds, no acceleration or braking: what the search
+    minimised (``cost / v0``); absent from older senders."""
     max_grade_pct: NonNegative
     nodes_expanded: int = Field(ge=0)
     plan_ms: NonNegative
@@ -251,6 +256,11 @@ class Route(Message):
     """Set on the last revision of a leg whose task was cancelled: the truck stops where it
     is and drops the task. Its one waypoint is the truck's last reported position (the
     leg's start if it never reported); length, cost and ETA are 0."""
+
+    @property
+    def planned_eta_s(self) -> float:
+        """``eta_s`` (the name :class:`~dispatcher.protocol.route_body.PlannedRoute` reads)."""
+        return self.eta_s
 
     @model_validator(mode="after")
     def _limits_per_step(self) -> Route:

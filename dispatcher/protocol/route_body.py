@@ -46,7 +46,9 @@ class PlannedRoute(Protocol):
     @property
     def cost(self) -> float: ...
     @property
-    def eta_s(self) -> float: ...
+    def planned_eta_s(self) -> float: ...
+    @property
+    def cruise_eta_s(self) -> float | None: ...
     @property
     def max_grade_pct(self) -> float: ...
     @property
@@ -97,9 +99,12 @@ def planned_part(result: PlannedRoute) -> bytes:
         "algorithm": result.algorithm, "profile": result.profile,
         "optimal": bool(result.optimal), "waypoints": result.points.tolist(),
         "length_m": float(result.length_m), "cost": float(result.cost),
-        "eta_s": float(result.eta_s), "max_grade_pct": float(result.max_grade_pct),
-        "nodes_expanded": int(result.nodes_expanded), "plan_ms": float(result.plan_ms),
-        "method": result.method}
+        "eta_s": float(result.planned_eta_s)}
+    if result.cruise_eta_s is not None:  # Route's field order: encode() writes the same bytes
+        values["cruise_eta_s"] = float(result.cruise_eta_s)
+    values.update({"max_grade_pct": float(result.max_grade_pct),
+                   "nodes_expanded": int(result.nodes_expanded),
+                   "plan_ms": float(result.plan_ms), "method": result.method})
     if result.optimal_cost is not None:
         values["optimal_cost"] = float(result.optimal_cost)
         values["gap_pct"] = float(result.gap_pct or 0.0)
@@ -115,8 +120,8 @@ def planned_part(result: PlannedRoute) -> bytes:
     if result.tight_turns:
         values["tight_turns"] = [{"x": float(t.x), "y": float(t.y), "radius_m": float(t.radius_m)}
                                  for t in result.tight_turns]
-    for name in ("length_m", "cost", "eta_s", "max_grade_pct", "plan_ms", "optimal_cost",
-                 "gap_pct", "search_cost", "min_turn_radius_m"):
+    for name in ("length_m", "cost", "eta_s", "cruise_eta_s", "max_grade_pct", "plan_ms",
+                 "optimal_cost", "gap_pct", "search_cost", "min_turn_radius_m"):
         v = values.get(name, 0.0)
         if not (0.0 <= v < float("inf")):
             raise ValueError(f"{name} must be finite and >= 0, got {v!r}")
@@ -152,7 +157,8 @@ def route_json(*, sender: str, seq: int, stamp: datetime, route_id: str, revisio
     >>> import numpy as np
     >>> r = NS(algorithm="astar", profile="loaded", optimal=True,
     ...        points=np.array([[0.0, 0.0, 1.0]]),
-    ...        length_m=0.0, cost=0.0, eta_s=0.0, max_grade_pct=0.0, nodes_expanded=1,
+    ...        length_m=0.0, cost=0.0, planned_eta_s=0.0, cruise_eta_s=0.0, max_grade_pct=0.0,
+    ...        nodes_expanded=1,
     ...        plan_ms=0.1, method="search", optimal_cost=None, gap_pct=None, drivable=None,
     ...        speed_limits_mps=None, min_turn_radius_m=None, tight_turns=())
     >>> body = route_json(sender="d1", seq=7, stamp=datetime(2026, 1, 2, tzinfo=UTC),

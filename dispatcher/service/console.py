@@ -172,13 +172,16 @@ def _finished(task_id: str, status: str) -> Error:
 
 
 def _current_leg(rec: TaskRecord, truck: TruckRecord | None) -> Leg | None:
-    """The published leg ``truck`` is driving, else the first not driven yet."""
+    """The published leg ``truck`` is driving, else the first not driven yet, else (every leg
+    driven, the truck queued or dumping at the end) the last one."""
     published = [leg for leg in rec.legs if leg.revision and not leg.done]
     if truck is not None and truck.state is not None:
         on = next((leg for leg in published if leg.route_id == truck.state.route_id), None)
         if on is not None:
             return on
-    return published[0] if published else None
+    if published:
+        return published[0]
+    return rec.legs[-1] if rec.legs and rec.legs[-1].revision else None
 
 
 def _eta_left(rec: TaskRecord, truck: TruckRecord) -> float | None:

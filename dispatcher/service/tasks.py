@@ -244,7 +244,7 @@ class TaskBook(Handover, TruckReports, Outcomes, Console):
             self.dispatch_pending()
             return
         etas: dict[str, float | Error] = {
-            t: (o.result.eta_s if o.result is not None else
+            t: (o.result.planned_eta_s if o.result is not None else
                 o.error or Error(code=ErrorCode.INTERNAL, message="no result"))
             for t, o in answers.items()}
         decision = assign.choose(
@@ -334,7 +334,7 @@ class TaskBook(Handover, TruckReports, Outcomes, Console):
             self._fail(rec, outcome.error or Error(code=ErrorCode.INTERNAL, message="no result"))
             return
         leg.revision += 1
-        leg.eta_s, leg.terrain_version = result.eta_s, terrain.version
+        leg.eta_s, leg.terrain_version = result.planned_eta_s, terrain.version
         leg.cells = result.cells
         sender, seq, stamp = self.headers.next_fields()
         leg.message = route_json(

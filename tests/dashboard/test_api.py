@@ -300,7 +300,8 @@ def test_a_fuzz_of_bodies_paths_and_headers_never_gets_a_500(
     from hypothesis import strategies as st
 
     json_values = st.recursive(
-        st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False)
+        st.none() | st.booleans() | st.integers()
+        | st.floats(allow_nan=False, allow_infinity=False)  # JSON carries neither
         | st.text(max_size=20),
         lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8),
                                                                     inner, max_size=4),

@@ -127,7 +127,9 @@ def check_contract(route: Route) -> None:
         grade = 0.0 if h < 1e-9 else (b[2] - a[2]) / h
         v = prof.v0_mps / (1 + abs(grade) / prof.rolling_resistance)
         eta += math.dist(a, b) / (v if cap is None else min(v, cap))
-    assert route.eta_s == pytest.approx(eta, rel=1e-9)
+    assert route.cruise_eta_s == pytest.approx(eta, rel=1e-9)
+    # the published ETA adds acceleration and braking (planner.motion, tested on its own)
+    assert route.eta_s > route.cruise_eta_s
 
 
 PAIRS = [(a, b) for a in sorted(SITE.terrain.locations) for b in sorted(SITE.terrain.locations)

@@ -27,7 +27,8 @@ def pydantic_route(r: PlanResult, *, sender: str, seq: int, stamp: datetime, req
     return Route(header=Header(sender=sender, seq=seq, stamp=stamp), route_id=f"rq-{request_id}",
                  revision=1, request_id=request_id, terrain_version=version,
                  algorithm=r.algorithm, profile=r.profile, optimal=r.optimal,
-                 waypoints=r.waypoints, length_m=r.length_m, cost=r.cost, eta_s=r.eta_s,
+                 waypoints=r.waypoints, length_m=r.length_m, cost=r.cost, eta_s=r.planned_eta_s,
+                 cruise_eta_s=r.cruise_eta_s,
                  max_grade_pct=r.max_grade_pct, nodes_expanded=r.nodes_expanded,
                  plan_ms=r.plan_ms, speed_limits_mps=r.speed_limits_mps, cache_hit=hit)
 
@@ -65,7 +66,8 @@ def test_a_task_leg_is_the_pydantic_encoding(leg: str, revision: int) -> None:
                  revision=revision, task_id="t-9", truck_id="truck-2", leg=leg,  # type: ignore[arg-type]
                  terrain_version=t.version, algorithm=r.algorithm, profile=r.profile,
                  optimal=r.optimal, waypoints=r.waypoints, length_m=r.length_m, cost=r.cost,
-                 eta_s=r.eta_s, max_grade_pct=r.max_grade_pct, nodes_expanded=r.nodes_expanded,
+                 eta_s=r.planned_eta_s, cruise_eta_s=r.cruise_eta_s, max_grade_pct=r.max_grade_pct,
+                 nodes_expanded=r.nodes_expanded,
                  plan_ms=r.plan_ms, speed_limits_mps=r.speed_limits_mps)
     assert body == encode(want)
     assert decode(Route, body) == want
@@ -148,7 +150,8 @@ def test_a_drivable_route_with_limits_and_tight_turns_is_the_pydantic_encoding()
     want = Route(header=Header(sender="d1", seq=3, stamp=stamp), route_id="rq-a", revision=1,
                  request_id="a", terrain_version=t.version, algorithm=r.algorithm,
                  profile=r.profile, optimal=r.optimal, waypoints=r.waypoints,
-                 length_m=r.length_m, cost=r.cost, eta_s=r.eta_s, max_grade_pct=r.max_grade_pct,
+                 length_m=r.length_m, cost=r.cost, eta_s=r.planned_eta_s,
+                 cruise_eta_s=r.cruise_eta_s, max_grade_pct=r.max_grade_pct,
                  nodes_expanded=r.nodes_expanded, plan_ms=r.plan_ms, drivable=True,
                  search_cost=r.cost * 1.01,
                  speed_limits_mps=tuple(None if v == np.inf else v for v in limits.tolist()),

@@ -531,7 +531,8 @@ def assert_matches(route: Route, expected: PlanResult) -> None:
     """A published route is the oracle's route: same waypoints, cost, ETA and terrain version."""
     assert [tuple(p) for p in route.waypoints] == list(expected.waypoints)
     assert route.cost == pytest.approx(expected.cost, rel=1e-9)
-    assert route.eta_s == pytest.approx(expected.eta_s, rel=1e-9)
+    assert route.eta_s == pytest.approx(expected.planned_eta_s, rel=1e-9)
+    assert route.cruise_eta_s == pytest.approx(expected.eta_s, rel=1e-9)
     assert route.length_m == pytest.approx(expected.length_m, rel=1e-9)
     assert route.terrain_version == expected.terrain_version
 

@@ -576,6 +576,29 @@ payload_kg = 100000.0
     assert site.profiles["mid"].turning_radius_m == 12.0  # from [truck]
 
 
+def test_acceleration_and_braking_in_truck_and_profiles(tmp_path: Path) -> None:
+    path = write(tmp_path, """
+[terrain]
+builtin = "demo"
+
+[truck]
+accel_mps2 = 0.4
+brake_mps2 = inf
+
+[profiles.small]
+accel_mps2 = 0.8
+""")
+    site = load_site(path)
+    loaded, empty = site.profiles["loaded"], site.profiles["empty"]
+    assert (empty.accel_mps2, empty.brake_mps2) == (0.4, float("inf"))
+    # the same force moves the payload too: by hand, 0.4 * 160 t / 380 t
+    assert loaded.acceleration_mps2 == pytest.approx(0.4 * 160 / 380)
+    assert empty.acceleration_mps2 == 0.4
+    assert site.profiles["small-empty"].accel_mps2 == 0.8
+    with pytest.raises(SiteError, match="accel_mps2"):
+        load_site(write(tmp_path, '[terrain]\nbuiltin = "demo"\n[truck]\naccel_mps2 = 0\n'))
+
+
 def test_site_applies_its_roads_to_a_bare_terrain() -> None:
     t = Terrain(np.zeros((5, 5)), locations={"p": (0, 0), "q": (4, 0)})
     loaded = VehicleProfile()

@@ -80,7 +80,10 @@ def job(terrain: Terrain, job_id: int, start, goal, **options) -> PlanJob:
 
 
 def same_route(got, want) -> bool:
-    return dataclasses.replace(got, plan_ms=0.0) == dataclasses.replace(want, plan_ms=0.0)
+    """The same route as ``plan()``'s, which leaves ``drive_eta_s`` (set by answer()) unset."""
+    return (dataclasses.replace(got, plan_ms=0.0, drive_eta_s=None)
+            == dataclasses.replace(want, plan_ms=0.0, drive_eta_s=None)
+            and got.drive_eta_s is not None and got.drive_eta_s > got.eta_s)
 
 
 @pytest.fixture(scope="module")
@@ -155,7 +158,8 @@ def test_every_route_comes_encoded_with_its_result(make_pool: PoolFactory,
         # an independent encode of the same route: pydantic's Route, its planned part
         route = json.loads(b"{" + outcome.planned_json + b"}")
         assert route["waypoints"] == [list(w) for w in outcome.result.waypoints]
-        assert route["eta_s"] == outcome.result.eta_s
+        assert route["eta_s"] == outcome.result.planned_eta_s
+        assert route["cruise_eta_s"] == outcome.result.eta_s
         assert outcome.planned_json == planned_part(outcome.result)
     # no route, no encoding
     other = make_pool(walled, workers=1)

@@ -78,7 +78,8 @@ def test_routes_are_the_planners_own(demo_site: Site) -> None:
                              demo_site.profile("loaded"), opts)}
     for m in routes:
         r, want = m.route, expect[m.route.leg or ""]
-        assert r.waypoints == want.waypoints and r.eta_s == pytest.approx(want.eta_s)
+        assert r.waypoints == want.waypoints and r.eta_s == pytest.approx(want.planned_eta_s)
+        assert r.cruise_eta_s == pytest.approx(want.eta_s)
         assert r.profile == want.profile and r.truck_id == "truck-1"
         assert r.route_id == f"t0.{r.leg}" and r.task_id == "t0" and r.revision == 1
 

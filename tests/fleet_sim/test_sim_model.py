@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable, Iterable
 from datetime import UTC, datetime
 from typing import Any
@@ -28,7 +29,10 @@ from fleet_sim.link import BusLink, DispatchLink, Incoming, RouteIn
 from fleet_sim.model import DispatcherTimeout, Simulation
 from planner.vehicle import VehicleProfile
 
-LOADED, EMPTY = VehicleProfile().laden(), VehicleProfile().empty()
+CRUISE = VehicleProfile(accel_mps2=math.inf, brake_mps2=math.inf)
+LOADED, EMPTY = CRUISE.laden(), CRUISE.empty()
+"""The scripted trucks drive the cruise model (no acceleration or braking limit), so the
+queueing and KPI times here are hand-computable; test_kinematics covers the motion."""
 PLACES = {"park": (0.0, 0.0, 0.0), "shovel": (1000.0, 0.0, 0.0), "crusher": (1000.0, 800.0, 0.0)}
 
 
@@ -92,7 +96,8 @@ def plan(load_s: float = 100.0, dump_s: float = 50.0, **kw: Any) -> ShiftPlan:
 
 
 def trucks(n: int) -> list[TruckSpec]:
-    return [TruckSpec(f"truck-{i}", PLACES["park"], 220.0) for i in range(1, n + 1)]
+    return [TruckSpec(f"truck-{i}", PLACES["park"], 220.0, LOADED, EMPTY)
+            for i in range(1, n + 1)]
 
 
 def test_one_cycle_times_add_up() -> None:

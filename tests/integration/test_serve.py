@@ -187,7 +187,8 @@ def error_of(replies: list[Reply]) -> Error:
 def assert_route_matches(route: Route, oracle: PlanResult) -> None:
     """The wire route is the oracle's plan (JSON floats round-trip exactly)."""
     assert route.terrain_version == oracle.terrain_version
-    assert route.eta_s == pytest.approx(oracle.eta_s, rel=1e-12)
+    assert route.eta_s == pytest.approx(oracle.planned_eta_s, rel=1e-12)
+    assert route.cruise_eta_s == pytest.approx(oracle.eta_s, rel=1e-12)
     assert route.cost == pytest.approx(oracle.cost, rel=1e-12)
     assert route.length_m == pytest.approx(oracle.length_m, rel=1e-12)
     assert len(route.waypoints) == len(oracle.waypoints)

@@ -17,6 +17,7 @@ from scipy import ndimage
 from fleet_sim.kinematics import leg_times
 from planner.drivable import Drivable, drivable_path, polyline_metrics, turn_radii
 from planner.errors import PlannerError
+from planner.motion import route_drive_s
 from planner.search import PlanOptions, plan
 from planner.synthetic import builtin_terrain
 from planner.terrain import Terrain
@@ -24,6 +25,7 @@ from planner.vehicle import VehicleProfile
 
 EXACT = PlanOptions(algorithm="exact")
 PROFILE = VehicleProfile()
+CRUISE = VehicleProfile(accel_mps2=math.inf, brake_mps2=math.inf)
 END_M = 30.0
 
 
@@ -125,8 +127,12 @@ def test_demo_metrics_match_the_simulation(demo_routes: tuple[Terrain, list]) ->
     _, routes = demo_routes
     for _, _, _, d in routes:
         length, cost, eta, grade = polyline_metrics(d.points, d.speed_cap_mps, PROFILE)
-        lt = leg_times(d.points, PROFILE)
+        lt = leg_times(d.points, CRUISE)  # the cruise ETA: no acceleration or braking
         assert eta == pytest.approx(lt.total_s, rel=1e-9)
+        drive = leg_times(d.points, PROFILE, d.speed_cap_mps.tolist())
+        assert route_drive_s(d.points, PROFILE, d.speed_cap_mps) == pytest.approx(
+            drive.total_s, rel=1e-12)
+        assert drive.total_s > eta
         assert length == pytest.approx(lt.length_m, rel=1e-9)
         assert cost == pytest.approx(PROFILE.v0_mps * lt.total_s, rel=1e-9)
         assert grade == pytest.approx(float(np.abs(lt.grade).max()) * 100, rel=1e-9)
