@@ -14,9 +14,8 @@ default shift plan, with a trace sampled each second (for the report's
    and without traffic;
 3. the stress site ``demo-single-ramp`` (the spiral ramp one lane, used both
    ways) at several fleet sizes: every rule's KPI, deadlocks;
-4. the issue's speed target (100 trucks x 12 h in <= 5 s with traffic) on a
-   shorter shift of 100 trucks, beside the same shift without traffic: the wall
-   times as measured (the full shift is not run: see the report).
+4. the issue's speed target: 100 trucks x 12 h with traffic (no trace), beside
+   the same shift without traffic, wall times as measured.
 
 ``--quick``: shorter shifts and fewer fleet sizes, into ``bench/results/quick``.
 """
@@ -46,11 +45,13 @@ def settle_args(a: argparse.Namespace) -> None:
     a.hours = a.hours or (0.5 if a.quick else 2.0)
     a.fleets = (4, 12) if a.quick else (4, 8, 12, 16, 20, 24)
     a.stress_fleets = (4,) if a.quick else (6, 12, 20)
-    a.speed_trucks, a.speed_hours = (20, 0.25) if a.quick else (100, 0.25)
+    a.speed_trucks, a.speed_hours = (20, 0.25) if a.quick else (100, 12.0)
 
 
-def shift(site: Any, trucks: int, hours: float, *, traffic: bool) -> dict[str, Any]:
-    """One shift of ``trucks`` trucks; its report's fleet and traffic KPIs and wall time."""
+def shift(site: Any, trucks: int, hours: float, *, traffic: bool, trace: bool = True
+          ) -> dict[str, Any]:
+    """One shift of ``trucks`` trucks; its report's fleet and traffic KPIs and wall time
+    (with traffic and ``trace``, a trace each second for the gap and single-lane KPIs)."""
     from dispatcher.protocol import Keys
     from dispatcher.server import in_process
     from dispatcher.site import TruckSpec
@@ -68,7 +69,7 @@ def shift(site: Any, trucks: int, hours: float, *, traffic: bool) -> dict[str, A
         link = BusLink(bus, Keys("mine", site.name), periodic_states=False)
         t0 = time.perf_counter()
         res = Simulation(trucks_from_site(site), plan, link, seed=SEED, run_id="bench",
-                         traffic=traffic, trace_period_s=1.0 if traffic else None
+                         traffic=traffic, trace_period_s=1.0 if traffic and trace else None
                          ).run(hours * 3600)
         wall = time.perf_counter() - t0
     rep = res.report()
@@ -89,7 +90,7 @@ def run(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     out["curve"] = [shift(demo, n, args.hours, traffic=t)
                     for n in args.fleets for t in (False, True)]
     out["stress"] = [shift(stress, n, args.hours, traffic=True) for n in args.stress_fleets]
-    out["speed"] = [shift(demo, args.speed_trucks, args.speed_hours, traffic=t)
+    out["speed"] = [shift(demo, args.speed_trucks, args.speed_hours, traffic=t, trace=False)
                     for t in (False, True)]
     return out
 
@@ -139,13 +140,15 @@ def section(res: dict[str, Any]) -> list[str]:
           md_table(["trucks", "hours", "t/h", "trips", "ETA error %", "waits s", "min gap m",
                     "opposing on a single lane", "deadlocks", "wall s"], rows), ""]
     off, on = res["speed"]
+    met = on["hours"] >= 12 and on["trucks"] >= 100 and on["wall_s"] <= 5.0
     L += ["### Speed", "",
-          f"The issue's target is 100 trucks x 12 h with traffic in <= 5 s. Measured: "
-          f"{on['trucks']} trucks x {on['hours']} h, {fmt(on['wall_s'], '.1f')} s with "
-          f"traffic, {fmt(off['wall_s'], '.2f')} s without, same run. The full shift was "
-          "not run here (at this rate it would take many minutes): **not met**. Every "
-          "report a driving truck makes (every 50 m and at each clearance end) is a round "
-          "trip to the dispatcher's control thread that virtual time waits for.", ""]
+          f"The issue's target is 100 trucks x 12 h with traffic in <= 5 s. Measured (no "
+          f"trace): {on['trucks']} trucks x {on['hours']:g} h, {fmt(on['wall_s'], '.1f')} s "
+          f"with traffic ({fmt(on['tonnes_per_hour'], '.0f')} t/h), "
+          f"{fmt(off['wall_s'], '.2f')} s without ({fmt(off['tonnes_per_hour'], '.0f')} t/h), "
+          f"same run: **{'met' if met else 'not met'}**. Every report a driving truck makes "
+          "(every 50 m and at each clearance end) is a round trip to the dispatcher's "
+          "control thread that virtual time waits for.", ""]
     return L
 
 

@@ -226,6 +226,7 @@ class Simulation:
                 if msg is not None:
                     self.handle(msg)
                 continue
+            self.fleet.wake_due()
             if env.peek() > until:
                 return until
             env.step()
@@ -293,4 +294,5 @@ class Simulation:
             if target > env.now:
                 env.run(until=target)  # catch the model up to the wall clock
             self.handle(msg)
+            self.fleet.wake_due()
         return until

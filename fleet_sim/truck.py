@@ -75,6 +75,8 @@ REPORT_M = 50.0
 """With traffic, a driving truck reports its state every this many metres (so those behind
 it are cleared on as it goes), besides where its clearance ends."""
 
+_DRIVING = ("to_origin", "hauling")
+
 Limits = tuple[float | None, ...] | None
 """A route's speed limit per step in m/s (None: none; the whole: no limits)."""
 
@@ -147,11 +149,32 @@ class Fleet:
         self.deadlocks: set[frozenset[str]] = set()  # cycles of waits the dispatcher saw
         self.waits: list[WaitRecord] = []  # stands at the end of a clearance, closed
         self.hard_stops = 0  # clearances too short to brake for (traffic)
+        self._to_wake: dict[str, Truck] = {}  # given work, to be woken in fleet order
 
     def add(self, spec: TruckSpec, desk: TaskDesk) -> Truck:
         """Make the truck of ``spec`` (its process starts at once) working for ``desk``."""
-        truck = self.trucks[spec.truck_id] = Truck(self, desk, spec)
+        truck = self.trucks[spec.truck_id] = Truck(self, desk, spec, len(self.trucks))
         return truck
+
+    def to_wake(self, truck: Truck) -> bool:
+        """Wake ``truck`` (it has work) with :meth:`wake_due`; False: it is to be woken already."""
+        if truck.id in self._to_wake:
+            return False
+        self._to_wake[truck.id] = truck
+        return True
+
+    def wake_due(self) -> None:
+        """Wake the trucks given work since the last call, in fleet order: the order their
+        routes came in depends on the dispatcher's planner threads, and trucks set off at
+        one sim instant must do so in the same order in every run (they may meet at a
+        shovel, or at a clearance). The driver calls it before the clock moves on."""
+        if not self._to_wake:
+            return
+        woken = sorted(self._to_wake.values(), key=lambda t: t.index)
+        self._to_wake.clear()
+        for truck in woken:
+            if truck.wake is not None and not truck.wake.triggered:
+                truck.wake.succeed()
 
     def publish_states(self) -> None:
         """Publish every truck's state, in fleet order."""
@@ -230,8 +253,9 @@ class Fleet:
 class Truck:
     """One truck's state and process (made by :meth:`Fleet.add`)."""
 
-    def __init__(self, fleet: Fleet, desk: TaskDesk, spec: TruckSpec) -> None:
+    def __init__(self, fleet: Fleet, desk: TaskDesk, spec: TruckSpec, index: int = 0) -> None:
         self.fleet = fleet
+        self.index = index  # its place in the fleet (the order trucks set off in at one time)
         self.desk = desk
         self.env = fleet.env
         self.spec = spec
@@ -260,6 +284,7 @@ class Truck:
         self.waited_s = 0.0  # sim seconds stood at the end of a clearance
         self._stood_since: float | None = None
         self.waiting_for = ""  # what the latest clearance says the truck waits for
+        self.desk_knows = False  # the latest clearance is of a leg the dispatcher's desk knows
         self._stood_for = ""  # what the open stand waits for (the latest name during it)
         self.status_since = 0.0
         self.status_s: dict[str, float] = {}  # sim time spent per status, closed intervals
@@ -306,8 +331,7 @@ class Truck:
             feed = self.desk.own_feed(route.task_id)
             if feed is not None:
                 self.fleet.stations.learn(feed, legs)
-            if self.wake is not None and not self.wake.triggered:
-                self.wake.succeed()
+            if self.wake is not None and not self.wake.triggered and self.fleet.to_wake(self):
                 self.fleet.waiting -= 1
 
     def on_clearance(self, c: Clearance) -> None:
@@ -323,6 +347,7 @@ class Truck:
         if c.deadlock:
             self.fleet.deadlocks.add(frozenset(c.deadlock))
         self.waiting_for = c.waiting_for or ""
+        self.desk_knows = bool(c.spans)  # only a leg the desk knows has spans
         if c.waiting_for and self._stood_since is not None:
             self._stood_for = c.waiting_for
         if c.answers_seq is not None and c.answers_seq == self.answer_seq:
@@ -385,8 +410,8 @@ class Truck:
         clearance's spans (see :data:`~fleet_sim.records.TRACE_COLUMNS`); empty: unknown."""
         if distance is None or self.route is None:
             return "", "", 0
-        for sp in self.spans:  # a truck at a span's start is still on the one before
-            if sp.from_m < distance <= sp.to_m and sp.resource is not None:
+        for sp in self.spans:  # a truck at a span's start (to rounding) is on the one before
+            if sp.from_m + 1e-6 < distance <= sp.to_m + 1e-6 and sp.resource is not None:
                 kind, _, rest = sp.resource.partition(":")
                 if kind == "lane":
                     segment, _, lane = rest.rpartition(":")
@@ -405,10 +430,19 @@ class Truck:
         self.fleet.link.publish_state(state)
 
     def set_status(self, status: TruckStatus) -> None:
+        """Change status and publish the state; with traffic, a truck leaving a leg the
+        dispatcher's desk knows waits (in virtual time) for the desk's answer, so what its
+        leaving frees reaches the others at this sim time."""
         now = self.env.now
         self.status_s[self.status] = self.status_s.get(self.status, 0.0) + now - self.status_since
+        leaving = self.status in _DRIVING and status not in _DRIVING and self.desk_knows
         self.status, self.status_since = status, now
-        self.fleet.link.publish_state(self.state())
+        state = self.state()
+        if leaving:
+            self.desk_knows = False
+            self.answer_seq = state.header.seq
+            self.fleet.awaiting_clearance.add(self.id)
+        self.fleet.link.publish_state(state)
 
     @property
     def awaiting_work(self) -> bool:

@@ -70,4 +70,6 @@ class Clearance(Message):
     """The ``header.seq`` of the truck's TruckState this clearance answers: every state of a
     truck driving a leg the dispatcher knows is answered with its clearance, changed or
     not, after the clearances that state changed for other trucks (a simulation in
-    virtual time waits for it)."""
+    virtual time waits for it); so is the first state after such a leg that is not
+    driving (queued, idle...: the truck leaves the roads), with a clearance to where it
+    is, after the clearances its leaving changed."""

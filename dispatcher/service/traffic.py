@@ -7,7 +7,9 @@ the route and revision it names) moves that truck along its route in the
 extended and each one that changed is published on
 ``trucks/{id}/clearance``. A truck that stops driving (at a station, idle,
 offline) or reports a route this dispatcher no longer has leaves the manager
-and so frees what it held. Runs on the control thread, like the task book.
+and so frees what it held; the first such state is answered too (after the clearances
+the leave changed), with the truck's last clearance-to-where-it-is, so a simulation in
+virtual time can wait for it. Runs on the control thread, like the task book.
 
 Tickets (who waited first, ``loaded_priority_s``) count the reporting trucks'
 clocks: the stamp of the state that made the grant (sim time in a simulation,
@@ -29,7 +31,7 @@ from dispatcher.protocol.traffic import MAX_HELD
 from dispatcher.service.planning import Headers
 from dispatcher.site import Site
 from dispatcher.traffic import Clearance as ManagerClearance
-from dispatcher.traffic import Resource, TrafficManager, TrafficMap, TrafficRules
+from dispatcher.traffic import Resource, Span, TrafficManager, TrafficMap, TrafficRules
 from dispatcher.transport import Bus
 from planner.answer import road_graph_of
 
@@ -62,6 +64,7 @@ class TrafficDesk:
         # truck -> (route id, revision, waypoints, metres along them at each)
         self._routes: dict[str, tuple[str, int, NDArray[np.float64], NDArray[np.float64]]] = {}
         self._sent: dict[str, tuple[float, str | None]] = {}
+        self._spans: dict[bytes, list[Span]] = {}  # route points -> their spans
 
     def on_state(self, state: TruckState, route_message: bytes | None) -> None:
         """A truck's report; ``route_message``: the encoded Route of the leg it names (None:
@@ -70,7 +73,14 @@ class TrafficDesk:
         tid = state.truck_id
         self._now = max(self._now, state.header.stamp.timestamp())
         if state.status not in DRIVING:
-            self.leave(tid)
+            known = self._routes.get(tid)
+            if known is not None:  # it leaves the roads: free what it held, then say so
+                at = self.manager.position(tid)
+                self.leave(tid)
+                self._put(Clearance(header=self.headers.next(), truck_id=tid,
+                                    route_id=known[0], revision=known[1], until_m=at,
+                                    stop=(state.x, state.y, state.z),
+                                    answers_seq=state.header.seq))
             return
         known = self._routes.get(tid)
         if known is not None and route_message and known[:2] == (state.route_id,
@@ -92,10 +102,21 @@ class TrafficDesk:
         pts = route.points
         cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
         self._routes[tid] = (route.route_id, route.revision, pts, cum)
-        self.manager.assign(tid, f"{route.route_id}#{route.revision}", self.map.itinerary(pts),
+        self.manager.assign(tid, f"{route.route_id}#{route.revision}", self._itinerary(pts),
                             loaded=state.loaded, at_s=self._distance(state, cum))
         self._sent.pop(tid, None)
         self._advance(tid, state)
+
+    def _itinerary(self, pts: NDArray[np.float64]) -> list[Span]:
+        """The spans of a route's points, memoised by their values (a shift drives the same
+        few paths again and again; a route's spans take ~20 ms to find), at most 256."""
+        key = pts.tobytes()
+        spans = self._spans.get(key)
+        if spans is None:
+            if len(self._spans) >= 256:
+                self._spans.clear()
+            spans = self._spans[key] = self.map.itinerary(pts)
+        return spans
 
     def _advance(self, tid: str, state: TruckState) -> None:
         """Move the truck to where the state says; grant; answer the state."""

@@ -54,8 +54,6 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-import networkx as nx
-
 from dispatcher.traffic.network import Resource, Span
 
 __all__ = ["Clearance", "TrafficManager", "TrafficRules"]
@@ -115,13 +113,6 @@ class _Truck:
     blocked_by: set[str] = field(default_factory=set)
 
 
-def _lane_key(span: Span) -> tuple[Resource, int] | None:
-    """The lane a span drives (a single lane counts per direction), or None."""
-    if span.resource is None or span.resource[0] == "junction":
-        return None
-    return span.resource, span.direction
-
-
 class TrafficManager:
     """Grants clearances to the trucks it is told of; see the module docstring."""
 
@@ -129,6 +120,9 @@ class TrafficManager:
         self.rules = rules or TrafficRules()
         self._trucks: dict[str, _Truck] = {}
         self._holders: dict[Resource, set[str]] = {}
+        # lane -> the (truck, span) pairs of the routes on it: the claims to look at
+        self._on_lane: dict[tuple[Resource, int], list[tuple[_Truck, Span]]] = {}
+        self._changed: set[str] = set()  # trucks told of since the last grant
 
     # -- what the dispatcher tells it ---------------------------------------------------
     def assign(self, truck_id: str, route_key: str, spans: Sequence[Span], *,
@@ -141,16 +135,27 @@ class TrafficManager:
         t = _Truck(truck_id, route_key, list(spans), self.rules.truck_length_m, loaded,
                    s=at_s, until=at_s)
         self._trucks[truck_id] = t
+        self._changed.add(truck_id)
         for span in spans:
             if span.mutex and span.s0 <= at_s and span.s1 >= at_s - t.length:
                 self._take(t, span.resource)  # type: ignore[arg-type]
+            lane = span.lane
+            if lane is not None:
+                self._on_lane.setdefault(lane, []).append((t, span))
 
     def remove(self, truck_id: str) -> None:
         """A truck leaves the roads (its route is done, it is withdrawn or lost)."""
         t = self._trucks.pop(truck_id, None)
         if t is not None:
+            self._changed.add(truck_id)
             for r in list(t.holds):
                 self._release(t, r)
+            for lane in {lane for span in t.spans if (lane := span.lane) is not None}:
+                left = [e for e in self._on_lane[lane] if e[0] is not t]
+                if left:
+                    self._on_lane[lane] = left
+                else:
+                    del self._on_lane[lane]
 
     def advance(self, truck_id: str, s: float) -> None:
         """The truck is ``s`` metres along its route; what its rear has passed is released.
@@ -159,6 +164,7 @@ class TrafficManager:
         clearance's end, and :class:`ValueError` says so).
         """
         t = self._trucks[truck_id]
+        self._changed.add(truck_id)
         if s > t.until + 1e-6:
             t.s = max(t.s, t.until)
             raise ValueError(f"{truck_id} reports {s:.2f} m, beyond its clearance "
@@ -173,8 +179,20 @@ class TrafficManager:
 
     # -- the grants ----------------------------------------------------------------------
     def grant(self, now: float) -> dict[str, Clearance]:
-        """Extend every truck's clearance as far as the rules allow; the clearances."""
-        order = sorted(self._trucks.values(), key=lambda t: self._order(t, now))
+        """Extend every truck's clearance as far as the rules allow; the clearances.
+
+        Only the trucks that may get more are looked at: those told of since the last
+        grant (assigned, advanced), those waiting for one of them or for one removed,
+        and those short of their horizon for no named reason. A truck blocked by
+        others that did not move can get nothing more (a clearance only grows, so
+        nothing a grant gives frees anyone), and a truck with all of its horizon
+        cleared gets more only once it advances. The rest keep their clearances.
+        """
+        changed, self._changed = self._changed, set()
+        order = sorted((t for t in self._trucks.values()
+                        if t.truck_id in changed or not changed.isdisjoint(t.blocked_by)
+                        or (not t.blocked_by and t.until < self._goal(t) - 1e-9)),
+                       key=lambda t: self._order(t, now))
         for t in order:
             self._extend(t, now)
         return {t.truck_id: self.clearance(t.truck_id) for t in self._trucks.values()}
@@ -205,12 +223,8 @@ class TrafficManager:
         """
         stopped = {t.truck_id for t in self._trucks.values()
                    if t.s >= t.until - 1e-6 and t.until < self._route_end(t) - 1e-6}
-        waits = nx.DiGraph((tid, o) for tid in stopped for o in self._trucks[tid].blocked_by
-                           if o in stopped)
-        try:
-            return [u for u, _ in nx.find_cycle(waits)]
-        except nx.NetworkXNoCycle:
-            return []
+        return _find_cycle({tid: sorted(o for o in self._trucks[tid].blocked_by if o in stopped)
+                            for tid in sorted(stopped)})
 
     # -- inside --------------------------------------------------------------------------
     def _order(self, t: _Truck, now: float) -> tuple[float, str]:
@@ -236,9 +250,12 @@ class TrafficManager:
     def _route_end(self, t: _Truck) -> float:
         return t.spans[-1].s1 if t.spans else 0.0
 
+    def _goal(self, t: _Truck) -> float:
+        """How far the truck's clearance may reach now: its horizon, or its route's end."""
+        return min(self._route_end(t), t.s + self.rules.horizon_m)
+
     def _extend(self, t: _Truck, now: float) -> None:
-        end = self._route_end(t)
-        goal = min(end, t.s + self.rules.horizon_m)
+        goal = self._goal(t)
         t.blocked_by = set()
         t.waiting_for = ()
         while t.until < goal - 1e-9:
@@ -275,22 +292,21 @@ class TrafficManager:
         """Other trucks' claims on ``lane`` as ``(from, to, truck)`` in lane positions
         (:meth:`~dispatcher.traffic.network.Span.along`)."""
         out = []
-        for o in self._trucks.values():
+        for o, span in self._on_lane.get(lane, ()):
             if o.truck_id == but:
                 continue
             lo, hi = o.s - o.length, o.until
-            for span in o.spans:
-                if _lane_key(span) != lane or span.s1 <= lo or span.s0 >= hi:
-                    continue  # not on this lane, or only touching it (standing at its entry)
-                out.append((span.along(max(lo, span.s0)), span.along(min(hi, span.s1)),
-                            o.truck_id))
+            if span.s1 <= lo or span.s0 >= hi:
+                continue  # not on this stretch, or only touching it (standing at its entry)
+            out.append((span.along(max(lo, span.s0)), span.along(min(hi, span.s1)),
+                        o.truck_id))
         return out
 
     def _lane_reach(self, t: _Truck, span: Span, s_from: float, s_to: float) -> float:
         """How far (route metres, from ``s_from`` up to ``s_to``) ``t`` may claim on
         ``span``'s lane keeping ``following_m`` to every other claim on it, both along
         the lane's centreline and along ``t``'s own route (which cuts its bends)."""
-        lane = _lane_key(span)
+        lane = span.lane
         if lane is None:
             return s_to
         f = self.rules.following_m
@@ -317,7 +333,7 @@ class TrafficManager:
     def _entry_shortfall(self, t: _Truck, span: Span) -> float:
         """How much closer than ``following_m`` to ``span``'s start another truck's claim on
         its lane is (0: none is)."""
-        lane = _lane_key(span)
+        lane = span.lane
         if lane is None or not span.at_a:
             return 0.0
         entry = span.at_a[0]
@@ -397,3 +413,27 @@ class TrafficManager:
                        if os.s1 >= o.s - o.length):
                     out.add(h)  # a single lane held the other way
         return out
+
+
+def _find_cycle(waits: dict[str, list[str]]) -> list[str]:
+    """A cycle of the directed graph ``waits`` (node -> nodes it waits for), in order; empty
+    when there is none. A depth-first search without recursion (this runs on every grant:
+    about ten times faster than building a networkx graph for it)."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    for root in waits:
+        if root in state:
+            continue
+        state[root] = 1
+        path, stack = [root], [iter(waits[root])]
+        while stack:
+            nxt = next(stack[-1], None)
+            if nxt is None:
+                state[path.pop()] = 2
+                stack.pop()
+            elif state.get(nxt) == 1:
+                return path[path.index(nxt):]
+            elif nxt not in state:
+                state[nxt] = 1
+                path.append(nxt)
+                stack.append(iter(waits.get(nxt, ())))
+    return []

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -75,12 +76,31 @@ class Span:
 
     def along(self, s: float) -> float:
         """The lane position (centreline metres times ``direction``) at route position ``s``."""
-        return float(np.interp(s, self.at_s, self.at_a)) if self.at_s else 0.0
+        return _interp(s, self.at_s, self.at_a) if self.at_s else 0.0
 
     def route_at(self, a: float) -> float:
         """The route position at lane position ``a`` (the inverse of :meth:`along`; clipped to
         the span)."""
-        return float(np.interp(a, self.at_a, self.at_s)) if self.at_s else self.s0
+        return _interp(a, self.at_a, self.at_s) if self.at_s else self.s0
+
+    @property
+    def lane(self) -> tuple[Resource, int] | None:
+        """The lane the span drives (a single lane counts per direction), or None."""
+        if self.resource is None or self.resource[0] == "junction":
+            return None
+        return self.resource, self.direction
+
+
+def _interp(x: float, xs: tuple[float, ...], ys: tuple[float, ...]) -> float:
+    """``numpy.interp(x, xs, ys)`` for one point, on Python floats (the manager's hot path:
+    about 20 times faster than numpy for a scalar)."""
+    if x <= xs[0]:
+        return ys[0]
+    if x >= xs[-1]:
+        return ys[-1]
+    j = bisect_right(xs, x) - 1  # xs[j] <= x < xs[j + 1]
+    x0, x1 = xs[j], xs[j + 1]
+    return ys[j] + (ys[j + 1] - ys[j]) * (x - x0) / (x1 - x0)
 
 
 @dataclass(frozen=True)

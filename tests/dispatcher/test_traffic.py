@@ -27,6 +27,7 @@ import random
 from collections import Counter
 from dataclasses import dataclass, field
 
+import networkx as nx
 import numpy as np
 import pytest
 from numpy.typing import NDArray
@@ -348,3 +349,28 @@ def test_the_stress_sites_finish_every_cycle_without_breaking_a_rule(net: Networ
     shortest = min(2 * (unhindered(a, b, 8.0) + unhindered(b, a, 12.0)) + 3 * 30.0
                    for (a, b, _), _ in net.plans)
     assert took >= shortest
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_the_cycle_search_agrees_with_networkx(seed: int) -> None:
+    """The manager's own depth-first search (it runs on every grant) against networkx's:
+    a cycle exactly when networkx finds one, and what it returns is a cycle of the graph."""
+    from dispatcher.traffic.manager import _find_cycle
+
+    rng = np.random.default_rng(seed)
+    for _ in range(200):
+        n = int(rng.integers(1, 9))
+        nodes = [f"t{i}" for i in range(n)]
+        waits = {u: sorted({nodes[int(j)] for j in rng.integers(0, n, int(rng.integers(0, 3)))})
+                 for u in nodes}
+        g = nx.DiGraph([(u, v) for u, vs in waits.items() for v in vs])
+        g.add_nodes_from(nodes)
+        cycle = _find_cycle(waits)
+        try:
+            nx.find_cycle(g)
+            has = True
+        except nx.NetworkXNoCycle:
+            has = False
+        assert bool(cycle) == has
+        for a, b in zip(cycle, cycle[1:] + cycle[:1], strict=True):
+            assert b in waits[a]

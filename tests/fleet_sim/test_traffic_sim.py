@@ -75,7 +75,7 @@ class Tap:
 FLEET = 6
 
 
-def shift(seed: int, hours: float) -> tuple[SimResult, Tap]:
+def shift(seed: int, hours: float, *, trace: bool = True) -> tuple[SimResult, Tap]:
     base = ShiftPlan.from_mapping(SITE.shift, list(SITE.terrain.locations))
     plan = ShiftPlan(feeds=base.feeds, stations={
         f.shovel: StationSpec(f.shovel, "shovel", jitter=0.3) for f in base.feeds})
@@ -89,7 +89,8 @@ def shift(seed: int, hours: float) -> tuple[SimResult, Tap]:
         # tonnes of 8 are no higher); at 8, seed 3 left one truck one leg in 2 h (junction
         # grants are not in ticket order: docs/STATUS.md, issue 15)
         res = Simulation(trucks_from_site(SITE, FLEET), plan, link, seed=seed,
-                         traffic=True, trace_period_s=1.0).run(hours * 3600)
+                         traffic=True, trace_period_s=1.0 if trace else None
+                         ).run(hours * 3600)
         for h in handles:
             h.close()
     return res, tap
@@ -205,6 +206,19 @@ def test_the_stress_site_keeps_every_rule_and_every_truck_moves(seed: int) -> No
     assert set(report["clearance_wait_s"]) == set(res.truck_ids)
     assert report["clearance_wait_s_total"] > 0  # one lane both ways: somebody waited
     assert report["eta_error_pct"]["max"] >= report["eta_error_pct"]["p50"] >= 0.0
+
+
+def test_a_shift_with_traffic_repeats_with_its_seed_traced_or_not() -> None:
+    """Virtual time waits for every answer that moves a truck: the one to each driving
+    report and the one to the state of a truck leaving the roads (what it frees reaches
+    the others at that sim time, not whenever the bus delivers it)."""
+    def trips(res: SimResult) -> list[tuple[str, str, float]]:
+        return [(t.truck_id, t.route_id, round(t.arrive_s, 6)) for t in res.trips]
+
+    first = trips(shift(5, hours=0.75)[0])
+    assert len(first) > 10
+    assert trips(shift(5, hours=0.75, trace=False)[0]) == first
+    assert trips(shift(5, hours=0.75)[0]) == first
 
 
 def test_sim_writes_the_trace_and_no_traffic_drives_as_before(
