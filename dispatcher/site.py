@@ -1,6 +1,6 @@
 """A mine site: terrain, vehicle profiles, fleet and planner defaults, from TOML or built in.
 
-``builtin_site("demo")`` needs no file; :func:`load_site` reads a site file
+``builtin_site("demo")`` (and ``"pit"``) needs no file; :func:`load_site` reads a site file
 (``deploy/sites/demo.toml`` is the demo written out). Errors::
 
     SiteError (ValueError)     a site file or a Site is unusable; the message starts
@@ -166,6 +166,14 @@ MIN_EXPANSION_BUDGET = 2_000_000
 _DEMO_FLEET = 12
 _DEMO_START = "park"
 _DEMO_PAYLOAD_T = 220.0
+_FLEETS: Mapping[str, int] = MappingProxyType({"demo": _DEMO_FLEET, "pit": 50})
+"""Trucks of each built-in site (all start at the park)."""
+_FEEDS: Mapping[str, tuple[tuple[str, str], ...]] = MappingProxyType({
+    # demo: none, so fleet_sim's DEMO_FEED; pit: ore to the crusher, waste to the dumps
+    "pit": (("shovel-1", "crusher"), ("shovel-2", "crusher"), ("shovel-3", "crusher"),
+            ("shovel-4", "dump-1"), ("shovel-5", "dump-2"), ("shovel-6", "dump-1")),
+})
+"""``(shovel, destination)`` feeds of the ``[shift]`` table of each built-in site with one."""
 
 
 class SiteError(ValueError):
@@ -415,10 +423,18 @@ def _check_id(value: object, what: str) -> None:
 
 # -- the built-in site -------------------------------------------------------------------
 def builtin_site(name: str = "demo", *, roads: bool = True) -> Site:
-    """The built-in site ``name``: ``demo`` is the synthetic pit with trucks truck-1..truck-12.
+    """The built-in site ``name`` (:data:`planner.synthetic.SITES`).
 
-    Its profiles are :class:`VehicleProfile` defaults (``loaded``) and their
-    ``empty()``; every truck starts at ``park`` with 220 t. Its roads are the
+    ``demo`` is the 800 m synthetic pit with trucks truck-1..truck-12 and no
+    ``shift`` table (the shift simulation's default feeds,
+    :data:`fleet_sim.config.DEMO_FEED`). ``pit`` is the 2 km pit with six
+    shovels and two dumps, trucks truck-1..truck-50, and a ``shift`` table
+    whose feeds send ore from ``shovel-1`` to ``shovel-3`` to the crusher and
+    waste from ``shovel-4`` and ``shovel-6`` to ``dump-1``, ``shovel-5`` to
+    ``dump-2``.
+
+    Their profiles are :class:`VehicleProfile` defaults (``loaded``) and their
+    ``empty()``; every truck starts at ``park`` with 220 t. Their roads are the
     pit's own layer (:func:`planner.synthetic.builtin_roads`: the ramp, rim and
     bench roads, free zones about the locations, off-road ground forbidden),
     applied to the terrain; the terrain is the same object on every call.
@@ -440,10 +456,12 @@ def builtin_site(name: str = "demo", *, roads: bool = True) -> Site:
                         f"{', '.join(sorted(SITES))}")
     loaded = VehicleProfile().laden()
     fleet = tuple(TruckSpec(f"truck-{i}", _DEMO_START, _DEMO_PAYLOAD_T)
-                  for i in range(1, _DEMO_FLEET + 1))
+                  for i in range(1, _FLEETS.get(name, _DEMO_FLEET) + 1))
     terrain = _builtin_terrain_with_roads(name) if roads else builtin_terrain(name)
     return Site(name=name, terrain=terrain,
                 profiles={"loaded": loaded, "empty": loaded.empty()}, fleet=fleet,
+                shift={"feed": [{"shovel": a, "destination": b} for a, b in _FEEDS[name]]}
+                if name in _FEEDS else {},
                 roads=builtin_roads(name) if roads else RoadLayer())
 
 
@@ -743,7 +761,7 @@ def load_site(path_or_name: str | os.PathLike[str]) -> Site:
     ----------
     path_or_name
         A path to a ``.toml`` site file (see the module docstring), or the name
-        of a built-in site (``demo``). A string is a path if it ends in
+        of a built-in site (``demo``, ``pit``). A string is a path if it ends in
         ``.toml``, contains a path separator or names an existing file.
 
     Raises

@@ -42,7 +42,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 from typing import Any
@@ -103,7 +103,8 @@ class OpenPit:
     terrain
         The terrain, with locations ``shovel-1`` (pit floor), ``shovel-2``,
         ``shovel-3`` (benches at two different levels), ``crusher``, ``dump-1``
-        and ``park`` (rim).
+        and ``park`` (rim); and, if asked for, ``shovel-4`` on (benches) and
+        ``dump-2`` on (rim).
     ramp
         Read-only boolean mask of the haul-ramp cells, shape ``terrain.shape``.
     floor_z, rim_z
@@ -579,16 +580,48 @@ def _room(d: _Design, u: float) -> float:
 
 
 def _place_locations(d: _Design, good: Callable[[int], NDArray[np.bool_]],
-                     rng: np.random.Generator) -> dict[str, Cell]:
-    """Named cells, each on ground of its zone (``good(zone)``) connected to the ramp."""
+                     rng: np.random.Generator, shovels: int = 3,
+                     dumps: int = 1) -> dict[str, Cell]:
+    """Named cells, each on ground of its zone (``good(zone)``) connected to the ramp.
+
+    The three shovels, the crusher, ``dump-1`` and the park are drawn first, in
+    that order; ``shovel-4`` on and ``dump-2`` on after them, so asking for more
+    leaves the first six where they were.
+    """
     n, half = d.n, 0.5 * d.width
     taken: set[Cell] = set()
     locs: dict[str, Cell] = {}
+    benches: set[int] = set()  # the benches with a shovel
 
     def put(name: str, code: int, radius: float, u: float, clearance: float) -> None:
         c, r = _snap(good(code), _polar_target(d, radius, u), clearance, taken, name)
         locs[name] = (c, r)
         taken.add((r, c))
+
+    def usable(k: int) -> int:
+        """Bench ``k``, or the nearest one connected to the ramp (coarse grids), or the floor."""
+        if k and not good(k).any():
+            near = [m for m in sorted(levels, key=lambda m: abs(m - k)) if good(m).any()]
+            return near[0] if near else 0
+        return k
+
+    def bench_spot(k: int, share: float, turn: float = 0.0) -> tuple[float, float]:
+        """Radius and spiral angle ``share`` of the way along bench ``k``'s free arc."""
+        rl = d.level_radii
+        radius = 0.5 * (rl[k] + rl[k + 1] - d.face_width)
+        # the ramp covers this bench's radii from u_k (where it meets the bench) on; the
+        # free arc is the rest of the ring
+        u_k = (rl[k] - half - d.r_a) / d.rp
+        u_free = min(u_k + (rl[k + 1] - rl[k] + d.width) / d.rp, d.u_end) + d.landing
+        arc = u_k + _TWO_PI - u_free
+        u = (u_free + arc * share) % _TWO_PI
+        if turn:
+            u = (u + turn * arc) % _TWO_PI
+        return radius, u
+
+    def put_on_bench(name: str, k: int, share: float, turn: float = 0.0) -> None:
+        benches.add(k)
+        put(name, k, *bench_spot(k, share, turn), 2.0)
 
     inner = max(d.r_a - half, d.cell)
     put("shovel-1", 0, rng.uniform(0.0, 0.4) * inner, rng.uniform(0.0, _TWO_PI), 3.0)
@@ -602,34 +635,56 @@ def _place_locations(d: _Design, good: Callable[[int], NDArray[np.bool_]],
         picks = [levels[0], levels[0]]
     else:
         picks = [0, 0]
-    for i, k in enumerate(picks):  # a bench cut off from the ramp (coarse grids): the nearest
-        if k and not good(k).any():
-            usable = [m for m in sorted(levels, key=lambda m: abs(m - k)) if good(m).any()]
-            picks[i] = usable[0] if usable else 0
+    picks = [usable(k) for k in picks]
     for name, k in zip(("shovel-2", "shovel-3"), picks, strict=True):
         if k == 0:
             put(name, 0, rng.uniform(0.2, 0.5) * inner, rng.uniform(0.0, _TWO_PI), 2.0)
             continue
-        rl = d.level_radii
-        radius = 0.5 * (rl[k] + rl[k + 1] - d.face_width)
-        # the ramp covers this bench's radii from u_k (where it meets the bench) on; aim
-        # for the middle of the rest of the ring
-        u_k = (rl[k] - half - d.r_a) / d.rp
-        u_free = min(u_k + (rl[k + 1] - rl[k] + d.width) / d.rp, d.u_end) + d.landing
-        arc = u_k + _TWO_PI - u_free
-        u = (u_free + arc * rng.uniform(0.35, 0.65)) % _TWO_PI
-        if name == "shovel-3" and picks[0] == picks[1]:
-            u = (u + 0.3 * arc) % _TWO_PI
-        put(name, k, radius, u, 2.0)
+        put_on_bench(name, k, rng.uniform(0.35, 0.65),
+                     0.3 if name == "shovel-3" and picks[0] == picks[1] else 0.0)
 
     rim_r = d.rim_radius
     u_head = d.u_end + d.landing
+    rim_u: dict[str, float] = {}
     for name, du, frac in (("crusher", 0.15, 0.3),
                            ("dump-1", _TWO_PI / 3 + rng.uniform(-0.4, 0.4), 0.55),
                            ("park", 2 * _TWO_PI / 3 + rng.uniform(-0.4, 0.4), 0.55)):
+        rim_u[name] = u_head + du
         u = (u_head + du) % _TWO_PI
         radius = rim_r + frac * max(_room(d, u) - rim_r, 0.0)
         put(name, n, radius, u, 3.0)
+
+    # more shovels: one in each of as many bands of benches, on a bench of its band
+    # without a shovel if there is one; with fewer benches than shovels, shared. Along the
+    # bench, as far from the shovels placed so far as its free arc allows
+    extra = shovels - 3
+    shares = np.linspace(0.1, 0.9, 33)
+    bands = np.array_split(np.asarray(levels, dtype=np.int64), extra) if extra > 0 else []
+    for i in range(max(extra, 0)):
+        name = f"shovel-{4 + i}"
+        if len(levels) >= extra:
+            band = [int(k) for k in bands[i]]
+            free = [k for k in band if k not in benches] or band
+            k = usable(free[int(rng.integers(0, len(free)))])
+        else:
+            k = usable(levels[i % len(levels)]) if levels else 0
+        if k == 0:
+            put(name, 0, rng.uniform(0.2, 0.6) * inner, rng.uniform(0.0, _TWO_PI), 2.0)
+            continue
+        placed = np.array([(r, c) for other, (c, r) in locs.items()
+                           if other.startswith("shovel-")], dtype=np.float64)
+        spots = np.array([_polar_target(d, *bench_spot(k, float(f))) for f in shares])
+        gap = np.min(np.hypot(spots[:, None, 0] - placed[None, :, 0],
+                              spots[:, None, 1] - placed[None, :, 1]), axis=1)
+        put_on_bench(name, k, float(shares[int(np.argmax(gap))]))
+
+    # more dumps: spread between dump-1 and the park, a little jitter each
+    span = rim_u["park"] - rim_u["dump-1"]
+    for j in range(1, dumps):
+        du = span * (j + rng.uniform(-0.15, 0.15)) / dumps
+        u = (rim_u["dump-1"] + du) % _TWO_PI
+        radius = rim_r + 0.55 * max(_room(d, u) - rim_r, 0.0)
+        put(f"dump-{j + 1}", n, radius, u, 3.0)
     return locs
 
 
@@ -779,7 +834,8 @@ def build_open_pit(size: int | tuple[int, int] = 200, cell_size: float = 4.0, *,
                    seed: int | np.random.Generator = 0, bench_height_m: float = 10.0,
                    ramp_grade: float = 0.085, ramp_width_m: float | None = None,
                    face_angle_deg: float = 70.0, obstacles: int | None = None,
-                   grade_limit: float = 0.15, name: str | None = None) -> OpenPit:
+                   grade_limit: float = 0.15, shovels: int = 3, dumps: int = 1,
+                   name: str | None = None) -> OpenPit:
     """Generate a seeded synthetic open pit.
 
     Parameters
@@ -812,6 +868,12 @@ def build_open_pit(size: int | tuple[int, int] = 200, cell_size: float = 4.0, *,
         per 2500 cells, 3 to 40. Fewer are placed if they do not fit.
     grade_limit
         The trucks' grade limit the pit is designed for (and checked against).
+    shovels
+        Number of shovels, at least 3: ``shovel-1`` on the floor, the others on
+        benches (see Notes).
+    dumps
+        Number of waste dumps on the rim, at least 1: ``dump-1`` and, spread
+        between it and the park, ``dump-2`` on.
     name
         Terrain name; default describes the arguments.
 
@@ -822,7 +884,8 @@ def build_open_pit(size: int | tuple[int, int] = 200, cell_size: float = 4.0, *,
     Raises
     ------
     TerrainError
-        For arguments out of range, or a grid too small for a pit.
+        For arguments out of range, or a grid too small for a pit (or for as
+        many locations as asked for).
 
     Notes
     -----
@@ -848,6 +911,16 @@ def build_open_pit(size: int | tuple[int, int] = 200, cell_size: float = 4.0, *,
       the argument.
     - With fewer than three benches, ``shovel-2`` and ``shovel-3`` share the one
       intermediate bench, or the floor if there is none.
+    - ``shovel-2`` sits in the lower half of the benches, ``shovel-3`` in the
+      upper half; ``shovel-4`` to ``shovel-N`` each on a bench of their own
+      band of benches (the benches split into ``N - 3`` bands, bottom up),
+      one without a shovel if the band has one. With fewer benches than bench
+      shovels they share the benches, spread along each bench's free arc (the
+      part of the ring the ramp does not cover). The extra shovels and dumps
+      are drawn from the seed after the default six locations, so
+      ``shovels=3, dumps=1`` gives the same pit as before they existed, and
+      more of them leave the first six in place (the obstacles, drawn last,
+      move).
     - The same arguments give bit-identical arrays on the same platform, so
       the same :attr:`Terrain.version`; transcendental functions may differ in
       the last bit across numpy builds.
@@ -875,6 +948,9 @@ def build_open_pit(size: int | tuple[int, int] = 200, cell_size: float = 4.0, *,
     if obstacles is not None and not (isinstance(obstacles, int | np.integer)
                                       and obstacles >= 0):
         raise TerrainError(f"obstacles must be a count >= 0, got {obstacles!r}")
+    for label, v, least in (("shovels", shovels, 3), ("dumps", dumps, 1)):
+        if not (isinstance(v, int | np.integer) and not isinstance(v, bool) and v >= least):
+            raise TerrainError(f"{label} must be a count >= {least}, got {v!r}")
     if math.tan(math.radians(face_angle_deg)) <= grade_limit:
         raise TerrainError(f"bench faces at {face_angle_deg:g} deg are not steeper than the "
                            f"grade limit {grade_limit:g}")
@@ -904,7 +980,7 @@ def build_open_pit(size: int | tuple[int, int] = 200, cell_size: float = 4.0, *,
         mask, pieces[code] = _connected_ground(zone, no_block, junction, code)
         return mask
 
-    locs = _place_locations(d, good, rng)
+    locs = _place_locations(d, good, rng, int(shovels), int(dumps))
     for code in (0, d.n):  # piece counts before obstacles
         good(code)
     good.cache_clear()
@@ -931,11 +1007,21 @@ def build_open_pit(size: int | tuple[int, int] = 200, cell_size: float = 4.0, *,
 
 SITES: Mapping[str, Mapping[str, Any]] = MappingProxyType({
     "demo": MappingProxyType({"size": 200, "cell_size": 4.0, "seed": 7}),
+    "pit": MappingProxyType({"size": 500, "cell_size": 4.0, "seed": 6, "shovels": 6,
+                             "dumps": 2}),
 })
 """Built-in sites: name -> keyword arguments of :func:`build_open_pit`.
 
 ``demo`` is 200 x 200 cells of 4 m (an 800 m square, a pit about 90 m deep),
-small enough to plan across in milliseconds.
+small enough to plan across in milliseconds; it has the default three
+shovels and one dump.
+
+``pit`` is 500 x 500 cells of 4 m (a 2 km square, a pit 230 m deep in 23
+benches, rim radius 760 m), for fleet-scale runs: six shovels, ``shovel-1``
+on the floor and ``shovel-2`` to ``shovel-6`` on benches 6, 18, 2, 12 and 16,
+the crusher, ``dump-1``, ``dump-2`` and the park on the rim. Its terrain
+builds in about 0.1 s and its road layer (:func:`builtin_roads`) in about
+0.5 s on a 2-core machine.
 """
 
 
@@ -975,17 +1061,42 @@ _BENCH_SPEED_KPH = 30.0
 _ZONE_SPEED_KPH = 20.0
 _RIM_ROAD_WIDTH_M = 22.0
 _ACCESS_ROAD_WIDTH_M = 20.0
-_RIM_LOCATIONS = ("crusher", "dump-1", "park")
-_PIT_LOCATIONS = ("shovel-2", "shovel-3", "shovel-1")
-_ZONES: Mapping[str, tuple[str, float]] = MappingProxyType({
-    # location -> (zone name, radius in metres)
-    "shovel-1": ("shovel-1-floor", 0.0),  # 0: the floor around it, as far as it reaches
-    "shovel-2": ("shovel-2-loading", 50.0),
-    "shovel-3": ("shovel-3-loading", 50.0),
-    "crusher": ("crusher-pad", 40.0),
-    "dump-1": ("dump-1-tip", 60.0),
-    "park": ("park-yard", 50.0),
-})
+_LOADING_RADIUS_M = 50.0
+_CRUSHER_PAD_RADIUS_M = 40.0
+_DUMP_TIP_RADIUS_M = 60.0
+_PARK_YARD_RADIUS_M = 50.0
+
+
+def _numbered(names: Iterable[str], prefix: str) -> list[str]:
+    """``prefix1``, ``prefix2``, ... of ``names``, in number order (``shovel-10`` after ``-9``)."""
+    found = [n for n in names if n.startswith(prefix) and n[len(prefix):].isdigit()]
+    return sorted(found, key=lambda n: int(n[len(prefix):]))
+
+
+def _road_plan(pit: OpenPit) -> tuple[list[str], list[str], list[tuple[str, str, float]]]:
+    """The rim locations, the pit's shovels and the free zones, in the order they are laid.
+
+    Rim: ``crusher``, ``dump-1``, ``dump-2``, ..., ``park``; pit: the bench
+    shovels in number order, then the floor's; zones ``(location, zone name,
+    radius)``, radius 0 for the whole floor about ``shovel-1``.
+    """
+    locs = pit.terrain.locations
+    shovels, dumps = _numbered(locs, "shovel-"), _numbered(locs, "dump-")
+    crusher, park = ([n] if n in locs else [] for n in ("crusher", "park"))
+    rim = crusher + dumps + park
+
+    def on_floor(name: str) -> bool:
+        c, r = locs[name]
+        return int(pit.zone[r, c]) == 0
+
+    in_pit = [n for n in shovels if not on_floor(n)] + [n for n in shovels if on_floor(n)]
+    zones = [(n, f"{n}-floor", 0.0) if n == "shovel-1" else (n, f"{n}-loading",
+                                                              _LOADING_RADIUS_M)
+             for n in shovels]
+    zones += [(n, "crusher-pad", _CRUSHER_PAD_RADIUS_M) for n in crusher]
+    zones += [(n, f"{n}-tip", _DUMP_TIP_RADIUS_M) for n in dumps]
+    zones += [(n, "park-yard", _PARK_YARD_RADIUS_M) for n in park]
+    return rim, in_pit, zones
 
 
 def _drivable_segment(terrain: Terrain, grade_limit: float, p0: NDArray[np.float64],
@@ -1135,14 +1246,23 @@ def pit_roads(pit: OpenPit, profile: VehicleProfile | None = None) -> RoadLayer:
     - ``ramp``: the spiral ramp from its flat foot to its flat head (its
       centreline simplified to a metre or a quarter cell, whichever is less),
       the ramp's width, two lanes if at least 20 m wide, 30 km/h.
-    - ``crusher-road``, ``dump-1-road``, ``park-road``: rim roads, 22 m, two
+    - The locations come from the pit's terrain: ``crusher``, the dumps
+      ``dump-1``, ``dump-2``, ... and ``park`` on the rim, the shovels
+      ``shovel-1``, ``shovel-2``, ... in the pit (numbers in number order);
+      other names get no road. Roads are laid in this order, each joining
+      the ones before it, so the demo's layer is ``ramp``, ``crusher-road``,
+      ``dump-1-road``, ``park-road``, ``shovel-2-access``,
+      ``shovel-3-access``, ``shovel-1-access``.
+    - ``crusher-road``, ``dump-N-road``, ``park-road``: rim roads, 22 m, two
       lanes, 45 km/h, from the ramp head (or where the way there joins an
       earlier road) to the location, kept half a road's width back from the
       pit's crest where the rim allows.
-    - ``shovel-2-access``, ``shovel-3-access``, ``shovel-1-access``: 30 km/h,
-      20 m wide (or the ramp's width if less; two lanes from 20 m), from where
-      the way from the nearest ramp point (the ramp foot for the floor)
-      leaves the ramp (or an earlier road) to the shovel.
+    - ``shovel-N-access``, the bench shovels' first, then the floor's:
+      30 km/h, 20 m wide (or the ramp's width if less; two lanes from 20 m),
+      from where the way from the nearest ramp point (the ramp foot for the
+      floor) leaves the ramp (or an earlier road) to the shovel. A shovel the
+      way reaches on an earlier road (one by the ramp where it meets its
+      bench, or crowded by others on a small pit) gets none.
     - Every road but the ramp follows the exact grid route
       (:func:`planner.search.plan`, ``algorithm="exact"``) on the road-free
       terrain, simplified with shapely to about a cell; a simplified segment
@@ -1150,14 +1270,16 @@ def pit_roads(pit: OpenPit, profile: VehicleProfile | None = None) -> RoadLayer:
       than the grade limit is split until none does, so no road crosses a
       bench face. Each road's first point is a junction, on the centreline of
       the ramp or of an earlier road: where the route last comes within that
-      road's width less a cell of it with a drivable step across (so not
-      where a road on the next bench merely runs close). Its last point is
-      the location.
+      road's width less a cell of it with a drivable step across from a cell
+      that road drives over (so not where a road on the next bench merely
+      runs close, nor where that road's centreline cuts the corner of a cell
+      of the next bench). Its last point is the location.
     - Free zones, 20 km/h: a 16-corner star about each location, each ray cut
       where the location's own ground (floor, bench or rim) ends: loading
-      areas about ``shovel-2`` and ``shovel-3`` (50 m), the crusher pad
-      (40 m), the dump (60 m), the park (50 m), and about ``shovel-1`` the
-      pit floor as far as it reaches (24 corners).
+      areas ``shovel-N-loading`` about every shovel but ``shovel-1`` (50 m),
+      the ``crusher-pad`` (40 m), ``dump-N-tip`` about every dump (60 m), the
+      ``park-yard`` (50 m), and about ``shovel-1`` the pit floor as far as it
+      reaches, ``shovel-1-floor`` (24 corners).
     """
     t0 = pit.terrain
     profile = profile or VehicleProfile()
@@ -1206,7 +1328,10 @@ def pit_roads(pit: OpenPit, profile: VehicleProfile | None = None) -> RoadLayer:
             for k in np.flatnonzero(depth[:, i] >= 0.0):
                 line = lines[int(k)]
                 p = np.asarray(line.interpolate(line.project(pts[i])).coords[0][:2])
-                if _drivable_segment(t0, limit, p, xy[i]):
+                # p's cell must be one that road drives over: a centreline through a cell
+                # corner touches two more cells, and one may lie on the next bench
+                if _cell_of(t0, p) in road_cells(int(k)) and _drivable_segment(
+                        t0, limit, p, xy[i]):
                     joint, first = p, int(i)
                     break
             if joint is not None:
@@ -1220,6 +1345,13 @@ def pit_roads(pit: OpenPit, profile: VehicleProfile | None = None) -> RoadLayer:
                           width_m=width, lanes=2 if width >= 20.0 else 1,
                           speed_limit_kph=speed))
 
+    @functools.cache
+    def road_cells(k: int) -> frozenset[Cell]:
+        """The cells under road ``k``'s centreline (:func:`planner.roads.cells_under`)."""
+        pts = np.asarray(roads[k].points)
+        return frozenset((int(c), int(r)) for a, b in itertools.pairwise(pts)
+                         for c, r in cells_under(t0, a, b))
+
     def start_cell(xy: NDArray[np.float64]) -> Cell:
         """The ramp cell at ``xy``, or the free ramp cell nearest to it."""
         c, r = _cell_of(t0, xy)
@@ -1232,10 +1364,11 @@ def pit_roads(pit: OpenPit, profile: VehicleProfile | None = None) -> RoadLayer:
         return int(cc[i]), int(rr[i])
 
     head, foot = ramp_xy[-1], ramp_xy[0]
-    for loc in _RIM_LOCATIONS:
+    rim_locations, pit_locations, zone_plan = _road_plan(pit)
+    for loc in rim_locations:
         add_road(f"{loc}-road", loc, head, _RIM_ROAD_WIDTH_M, _RIM_SPEED_KPH, True)
     access_w = max(min(_ACCESS_ROAD_WIDTH_M, ramp_w), 2.0 * cell)
-    for loc in _PIT_LOCATIONS:
+    for loc in pit_locations:
         c, r = t0.locations[loc]
         x, y, _ = t0.world(c, r)
         if int(pit.zone[r, c]) == 0:
@@ -1245,9 +1378,7 @@ def pit_roads(pit: OpenPit, profile: VehicleProfile | None = None) -> RoadLayer:
         add_road(f"{loc}-access", loc, start, access_w, _BENCH_SPEED_KPH, False)
 
     zones = []
-    for loc, (zname, radius) in _ZONES.items():
-        if loc not in t0.locations:
-            continue
+    for loc, zname, radius in zone_plan:
         if radius > 0:
             poly = _star_zone(pit, t0.locations[loc], radius, 16)
         else:

@@ -628,3 +628,22 @@ def test_planner_mode_and_drivable_defaults(tmp_path: Path) -> None:
     assert (o.mode, o.drivable) == ("roads", True)
     o = load_site(path).planner.options(mode="grid", drivable=False)
     assert (o.mode, o.drivable) == ("grid", False)
+
+
+# -- the built-in 2 km pit --------------------------------------------------------------
+def test_builtin_pit_site_has_50_trucks_and_feeds_on_its_own_locations() -> None:
+    from fleet_sim.config import ShiftPlan
+
+    site = builtin_site("pit")
+    assert load_site("pit").terrain is site.terrain
+    assert site.roads is builtin_roads("pit") and site.terrain.roads == site.roads
+    assert [t.truck_id for t in site.fleet] == [f"truck-{i}" for i in range(1, 51)]
+    assert {t.start for t in site.fleet} == {"park"}
+    assert set(site.profiles) == set(builtin_site("demo").profiles)
+    plan_ = ShiftPlan.from_mapping(site.shift, list(site.terrain.locations))
+    shovels = {f.shovel for f in plan_.feeds}
+    assert shovels == {f"shovel-{i}" for i in range(1, 7)}
+    assert {f.destination for f in plan_.feeds} == {"crusher", "dump-1", "dump-2"}
+    assert {f.shovel for f in plan_.feeds if f.destination == "crusher"} == {
+        "shovel-1", "shovel-2", "shovel-3"}
+    assert len(builtin_site("demo").fleet) == 12 and not builtin_site("demo").shift

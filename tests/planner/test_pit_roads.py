@@ -179,3 +179,40 @@ def test_the_2000_cell_bench_pit() -> None:
     for road in layer.roads:
         assert len(road.points) <= 200
         assert steepest_step(pit.terrain, road.points) <= LIMIT + 0.01, road.name
+
+
+# -- more shovels and dumps; the built-in 2 km pit ------------------------------------------
+
+
+def test_the_builtin_pits_layer_has_a_road_per_location_and_connects_them_all() -> None:
+    pit, layer = builtin_pit("pit"), builtin_roads("pit")
+    t = pit.terrain
+    bench = sorted((n for n in t.locations if n.startswith("shovel-") and n != "shovel-1"),
+                   key=lambda n: int(n.split("-")[1]))
+    assert [r.name for r in layer.roads] == [
+        "ramp", "crusher-road", "dump-1-road", "dump-2-road", "park-road",
+        *(f"{n}-access" for n in bench), "shovel-1-access"]
+    assert len(bench) == 5
+    assert {z.name for z in layer.zones} == {
+        "shovel-1-floor", *(f"{n}-loading" for n in bench), "crusher-pad", "dump-1-tip",
+        "dump-2-tip", "park-yard"}
+    for name in t.locations:
+        x, y, _ = t.world(*t.locations[name])
+        assert any(shapely.Polygon(z.polygon).covers(shapely.Point(x, y))
+                   for z in layer.zones), name
+    roaded = apply_roads(t, layer)
+    for profile in (VehicleProfile(), VehicleProfile().empty()):
+        graph = move_graph(roaded, profile.grade_limit)
+        labels = {int(graph.component[graph.index(*t.locations[n])]) for n in t.locations}
+        assert len(labels) == 1 and min(labels) >= 0, profile.name
+    for road in layer.roads:
+        assert steepest_step(t, road.points) <= LIMIT + 0.01, road.name
+
+
+def test_a_junction_is_never_where_a_road_cuts_a_corner_of_the_next_bench() -> None:
+    # nine shovels on a 9-bench pit: shovel-7's way (bench 6) runs beside shovel-3's road
+    # (bench 5), whose centreline passes the edge of a bench-6 cell; joining it there, a step
+    # of a bench, left shovel-7 cut off
+    pit = build_open_pit(200, 4.0, seed=0, shovels=9, dumps=3)
+    layer = pit_roads(pit)  # TerrainError if any pair is cut off
+    assert "shovel-7-access" in layer.names and "dump-3-road" in layer.names

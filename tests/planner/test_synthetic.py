@@ -332,3 +332,65 @@ def test_unknown_site_lists_the_known_ones() -> None:
 def test_bad_arguments_raise_terrain_error(kwargs: dict) -> None:
     with pytest.raises(TerrainError):
         build_open_pit(**kwargs)
+
+
+# -- more shovels and dumps; the built-in 2 km pit ------------------------------------------
+
+DEMO_VERSION = "9160b3f453cfd866"
+"""``builtin_terrain("demo").version`` before ``shovels``/``dumps`` existed: the defaults must
+draw the same numbers in the same order. (A numpy build whose transcendental functions differ
+in the last bit changes it too; see the Notes of build_open_pit.)"""
+PIT_NAMES = (*(f"shovel-{i}" for i in range(1, 7)), "crusher", "dump-1", "dump-2", "park")
+
+
+def zone_of(pit: OpenPit, name: str) -> int:
+    c, r = pit.terrain.locations[name]
+    return int(pit.zone[r, c])
+
+
+def test_the_demo_terrain_is_what_it_was() -> None:
+    assert builtin_terrain("demo").version == DEMO_VERSION
+    assert build_open_pit(**SITES["demo"], shovels=3, dumps=1, name="demo").terrain.version \
+        == DEMO_VERSION
+
+
+def test_more_shovels_and_dumps_leave_the_first_six_in_place() -> None:
+    base = build_open_pit(60, 5.0, seed=1)
+    more = build_open_pit(60, 5.0, seed=1, shovels=8, dumps=4)  # 3 benches: shared
+    extra = [*(f"shovel-{i}" for i in range(4, 9)), "dump-2", "dump-3", "dump-4"]
+    assert sorted(more.terrain.locations) == sorted([*NAMES, *extra])
+    assert {n: more.terrain.locations[n] for n in NAMES} == dict(base.terrain.locations)
+    assert np.array_equal(more.terrain.z, base.terrain.z)
+    t = more.terrain
+    assert len(set(t.locations.values())) == len(t.locations)
+    labels = components(t.z, t.blocked, t.cell_x, t.cell_y)  # an oracle beside _check_locations
+    assert len({label_of(labels, t, n) for n in t.locations}) == 1
+    for n in extra:
+        assert 0 < zone_of(more, n) <= more.n_benches, n
+        assert (zone_of(more, n) == more.n_benches) == n.startswith("dump-"), n
+
+
+def test_the_builtin_pit_has_six_shovels_on_several_levels_and_two_dumps() -> None:
+    pit = builtin_pit("pit")
+    t = pit.terrain
+    assert t.shape == (500, 500) and t.cell_x == t.cell_y == 4.0 and t.name == "pit"
+    assert sorted(t.locations) == sorted(PIT_NAMES)
+    assert pit.terrain is builtin_terrain("pit")
+    shovels = {n: zone_of(pit, n) for n in PIT_NAMES if n.startswith("shovel-")}
+    assert shovels["shovel-1"] == 0
+    assert all(0 < k < pit.n_benches for n, k in shovels.items() if n != "shovel-1")
+    assert len(set(shovels.values())) >= 3
+    for n in ("crusher", "dump-1", "dump-2", "park"):
+        assert zone_of(pit, n) == pit.n_benches, n
+    xy = np.array([t.locations[n] for n in shovels], dtype=float) * t.cell_x
+    gaps = np.hypot(*(xy[:, None, :] - xy[None, :, :]).transpose(2, 0, 1))
+    assert gaps[np.triu_indices(len(xy), 1)].min() > 100.0  # spread, not bunched
+
+
+@pytest.mark.parametrize("kwargs", [
+    {"shovels": 2}, {"shovels": 0}, {"shovels": 4.0}, {"shovels": True}, {"dumps": 0},
+    {"dumps": -1}, {"dumps": "2"},
+])
+def test_bad_counts_raise_terrain_error(kwargs: dict) -> None:
+    with pytest.raises(TerrainError, match=r"shovels|dumps"):
+        build_open_pit(40, 5.0, **kwargs)
