@@ -14,7 +14,9 @@ default shift plan, with a trace sampled each second (for the report's
    and without traffic;
 3. the stress site ``demo-single-ramp`` (the spiral ramp one lane, used both
    ways) at several fleet sizes: every rule's KPI, deadlocks;
-4. the issue's speed target: 100 trucks x 12 h with traffic (no trace), beside
+4. the large built-in site ``pit`` (2 km, 6 shovels, crusher, two dumps) with 50
+   trucks, with and without traffic, and where its trucks waited;
+5. the issue's speed target: 100 trucks x 12 h with traffic (no trace), beside
    the same shift without traffic, wall times as measured.
 
 ``--quick``: shorter shifts and fewer fleet sizes, into ``bench/results/quick``.
@@ -46,6 +48,7 @@ def settle_args(a: argparse.Namespace) -> None:
     a.fleets = (4, 12) if a.quick else (4, 8, 12, 16, 20, 24)
     a.stress_fleets = (4,) if a.quick else (6, 12, 20)
     a.speed_trucks, a.speed_hours = (20, 0.25) if a.quick else (100, 12.0)
+    a.large_trucks = 20 if a.quick else 50
 
 
 def shift(site: Any, trucks: int, hours: float, *, traffic: bool, trace: bool = True
@@ -90,6 +93,8 @@ def run(args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     out["curve"] = [shift(demo, n, args.hours, traffic=t)
                     for n in args.fleets for t in (False, True)]
     out["stress"] = [shift(stress, n, args.hours, traffic=True) for n in args.stress_fleets]
+    pit = dataclasses.replace(builtin_site("pit"), traffic=TrafficRules())
+    out["large"] = [shift(pit, args.large_trucks, args.hours, traffic=t) for t in (False, True)]
     out["speed"] = [shift(demo, args.speed_trucks, args.speed_hours, traffic=t, trace=False)
                     for t in (False, True)]
     return out
@@ -139,6 +144,23 @@ def section(res: dict[str, Any]) -> list[str]:
     L += ["### The stress site (demo-single-ramp)", "",
           md_table(["trucks", "hours", "t/h", "trips", "ETA error %", "waits s", "min gap m",
                     "opposing on a single lane", "deadlocks", "wall s"], rows), ""]
+    rows = [[("with" if r["traffic"] else "without"), r["trucks"], r["hours"],
+             fmt(r["tonnes_per_hour"], ".0f"), r["trips"], _eta(r["kpi"]),
+             fmt((r["kpi"] or {}).get("clearance_wait_s_total"), ".0f"),
+             fmt((r["kpi"] or {}).get("min_gap_m"), ".1f"),
+             (r["kpi"] or {}).get("opposing_single_lane", "—"),
+             (r["kpi"] or {}).get("deadlocks", "—"), fmt(r["wall_s"], ".2f")]
+            for r in res["large"]]
+    L += ["### The large site (`pit`: 2 km, 6 shovels, crusher, two dumps)", "",
+          md_table(["traffic", "trucks", "hours", "t/h", "trips", "ETA error %", "waits s",
+                    "min gap m", "opposing on a single lane", "deadlocks", "wall s"], rows),
+          ""]
+    waits = (res["large"][1]["kpi"] or {}).get("wait_by_segment") or {}
+    top = sorted(waits.items(), key=lambda kv: -kv[1]["wait_s"])[:8]
+    L += ["Where the trucks waited with traffic (the report's `wait_by_segment`, most first):",
+          "", md_table(["segment or junction", "waits", "wait s", "p95 s", "max s"],
+                       [[k, v["waits"], fmt(v["wait_s"], ".0f"), fmt(v["p95_s"], ".0f"),
+                         fmt(v["max_s"], ".0f")] for k, v in top]), ""]
     off, on = res["speed"]
     met = on["hours"] >= 12 and on["trucks"] >= 100 and on["wall_s"] <= 5.0
     L += ["### Speed", "",

@@ -547,7 +547,8 @@ class Truck:
             np.linalg.norm(np.diff(np.asarray(route.waypoints), axis=0), axis=1).sum()))
         key = (route.route_id, route.revision)
         self._set_off(lt.part(0.0, 0.0, 0.0), 0.0)  # stands until the first clearance
-        stop_m, speed, reported_m = 0.0, v_start, 0.0
+        stop_m, reported_m = 0.0, 0.0
+        carried = v_start  # the speed it comes in with (a re-route): for the first plan only
         self._report()
         while True:
             _, v, d = self._moving()
@@ -556,11 +557,12 @@ class Truck:
             until = min(lt.length_m, self.cleared.get(key, 0.0) + self.offset_m)
             if until > stop_m + 1e-6:  # the clearance grew past the planned stop: plan again
                 self.end_wait()
-                motion = lt.part(d, max(v, speed), until)
-                if motion.motion.v_in.size and motion.motion.v_in[0] < max(v, speed) - 1e-6:
+                v = max(v, carried)
+                motion = lt.part(d, v, until)
+                if motion.motion.v_in.size and motion.motion.v_in[0] < v - 1e-6:
                     fleet.hard_stops += 1
                 self._set_off(motion, d)
-                stop_m, speed = until, 0.0
+                stop_m, carried = until, 0.0
             if d >= stop_m - 1e-9:  # at the end of its clearance: stand until it grows
                 if self._stood_since is None:
                     self._stood_since, self._stood_for = float(env.now), self.waiting_for

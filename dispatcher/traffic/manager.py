@@ -262,16 +262,17 @@ class TrafficManager:
             k = self._span_at(t, t.until)
             span = t.spans[k]
             if not span.mutex:
-                reach = self._lane_reach(t, span, t.until, min(span.s1, goal))
+                reach, on = self._lane_reach(t, span, t.until, min(span.s1, goal)), span
                 if k + 1 < len(t.spans) and not t.spans[k + 1].mutex:
                     # keep the following distance to a claim just past the span's end
-                    reach = min(reach, max(t.until, span.s1 - self._entry_shortfall(
-                        t, t.spans[k + 1])))
-                if reach <= t.until + 1e-9:
-                    return  # behind a truck on this lane
-                t.until = reach
-                if reach < min(span.s1, goal) - 1e-9:
+                    entry = max(t.until, span.s1 - self._entry_shortfall(t, t.spans[k + 1]))
+                    if entry < reach:
+                        reach, on = entry, t.spans[k + 1]
+                if reach < min(span.s1, goal) - 1e-9:  # behind a truck on this lane (or
+                    t.until = max(t.until, reach)     # the next): it waits for the lane
+                    t.waiting_for = (on.resource,) if on.resource is not None else ()
                     return
+                t.until = reach
                 continue
             stop = self._group(t, k, now)
             if stop is None:
