@@ -65,6 +65,7 @@ class TrafficDesk:
         self._routes: dict[str, tuple[str, int, NDArray[np.float64], NDArray[np.float64]]] = {}
         self._sent: dict[str, tuple[float, str | None]] = {}
         self._spans: dict[bytes, list[Span]] = {}  # route points -> their spans
+        self._seen: dict[str, ManagerClearance] = {}  # the clearance last compared, per truck
 
     def on_state(self, state: TruckState, route_message: bytes | None) -> None:
         """A truck's report; ``route_message``: the encoded Route of the leg it names (None:
@@ -105,6 +106,7 @@ class TrafficDesk:
         self.manager.assign(tid, f"{route.route_id}#{route.revision}", self._itinerary(pts),
                             loaded=state.loaded, at_s=self._distance(state, cum))
         self._sent.pop(tid, None)
+        self._seen.pop(tid, None)
         self._advance(tid, state)
 
     def _itinerary(self, pts: NDArray[np.float64]) -> list[Span]:
@@ -137,6 +139,7 @@ class TrafficDesk:
         if self._routes.pop(truck_id, None) is not None:
             self.manager.remove(truck_id)
             self._sent.pop(truck_id, None)
+            self._seen.pop(truck_id, None)
             self.grant()
 
     def grant(self, answer: tuple[str, int] | None = None) -> None:
@@ -151,6 +154,9 @@ class TrafficDesk:
         for tid, c in clearances.items():
             if answer is not None and tid == answer[0]:
                 continue
+            if c is self._seen.get(tid) and not (cycle and tid in cycle):
+                continue  # the manager did not look at it this time: unchanged
+            self._seen[tid] = c
             waiting = resource_name(c.waiting_for) if c.waiting_for else None
             if self._sent.get(tid) != (c.until_s, waiting) or (cycle and tid in cycle):
                 self._publish(tid, c, None, cycle if tid in cycle else ())

@@ -123,6 +123,9 @@ class TrafficManager:
         # lane -> the (truck, span) pairs of the routes on it: the claims to look at
         self._on_lane: dict[tuple[Resource, int], list[tuple[_Truck, Span]]] = {}
         self._changed: set[str] = set()  # trucks told of since the last grant
+        self._clearances: dict[str, Clearance] = {}  # each truck's, as of its last extension
+        self._cycle: list[str] = []  # the cycle of waits last found
+        self._cycle_stale = False  # whether it must be looked for again
 
     # -- what the dispatcher tells it ---------------------------------------------------
     def assign(self, truck_id: str, route_key: str, spans: Sequence[Span], *,
@@ -136,6 +139,8 @@ class TrafficManager:
                    s=at_s, until=at_s)
         self._trucks[truck_id] = t
         self._changed.add(truck_id)
+        self._cycle_stale = True
+        self._clearances[truck_id] = self.clearance(truck_id)
         for span in spans:
             if span.mutex and span.s0 <= at_s and span.s1 >= at_s - t.length:
                 self._take(t, span.resource)  # type: ignore[arg-type]
@@ -148,6 +153,8 @@ class TrafficManager:
         t = self._trucks.pop(truck_id, None)
         if t is not None:
             self._changed.add(truck_id)
+            self._cycle_stale = True
+            self._clearances.pop(truck_id, None)
             for r in list(t.holds):
                 self._release(t, r)
             for lane in {lane for span in t.spans if (lane := span.lane) is not None}:
@@ -165,6 +172,7 @@ class TrafficManager:
         """
         t = self._trucks[truck_id]
         self._changed.add(truck_id)
+        self._cycle_stale = True
         if s > t.until + 1e-6:
             t.s = max(t.s, t.until)
             raise ValueError(f"{truck_id} reports {s:.2f} m, beyond its clearance "
@@ -195,7 +203,11 @@ class TrafficManager:
                        key=lambda t: self._order(t, now))
         for t in order:
             self._extend(t, now)
-        return {t.truck_id: self.clearance(t.truck_id) for t in self._trucks.values()}
+            self._clearances[t.truck_id] = self.clearance(t.truck_id)
+        # a new cycle of waits needs a truck that now stands and waits; an old one ends
+        # only when one of its trucks moves on or leaves
+        self._cycle_stale = bool(self._cycle) or any(self._stopped(t) for t in order)
+        return {tid: self._clearances[tid] for tid in self._trucks}
 
     def clearance(self, truck_id: str) -> Clearance:
         t = self._trucks[truck_id]
@@ -221,10 +233,16 @@ class TrafficManager:
         must clear), so a cycle among such trucks is a deadlock. A truck still
         driving towards its clearance's end waits for no one yet.
         """
-        stopped = {t.truck_id for t in self._trucks.values()
-                   if t.s >= t.until - 1e-6 and t.until < self._route_end(t) - 1e-6}
-        return _find_cycle({tid: sorted(o for o in self._trucks[tid].blocked_by if o in stopped)
-                            for tid in sorted(stopped)})
+        if self._cycle_stale:
+            stopped = {t.truck_id for t in self._trucks.values() if self._stopped(t)}
+            self._cycle = _find_cycle({tid: sorted(o for o in self._trucks[tid].blocked_by
+                                                   if o in stopped) for tid in sorted(stopped)})
+            self._cycle_stale = False
+        return list(self._cycle)
+
+    def _stopped(self, t: _Truck) -> bool:
+        """Standing at the end of its clearance, short of its route's end."""
+        return t.s >= t.until - 1e-6 and t.until < self._route_end(t) - 1e-6
 
     # -- inside --------------------------------------------------------------------------
     def _order(self, t: _Truck, now: float) -> tuple[float, str]:
