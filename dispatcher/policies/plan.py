@@ -43,6 +43,8 @@ from dispatcher.policies.view import BadView, Choice, FleetView, FreeTruck, NoPl
 __all__ = ["Bound", "ProductionPlan", "neediest", "solve_plan"]
 
 _TOL = 1e-9
+Kind = Literal["shovel", "destination", "fleet"]
+Limit = Literal["loading", "dig rate", "dumping", "capacity", "trucks"]
 
 
 @dataclass(frozen=True)
@@ -56,9 +58,9 @@ class Bound:
     rate cap, per hour of work an hour for loading and dumping).
     """
 
-    kind: Literal["shovel", "destination", "fleet"]
+    kind: Kind
     name: str
-    limit: Literal["loading", "dig rate", "dumping", "capacity", "trucks"]
+    limit: Limit
     gain_tph: float
 
 
@@ -101,7 +103,8 @@ def solve_plan(view: FleetView) -> ProductionPlan:
 
     Raises
     ------
-    NoPlan : the LP failed, or its optimum moves nothing (every cap at 0 t/h).
+    NoPlan : the LP failed, or its optimum moves nothing (under a millionth of a
+        load an hour: every path capped at 0 t/h).
     BadView : a travel time is missing.
 
     >>> from dispatcher.policies.view import ShovelView, DestinationView
@@ -120,12 +123,10 @@ def solve_plan(view: FleetView) -> ProductionPlan:
 
     rows: list[np.ndarray] = []
     rhs: list[float] = []
-    labels: list[tuple[Literal["shovel", "destination", "fleet"], str,
-                       Literal["loading", "dig rate", "dumping", "capacity", "trucks"]]] = []
+    labels: list[tuple[Kind, str, Limit]] = []
 
     def add(coeffs: Mapping[tuple[str, str], float], bound: float,
-            label: tuple[Literal["shovel", "destination", "fleet"], str,
-                         Literal["loading", "dig rate", "dumping", "capacity", "trucks"]]) -> None:
+            label: tuple[Kind, str, Limit]) -> None:
         row = np.zeros(len(paths))
         for p, a in coeffs.items():
             row[column[p]] = a
@@ -154,8 +155,9 @@ def solve_plan(view: FleetView) -> ProductionPlan:
     if result.status != 0:
         raise NoPlan(f"the production plan's LP failed: {result.message}")
     tph = float(-result.fun)
-    if tph <= _TOL:
-        raise NoPlan("the production plan moves nothing: every path is capped at 0 t/h")
+    if tph <= 1e-6 * payload:  # under a millionth of a load an hour
+        raise NoPlan(f"the production plan moves nothing ({tph:.3g} t/h): every path is "
+                     f"capped at 0 t/h")
 
     flows = {p: max(float(result.x[column[p]]), 0.0) for p in paths}
     gains = -np.asarray(result.ineqlin.marginals, dtype=float)
@@ -205,8 +207,10 @@ def neediest(plan: ProductionPlan, truck: FreeTruck, view: FleetView,
             raise BadView(f"sent names {path!r}, not a path of the plan", field="sent")
         if isinstance(n, bool) or not isinstance(n, int) or n < 0:
             raise BadView(f"sent[{path!r}] must be an integer >= 0, not {n!r}", field="sent")
-    top = max(plan.loads_per_h.values())
+    top = max(plan.loads_per_h.values(), default=0.0)
     planned = sorted(p for p, f in plan.loads_per_h.items() if f > _TOL * top)
+    if not planned:
+        raise NoPlan("the plan sends nothing on any path")
     for s, d in planned:
         if s not in view.shovels or d not in view.destinations:
             raise BadView(f"the plan's path {s!r} -> {d!r} is not in the view", field="plan")
@@ -215,5 +219,5 @@ def neediest(plan: ProductionPlan, truck: FreeTruck, view: FleetView,
         arrive = view.now_s + view.trip_s(truck.at, path[0])
         return arrive - (since_s + (sent.get(path, 0) + 1) * 3600.0 / plan.loads_per_h[path])
 
-    s, d = max(planned, key=lambda p: (late_s(p), [-ord(c) for c in p[0] + "\0" + p[1]]))
+    s, d = min(planned, key=lambda p: -late_s(p))  # min keeps the first of equals: by name
     return Choice(s, d)

@@ -3,22 +3,25 @@
 Each policy is a pure function of a :class:`~dispatcher.policies.view.FleetView`
 and the :class:`~dispatcher.policies.view.FreeTruck`; :func:`choose` picks it by
 name. Ties go to the first name in sorted order, so a decision repeats exactly.
-Seconds ``w(p) = max(p.free_at_s - now, 0)`` is the wait a place's queue causes.
 
-==============  ===========================================  ===================================
-policy          shovel: the smallest                          destination after loading at ``s``
-==============  ===========================================  ===================================
-nearest         empty travel ``trip(at, s)``                  ``trip(s, d)``
-fixed-group     the truck's group (:func:`group_sizes`)       ``trip(s, d)``
-shortest-queue  ``coming + queue``                            ``coming + queue``
-shortest-trip   ``max(now + trip(at, s), ready(s)) + load_s``  ``max(t + trip(s, d), ready(d)) + dump_s``
-sptf            ``coming * load_s + w(s)``                    ``coming * dump_s + w(d)``
-plan            the most overdue planned path (:func:`~dispatcher.policies.plan.neediest`)
-==============  ===========================================  ===================================
+For a truck at place ``at`` (now ``now``), each policy takes the shovel ``s`` of
+least cost, then, after loading, the allowed destination ``d`` of least cost:
 
-with ``ready(p) = max(p.free_at_s, now) + p.coming * service_s``: when the
-place would be free if every truck coming got there first, and ``t`` when the
-truck leaves the shovel. Only a shovel's allowed destinations are considered.
+- **nearest**: ``trip(at, s)``; then ``trip(s, d)``.
+- **fixed-group**: the truck's group's shovel (:func:`group_sizes`); then ``trip(s, d)``.
+- **shortest-queue**: ``s.coming + s.queue``; then ``d.coming + d.queue``.
+- **shortest-trip**: ``max(now + trip(at, s), ready(s)) + s.load_s``; then
+  ``max(t + trip(s, d), ready(d)) + d.dump_s``.
+- **sptf**: ``s.coming * s.load_s + w(s)``; then ``d.coming * d.dump_s + w(d)``.
+- **plan**: the path most behind the production plan
+  (:func:`~dispatcher.policies.plan.neediest`).
+
+Here ``w(p) = max(p.free_at_s - now, 0)`` is the wait the trucks at a place
+cause, ``ready(p) = max(p.free_at_s, now) + p.coming * service_s`` when the place
+would be free if every truck coming got there first (``service_s``: its
+``load_s`` or ``dump_s``), and ``t`` when the truck leaves the shovel, loaded (the
+shortest-trip estimate ``max(arrival, ready(s)) + load_s``, whatever the policy).
+Only a shovel's allowed destinations are considered.
 
 Notes
 -----
@@ -37,17 +40,19 @@ ours differ, and why:
   one loading) to the trucks whose target is the site, and a truck keeps that
   target after arriving: waiting trucks count twice, the loading one once.
   Here every truck counts once.
-- **shortest-trip** there counts, as coming, only the trucks on the road from
-  the charging site (even for a truck at a dump), loads at one average
-  shovel's rate but counts coming loads at the whole site's. Here a shovel is
+- **shortest-trip** there counts, as coming to a load site, only the trucks
+  on the road from the charging site (also for a truck at a dump), and to a
+  dump only those from the deciding truck's own load site; it loads at one
+  average shovel's rate but counts coming loads at the whole site's. Here a shovel is
   one server and every coming truck counts, at its ``load_s``. Counting every
   coming truck as ahead is pessimistic: one arriving after this truck does not
   delay it, but the view has counts, not arrival times.
 - **sptf** there adds, for a dump, the *number* of coming trucks to a wait in
   minutes (and filters the coming trucks by the deciding truck's target, not
-  theirs); here both terms are seconds. Its load-site term counts queued
-  trucks twice, as in shortest-queue. Like openmines, sptf ignores travel: a
-  far idle shovel beats a near one with one truck waiting.
+  theirs); here both terms are seconds. For a load site it counts the trucks
+  already there twice: in the coming list (their target is still the site)
+  and in the queue wait. Like openmines, sptf ignores travel: a far idle
+  shovel beats a near one with one truck waiting.
 - The destination is chosen when the truck is freed (openmines: when it has
   loaded), with the times predicted then; :func:`choose_destination` decides
   again at the shovel with a fresh view.

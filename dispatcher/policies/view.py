@@ -5,9 +5,10 @@ simulation) builds one from its own state and hands it to a policy; nothing
 here reads a clock, a thread or the bus. Times are seconds on one clock
 (``now_s`` and every ``free_at_s``), durations are seconds, rates are per hour.
 
-The errors, one tree (each has a stable ``code``; all are ``ValueError``)::
+The errors, a branch of :mod:`dispatcher.errors`' tree under ``BadRequest`` (each has
+a stable ``reason``; all are ``ValueError`` too)::
 
-    PolicyError                 code
+    PolicyError                 reason
     ├── BadView                 bad_view        (a view or a truck is inconsistent)
     ├── UnknownPolicy           unknown_policy  (a name not in POLICIES)
     └── NoPlan                  no_plan         (the production plan's LP has no useful optimum)
@@ -27,6 +28,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from types import MappingProxyType
 
+from dispatcher.errors import BadRequest
+
 __all__ = ["BadView", "Choice", "DestinationView", "FleetView", "FreeTruck", "NoPlan",
            "PolicyError", "ShovelView", "TravelTimes", "UnknownPolicy"]
 
@@ -34,27 +37,24 @@ TravelTimes = Mapping[tuple[str, str], float] | Callable[[str, str], float]
 """Seconds from one named place to another: a mapping of ``(from, to)`` or a function."""
 
 
-class PolicyError(ValueError):
-    """Base of every policy failure. ``code`` is stable; ``message`` is for people."""
+class PolicyError(BadRequest, ValueError):
+    """Base of every policy failure: a ``bad_request`` on the wire (the dispatcher's one
+    error tree, :mod:`dispatcher.errors`), and a ``ValueError`` for pure callers.
+    ``reason`` is the stable kind; ``message`` is for people."""
 
-    code = "policy_error"
-
-    def __init__(self, message: str, *, field: str | None = None) -> None:
-        super().__init__(message)
-        self.message = message
-        self.field = field
+    reason = "policy_error"
 
 
 class BadView(PolicyError):
-    code = "bad_view"
+    reason = "bad_view"
 
 
 class UnknownPolicy(PolicyError):
-    code = "unknown_policy"
+    reason = "unknown_policy"
 
 
 class NoPlan(PolicyError):
-    code = "no_plan"
+    reason = "no_plan"
 
 
 def _duration(value: float, what: str, *, positive: bool = False) -> None:
