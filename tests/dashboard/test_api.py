@@ -313,7 +313,8 @@ def test_a_fuzz_of_bodies_paths_and_headers_never_gets_a_500(
     @settings(max_examples=40, deadline=None,
               suppress_health_check=[HealthCheck.function_scoped_fixture])
     @given(path=posts, body=json_values, segment=st.text(min_size=1, max_size=30),
-           header=st.text(max_size=40).filter(lambda h: h.isprintable() and h.isascii()))
+           header=st.text(max_size=40).filter(  # what HTTP can carry in a header value
+               lambda h: h.isprintable() and h.isascii() and h == h.strip()))
     def probe(path: str, body: Any, segment: str, header: str) -> None:
         for got in (http.post(path, headers=op, json=body),
                     http.get(f"/api/v1/tasks/{quote(segment, safe='')}", headers=op),
