@@ -24,8 +24,9 @@ Usage::
 
 ``pitdispatch COMMAND --help`` lists every option with its default.
 
-Terrain: ``--site`` takes a built-in site (``demo``, the default) or a site
-``.toml`` file (:mod:`dispatcher.site`); ``plan`` and ``matrix`` then use the
+Terrain: ``--site`` takes a built-in site (``demo``, the default; ``pit``, the
+2 km pit with 6 shovels and 50 trucks; ``demo-single-ramp``, the traffic stress
+site) or a site ``.toml`` file (:mod:`dispatcher.site`); ``plan`` and ``matrix`` then use the
 site's truck (``[truck]``, ``[profiles.loaded]``/``[profiles.empty]``) and,
 for options not given, its ``[planner]`` defaults and search budget, as the
 dispatcher would (``matrix`` keeps ``exact`` unless told otherwise).

@@ -314,7 +314,9 @@ class DashboardState:
             rec = self._trucks.setdefault(c.truck_id, _Truck(c.truck_id))
             if not replaces(c, rec.clearance):
                 return  # an older revision's, come late
-            rec.clearance = c
+            # the desk answers a truck leaving the roads too (to where it stopped): a
+            # truck at a station, idle or on another route has no clearance to show
+            rec.clearance = c if rec.state is None or still_holds(c, rec.state) else None
             self._changed()
 
     def _on_route(self, key: str, payload: bytes) -> None:

@@ -500,3 +500,9 @@ def test_clearances_show_who_waits_for_what(net: tuple[InMemoryBus, InMemoryBus]
     assert all(t["clearance"] is None and t["waiting"] is False for t in snap["trucks"])
     assert snap["traffic"] == {"cleared": 0, "waiting": 0, "deadlocked": 0, "deadlock": []}
     assert snap["bad_messages"] == 1
+    # the desk's answer to the state of a truck leaving the roads comes after that state
+    pub.put(KEYS.truck_clearance("truck-1"), encode(clearance("truck-1", "r-1", 40.0)))
+    pub.put(KEYS.truck_state("truck-3"), encode(driving("truck-3", "r-9", status="loading")))
+    snap = until(st, lambda s: any(r["truck_id"] == "truck-3" and r["status"] == "loading"
+                                   for r in s["trucks"]), "truck-3 loading (after it)")
+    assert snap["traffic"]["cleared"] == 0  # truck-1 is queued: nothing to show
