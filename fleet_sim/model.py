@@ -192,7 +192,7 @@ class Simulation:
             self.link.close()
         fleet = self.fleet
         for truck in fleet.trucks.values():
-            truck.end_wait()  # a stand open at the end counts up to the end
+            truck.end_wait(end)  # a stand open at the end counts up to the end
         return SimResult(
             duration_s=end, seed=self.seed, truck_ids=tuple(fleet.trucks),
             trips=tuple(fleet.trips), dumps=tuple(fleet.dumps),

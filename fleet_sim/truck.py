@@ -582,11 +582,11 @@ class Truck:
                 reported_m = next_m
                 self._report()
 
-    def end_wait(self) -> None:
+    def end_wait(self, at: float | None = None) -> None:
         """A wait at the end of a clearance is over (it sets off, its task was cancelled, or
-        the shift ends)."""
+        the shift ends: ``at``, its end; else now)."""
         if self._stood_since is not None:
-            now = float(self.env.now)
+            now = float(self.env.now) if at is None else max(at, self._stood_since)
             self.waited_s += now - self._stood_since
             self.fleet.waits.append(WaitRecord(self.id, self._stood_for, self._stood_since, now))
             self._stood_since, self._stood_for = None, ""
