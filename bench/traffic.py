@@ -105,6 +105,17 @@ def _eta(kpi: dict[str, Any] | None) -> str:
     return "—" if not e else f"{e['p50']:.1f} / {e['p95']:.1f} / {e['max']:.1f}"
 
 
+def _side_row(r: dict[str, Any], *, rules: bool = False) -> list[Any]:
+    """A shift's row of a with-and-without table (``rules``: with the rule KPIs too)."""
+    kpi = r["kpi"] or {}
+    row = [("with" if r["traffic"] else "without"), r["trucks"], r["hours"],
+           fmt(r["tonnes_per_hour"], ".0f"), r["trips"], _eta(r["kpi"]),
+           fmt(kpi.get("clearance_wait_s_total"), ".0f"), fmt(kpi.get("min_gap_m"), ".1f")]
+    if rules:
+        row += [kpi.get("opposing_single_lane", "—"), kpi.get("deadlocks", "—")]
+    return [*row, fmt(r["wall_s"], ".2f")]
+
+
 def section(res: dict[str, Any]) -> list[str]:
     L = ["## Traffic (bench/traffic.py)", "",
          f"In process, virtual time, seed {res['seed']}, the default shift plan, a trace each "
@@ -113,11 +124,7 @@ def section(res: dict[str, Any]) -> list[str]:
          "end of a clearance, all trucks; *min gap*: the smallest distance between two "
          "trucks on one lane heading the same way (the product's own reading of its trace; "
          "the tests check it with their own geometry).", ""]
-    rows = [[("with" if r["traffic"] else "without"), r["trucks"], r["hours"],
-             fmt(r["tonnes_per_hour"], ".0f"), r["trips"], _eta(r["kpi"]),
-             fmt((r["kpi"] or {}).get("clearance_wait_s_total"), ".0f"),
-             fmt((r["kpi"] or {}).get("min_gap_m"), ".1f"), fmt(r["wall_s"], ".2f")]
-            for r in res["side_by_side"]]
+    rows = [_side_row(r) for r in res["side_by_side"]]
     L += ["### The demo with and without traffic", "",
           md_table(["traffic", "trucks", "hours", "t/h", "trips", "ETA error %", "waits s",
                     "min gap m", "wall s"], rows), ""]
@@ -144,13 +151,7 @@ def section(res: dict[str, Any]) -> list[str]:
     L += ["### The stress site (demo-single-ramp)", "",
           md_table(["trucks", "hours", "t/h", "trips", "ETA error %", "waits s", "min gap m",
                     "opposing on a single lane", "deadlocks", "wall s"], rows), ""]
-    rows = [[("with" if r["traffic"] else "without"), r["trucks"], r["hours"],
-             fmt(r["tonnes_per_hour"], ".0f"), r["trips"], _eta(r["kpi"]),
-             fmt((r["kpi"] or {}).get("clearance_wait_s_total"), ".0f"),
-             fmt((r["kpi"] or {}).get("min_gap_m"), ".1f"),
-             (r["kpi"] or {}).get("opposing_single_lane", "—"),
-             (r["kpi"] or {}).get("deadlocks", "—"), fmt(r["wall_s"], ".2f")]
-            for r in res["large"]]
+    rows = [_side_row(r, rules=True) for r in res["large"]]
     L += ["### The large site (`pit`: 2 km, 6 shovels, crusher, two dumps)", "",
           md_table(["traffic", "trucks", "hours", "t/h", "trips", "ETA error %", "waits s",
                     "min gap m", "opposing on a single lane", "deadlocks", "wall s"], rows),

@@ -376,8 +376,7 @@ class Truck:
         route's waypoints (else None), now."""
         if self.drive is None or self.route is None or self.leg is None:
             return self.pos, 0.0, 0.0, None
-        pos, speed, dist = self.drive.sample(self.env.now - self.drive_t0)
-        dist += self.drive_m
+        pos, speed, dist = self._moving()
         length = self.leg.length_m
         return (pos, speed, min(1.0, dist / length) if length > 0 else 1.0,
                 max(0.0, dist - self.offset_m) if self.fleet.traffic else None)

@@ -90,7 +90,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import ArrayLike, NDArray
 
-from planner.motion import steps_of
+from planner.motion import FLAT_EPS_M, steps_of
 from planner.terrain import Terrain
 from planner.vehicle import VehicleProfile
 
@@ -123,7 +123,6 @@ _COLLINEAR_SIN = 1e-9  # |sin| of a deflection below this: a straight line
 _MERGE_M = 1e-3  # points closer than this are one point
 _BISECTIONS = 14
 _ROUNDS = 6
-_FLAT_EPS_M = 1e-9  # as planner.motion.steps_of: a step with less horizontal extent has grade 0
 
 
 @dataclass(frozen=True)
@@ -1078,7 +1077,7 @@ def _build(ctx: _Ctx, xy: NDArray[np.float64], forced: NDArray[np.bool_]) -> Dri
     # the final check (a safety net: passing lines and chords cannot fail it)
     d = np.diff(pts, axis=0)
     h = np.hypot(d[:, 0], d[:, 1])
-    steep = (h > _FLAT_EPS_M) & (np.abs(d[:, 2]) > (ctx.limit + GRADE_TOLERANCE) * h)
+    steep = (h > FLAT_EPS_M) & (np.abs(d[:, 2]) > (ctx.limit + GRADE_TOLERANCE) * h)
     seg_forced = seg_forced | steep
 
     # the turn report: every fillet under the turning radius

@@ -44,7 +44,7 @@ from numpy.typing import ArrayLike, NDArray
 if TYPE_CHECKING:
     from planner.vehicle import VehicleProfile
 
-__all__ = ["SpeedProfile", "route_drive_s", "speed_profile", "steps_of"]
+__all__ = ["FLAT_EPS_M", "SpeedProfile", "route_drive_s", "speed_profile", "steps_of"]
 
 F64 = NDArray[np.float64]
 
@@ -154,7 +154,8 @@ def speed_profile(step_m: ArrayLike, cruise_mps: ArrayLike, accel_mps2: float,
 
 
 
-_FLAT_EPS_M = 1e-9
+FLAT_EPS_M = 1e-9
+"""A step with less horizontal extent than this (metres) has grade 0."""
 
 
 def steps_of(points: ArrayLike) -> tuple[F64, F64]:
@@ -165,7 +166,7 @@ def steps_of(points: ArrayLike) -> tuple[F64, F64]:
     d = np.diff(pts, axis=0)
     horiz = np.hypot(d[:, 0], d[:, 1])
     step = np.sqrt(horiz * horiz + d[:, 2] * d[:, 2])
-    flat = horiz < _FLAT_EPS_M
+    flat = horiz < FLAT_EPS_M
     grade = np.where(flat, 0.0, d[:, 2] / np.where(flat, 1.0, horiz))
     return step, grade
 

@@ -74,6 +74,18 @@ def _rate(value: float | None, what: str) -> None:
         _duration(value, what)
 
 
+def _station(v: ShovelView | DestinationView, kind: str) -> str:
+    """Check what shovels and destinations share (a name, the counts, ``free_at_s``); the
+    place as error messages name it."""
+    if not v.name:
+        raise BadView(f"a {kind} needs a name", field="name")
+    where = f"{kind} {v.name!r}"
+    _count(v.queue, f"{where} queue")
+    _count(v.coming, f"{where} coming")
+    _duration(v.free_at_s, f"{where} free_at_s")
+    return where
+
+
 @dataclass(frozen=True)
 class ShovelView:
     """A loading unit (one shovel) and the trucks at it and on their way to it.
@@ -98,13 +110,8 @@ class ShovelView:
     dig_rate_tph: float | None = None
 
     def __post_init__(self) -> None:
-        if not self.name:
-            raise BadView("a shovel needs a name", field="name")
-        where = f"shovel {self.name!r}"
+        where = _station(self, "shovel")
         _duration(self.load_s, f"{where} load_s", positive=True)
-        _count(self.queue, f"{where} queue")
-        _count(self.coming, f"{where} coming")
-        _duration(self.free_at_s, f"{where} free_at_s")
         _rate(self.dig_rate_tph, f"{where} dig_rate_tph")
         object.__setattr__(self, "destinations", tuple(self.destinations))
         if not self.destinations:
@@ -130,13 +137,8 @@ class DestinationView:
     capacity_tph: float | None = None
 
     def __post_init__(self) -> None:
-        if not self.name:
-            raise BadView("a destination needs a name", field="name")
-        where = f"destination {self.name!r}"
+        where = _station(self, "destination")
         _duration(self.dump_s, f"{where} dump_s", positive=True)
-        _count(self.queue, f"{where} queue")
-        _count(self.coming, f"{where} coming")
-        _duration(self.free_at_s, f"{where} free_at_s")
         _rate(self.capacity_tph, f"{where} capacity_tph")
 
 

@@ -73,17 +73,13 @@ class TrafficDesk:
         answered with its clearance (``answers_seq``), after those it changed."""
         tid = state.truck_id
         self._now = max(self._now, state.header.stamp.timestamp())
+        known = self._routes.get(tid)
         if state.status not in DRIVING:
-            known = self._routes.get(tid)
             if known is not None:  # it leaves the roads: free what it held, then say so
                 at = self.manager.position(tid)
                 self.leave(tid)
-                self._put(Clearance(header=self.headers.next(), truck_id=tid,
-                                    route_id=known[0], revision=known[1], until_m=at,
-                                    stop=(state.x, state.y, state.z),
-                                    answers_seq=state.header.seq))
+                self._stand(state, known[0], known[1], at)
             return
-        known = self._routes.get(tid)
         if known is not None and route_message and known[:2] == (state.route_id,
                                                                    state.revision):
             self._advance(tid, state)  # the route it is known on: no need to decode it
@@ -94,11 +90,7 @@ class TrafficDesk:
             self.leave(tid)
             if state.route_id is not None and state.revision is not None:
                 # not (yet) a route this desk knows: stop where it stands until it is
-                self._put(Clearance(header=self.headers.next(), truck_id=tid,
-                                    route_id=state.route_id, revision=state.revision,
-                                    until_m=state.distance_m or 0.0,
-                                    stop=(state.x, state.y, state.z),
-                                    answers_seq=state.header.seq))
+                self._stand(state, state.route_id, state.revision, state.distance_m or 0.0)
             return
         pts = route.points
         cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
@@ -108,6 +100,13 @@ class TrafficDesk:
         self._sent.pop(tid, None)
         self._seen.pop(tid, None)
         self._advance(tid, state)
+
+    def _stand(self, state: TruckState, route_id: str, revision: int, until_m: float) -> None:
+        """Answer ``state`` with a clearance to where the truck stands (no spans, nothing
+        held)."""
+        self._put(Clearance(header=self.headers.next(), truck_id=state.truck_id,
+                            route_id=route_id, revision=revision, until_m=until_m,
+                            stop=(state.x, state.y, state.z), answers_seq=state.header.seq))
 
     def _itinerary(self, pts: NDArray[np.float64]) -> list[Span]:
         """The spans of a route's points, memoised by their values (a shift drives the same
